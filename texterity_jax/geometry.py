@@ -1,0 +1,115 @@
+"""Planar geometry: SE(2) poses as ``(x, y, theta)`` arrays on top of jaxlie, the floor line.
+
+Frames (DESIGN.md): world W has x horizontal and y up. ``g`` is the gripper pose in W (origin at the
+centre of the sensor pad), ``o`` the object pose in W and ``X = g^-1 o`` the relative pose (object in
+the gripper frame). At the library's API boundary a pose is a ``(..., 3)`` array ``[x, y, theta]``
+(metres, radians); inside, jaxlie's ``SE2`` does the group algebra.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import jax_dataclasses as jdc
+import jaxlie
+
+__all__ = [
+    "Floor",
+    "to_se2",
+    "to_xyt",
+    "compose",
+    "relative",
+    "between",
+    "transform_points",
+    "wrap_angle",
+    "lowest_point",
+]
+
+
+def to_se2(pose: jax.Array) -> jaxlie.SE2:
+    """``(..., 3)`` ``[x, y, theta]`` -> ``jaxlie.SE2`` with the same batch axes."""
+    pose = jnp.asarray(pose)
+    return jaxlie.SE2.from_xy_theta(pose[..., 0], pose[..., 1], pose[..., 2])
+
+
+def to_xyt(pose: jaxlie.SE2) -> jax.Array:
+    """``jaxlie.SE2`` -> ``(..., 3)`` ``[x, y, theta]`` with theta in (-pi, pi]."""
+    xy = pose.translation()
+    theta = pose.rotation().as_radians()
+    return jnp.concatenate([xy, theta[..., None]], axis=-1)
+
+
+def compose(a: jax.Array, b: jax.Array) -> jax.Array:
+    """``a * b`` for ``(..., 3)`` poses (broadcasting)."""
+    return to_xyt(to_se2(a) @ to_se2(b))
+
+
+def relative(g: jax.Array, o: jax.Array) -> jax.Array:
+    """Relative pose ``X = g^-1 o`` (object in the gripper frame) from poses in W."""
+    return to_xyt(to_se2(g).inverse() @ to_se2(o))
+
+
+def between(a: jax.Array, b: jax.Array) -> jax.Array:
+    """Tangent-space error ``log(a^-1 b)`` as ``(..., 3)`` ``[vx, vy, omega]`` (jaxlie order)."""
+    return (to_se2(a).inverse() @ to_se2(b)).log()
+
+
+def transform_points(pose: jax.Array, points: jax.Array) -> jax.Array:
+    """Map ``(N, 2)`` points from a frame into its parent frame by ``(3,)`` pose -> ``(N, 2)``."""
+    c, s = jnp.cos(pose[..., 2]), jnp.sin(pose[..., 2])
+    x, y = points[..., 0], points[..., 1]
+    return jnp.stack([c * x - s * y + pose[..., 0], s * x + c * y + pose[..., 1]], axis=-1)
+
+
+def wrap_angle(theta: jax.Array) -> jax.Array:
+    """Wrap angles into [-pi, pi)."""
+    return (theta + jnp.pi) % (2 * jnp.pi) - jnp.pi
+
+
+@jdc.pytree_dataclass
+class Floor:
+    """The environment: a flat floor line ``{p in W : n . p = height}``.
+
+    Attributes:
+        height: offset of the line along its normal, metres (with the normal up, the floor's y).
+        normal_angle: direction of the floor normal in W, radians (``pi/2`` = pointing up).
+    """
+
+    height: jax.Array | float = 0.0
+    normal_angle: jax.Array | float = jnp.pi / 2
+
+    def normal(self) -> jax.Array:
+        """``(2,)`` unit normal in W, pointing out of the floor."""
+        return jnp.stack([jnp.cos(self.normal_angle), jnp.sin(self.normal_angle)])
+
+    def tangent(self) -> jax.Array:
+        """``(2,)`` unit tangent in W (the normal turned by -90 deg, +x for a level floor)."""
+        return jnp.stack([jnp.sin(self.normal_angle), -jnp.cos(self.normal_angle)])
+
+    def signed_distance(self, points: jax.Array) -> jax.Array:
+        """``(..., 2)`` points in W -> ``(...,)`` signed distance above the floor (m)."""
+        return points @ self.normal() - self.height
+
+    def contact_frame(self, point: jax.Array) -> jax.Array:
+        """``(..., 2)`` contact point in W -> ``(..., 3)`` contact frame ``c`` (orientation = normal - pi/2,
+        so the frame's x is the floor tangent and its y the floor normal)."""
+        theta = jnp.broadcast_to(jnp.asarray(self.normal_angle) - jnp.pi / 2, point.shape[:-1])
+        return jnp.concatenate([point, theta[..., None]], axis=-1)
+
+
+def lowest_point(o: jax.Array, hull: jax.Array, floor: Floor) -> tuple[jax.Array, jax.Array]:
+    """The object's point closest to the floor.
+
+    Args:
+        o: ``(3,)`` object pose in W.
+        hull: ``(K, 2)`` convex-hull vertices of the silhouette in the object frame.
+        floor: the floor line.
+
+    Returns:
+        ``(distance, point)``: signed distance of the lowest point above the floor (m, negative when
+        penetrating) and the ``(2,)`` point in W.
+    """
+    pts = transform_points(o, hull)
+    d = floor.signed_distance(pts)
+    i = jnp.argmin(d)
+    return d[i], pts[i]
