@@ -7,12 +7,16 @@ small penetration depth. Everything is stored in metres in the object frame.
 
 from __future__ import annotations
 
+import warnings
 from pathlib import Path
 
+import cv2
 import jax
 import jax.numpy as jnp
 import jax_dataclasses as jdc
 import numpy as np
+import trimesh
+from scipy.spatial import ConvexHull
 
 from texterity_jax.geometry import Floor, lowest_point
 
@@ -70,3 +74,170 @@ class ObjectModel:
         flat = jnp.reshape(o, (-1, 3))
         d = jax.vmap(lambda p: lowest_point(p, self.hull, floor)[0])(flat)
         return d.reshape(o.shape[:-1])
+
+    @classmethod
+    def builtin(cls, name: str, face_res: float = 1e-4) -> ObjectModel:
+        """One of the built-in objects (``BUILTIN_OBJECTS``), loaded from ``assets/<name>.stl`` (mm)."""
+        key = name.lower()
+        if key not in BUILTIN_OBJECTS:
+            raise KeyError(
+                f"unknown object name {name!r}: expected one of {', '.join(BUILTIN_OBJECTS)} "
+                "or a mesh file path"
+            )
+        path = ASSETS_DIR / f"{key}.stl"
+        model = cls.from_mesh(path, scale=1e-3, face_res=face_res, name=key)
+        return jdc.replace(model, source=key)
+
+    @classmethod
+    def from_mesh(
+        cls,
+        mesh: str | Path | trimesh.Trimesh,
+        scale: float = 1.0,
+        *,
+        face_res: float = 1e-4,
+        name: str | None = None,
+        allow_open: bool = False,
+    ) -> ObjectModel:
+        """Build the model of any mesh a user brings.
+
+        Args:
+            mesh: a path trimesh can read (STL, OBJ, PLY, GLB, ...) or a ``trimesh.Trimesh``, in the mesh
+                convention of DESIGN.md (grasp plane = x-y, +z toward the tactile finger).
+            scale: multiplies the vertices to give metres (``1e-3`` for a mesh in millimetres).
+            face_res: contact-face heightmap pixel size (m); coarsened for very large objects so the
+                map stays within 1024 pixels a side.
+            name: model name (default: the file stem).
+            allow_open: accept a mesh that stays open after hole filling (its contact face is still
+                rendered, but its volume and inertia are not defined for simulation).
+
+        Raises:
+            MeshError: unreadable, empty, non-finite, open or flat mesh, or an implausible size for
+                ``scale``; the message says what to do.
+        """
+        tm, label = _load_mesh(mesh, name)
+        if not (np.isfinite(scale) and scale > 0):
+            raise MeshError(f"mesh {label}: scale must be a positive number, got {scale!r}")
+        tm = tm.copy()
+        tm.apply_scale(scale)
+        _check_mesh(tm, label, scale, allow_open)
+        verts = np.asarray(tm.vertices, dtype=np.float64)
+        hull = _convex_hull_2d(verts[:, :2])
+        l_obj = float(np.max(np.linalg.norm(hull[:, None] - hull[None], axis=-1)))
+        res = max(face_res, float(np.max(np.ptp(verts[:, :2], axis=0))) / 1023.0)
+        z_top, origin = _rasterize_top(verts, np.asarray(tm.faces), res)
+        covered = np.isfinite(z_top)
+        depth = np.where(covered, verts[:, 2].max() - np.where(covered, z_top, 0.0), FAR_DEPTH)
+        silhouette = _outline(covered, origin, res)
+        f32 = lambda a: jnp.asarray(a, dtype=jnp.float32)  # noqa: E731
+        return cls(
+            name=label,
+            silhouette=f32(silhouette),
+            hull=f32(hull),
+            face_depth=f32(np.minimum(depth, FAR_DEPTH)),
+            face_origin=f32(origin),
+            face_res=f32(res),
+            l_obj=f32(l_obj),
+            z_extent=f32([verts[:, 2].min(), verts[:, 2].max()]),
+            source=str(mesh) if isinstance(mesh, str | Path) else label,
+            scale=float(scale),
+        )
+
+
+def _load_mesh(mesh, name: str | None) -> tuple[trimesh.Trimesh, str]:
+    if isinstance(mesh, trimesh.Trimesh):
+        return mesh, name or "mesh"
+    if not isinstance(mesh, str | Path):
+        raise MeshError(f"mesh: expected a file path or a trimesh.Trimesh, got {type(mesh).__name__}")
+    path = Path(mesh)
+    label = name or path.stem
+    if not path.is_file():
+        raise MeshError(f"mesh file {str(path)!r} does not exist")
+    try:
+        loaded = trimesh.load(path, force="mesh")
+    except Exception as exc:  # noqa: BLE001 - trimesh raises many types for bad files
+        raise MeshError(
+            f"mesh file {str(path)!r} could not be read ({type(exc).__name__}: {exc}); "
+            "export it as STL, OBJ or PLY"
+        ) from exc
+    if not isinstance(loaded, trimesh.Trimesh):
+        raise MeshError(f"mesh file {str(path)!r} holds no triangle mesh (got {type(loaded).__name__})")
+    return loaded, label
+
+
+def _check_mesh(tm: trimesh.Trimesh, label: str, scale: float, allow_open: bool) -> None:
+    if len(tm.faces) == 0 or len(tm.vertices) < 3:
+        raise MeshError(f"mesh {label}: it is empty (no triangles); check the export")
+    if not np.all(np.isfinite(tm.vertices)):
+        raise MeshError(f"mesh {label}: vertices contain NaN or inf; repair or re-export the mesh")
+    ext = tm.extents
+    size = float(np.max(ext))
+    if not (MIN_SIZE <= size <= MAX_SIZE):
+        hint = " (is the file in millimetres? pass scale=1e-3)" if size > MAX_SIZE and scale == 1.0 else ""
+        raise MeshError(
+            f"mesh {label}: largest extent {size:.4g} m at scale={scale:g} is implausible for a "
+            f"hand-held object (expected {MIN_SIZE:g} m to {MAX_SIZE:g} m){hint}"
+        )
+    if min(ext[0], ext[1]) < 1e-4 or ext[2] < 1e-5:
+        raise MeshError(
+            f"mesh {label}: it is flat (extents {ext[0]:.3g} x {ext[1]:.3g} x {ext[2]:.3g} m); "
+            "the grasp plane must be x-y with thickness along z"
+        )
+    if not tm.is_watertight:
+        fixed = tm.copy()
+        trimesh.repair.fill_holes(fixed)
+        if fixed.is_watertight:
+            tm.faces, tm.vertices = fixed.faces, fixed.vertices
+        elif not allow_open:
+            open_edges = len(trimesh.grouping.group_rows(fixed.edges_sorted, require_count=1))
+            raise MeshError(
+                f"mesh {label}: it is not watertight ({open_edges} open edges after hole filling); a closed "
+                "surface is needed for its volume and inertia in simulation. Repair it (e.g. "
+                "trimesh.repair / MeshLab) or pass allow_open=True to use its contact face only"
+            )
+        else:
+            warnings.warn(f"mesh {label} is open: simulation will use its convex hull", stacklevel=3)
+
+
+def _convex_hull_2d(points: np.ndarray) -> np.ndarray:
+    """Counter-clockwise convex-hull vertices of ``(N, 2)`` points."""
+    hull = ConvexHull(points)
+    return points[hull.vertices]  # scipy returns 2-D hull vertices counter-clockwise
+
+
+def _rasterize_top(verts: np.ndarray, faces: np.ndarray, res: float) -> tuple[np.ndarray, np.ndarray]:
+    """z-buffer of the highest surface over an x-y pixel grid: ``(H, W)`` top z (NaN where no surface)
+    and the ``(2,)`` x, y of pixel ``[0, 0]``'s centre."""
+    lo = verts[:, :2].min(axis=0) - 2 * res
+    hi = verts[:, :2].max(axis=0) + 2 * res
+    shape = np.ceil((hi - lo) / res).astype(int) + 1  # (W, H)
+    top = np.full((shape[1], shape[0]), -np.inf)
+    tri = verts[faces]  # (F, 3, 3)
+    uv = (tri[:, :, :2] - lo) / res  # pixel coordinates (col, row)
+    a, b, c = uv[:, 0], uv[:, 1], uv[:, 2]
+    area = (b[:, 0] - a[:, 0]) * (c[:, 1] - a[:, 1]) - (b[:, 1] - a[:, 1]) * (c[:, 0] - a[:, 0])
+    for k in np.nonzero(np.abs(area) > 1e-12)[0]:
+        c0, r0 = np.floor(uv[k].min(axis=0)).astype(int)
+        c1, r1 = np.ceil(uv[k].max(axis=0)).astype(int)
+        cc, rr = np.meshgrid(np.arange(c0, c1 + 1), np.arange(r0, r1 + 1))
+        p = np.stack([cc.ravel(), rr.ravel()], axis=1).astype(float)
+        w1 = ((p[:, 0] - a[k, 0]) * (c[k, 1] - a[k, 1]) - (p[:, 1] - a[k, 1]) * (c[k, 0] - a[k, 0])) / area[k]
+        w2 = ((b[k, 0] - a[k, 0]) * (p[:, 1] - a[k, 1]) - (b[k, 1] - a[k, 1]) * (p[:, 0] - a[k, 0])) / area[k]
+        w0 = 1.0 - w1 - w2
+        inside = (w0 >= -1e-9) & (w1 >= -1e-9) & (w2 >= -1e-9)
+        if not inside.any():
+            continue
+        z = w0 * tri[k, 0, 2] + w1 * tri[k, 1, 2] + w2 * tri[k, 2, 2]
+        ri, ci = rr.ravel()[inside], cc.ravel()[inside]
+        np.maximum.at(top, (ri, ci), z[inside])
+    top[~np.isfinite(top)] = np.nan
+    return top, lo
+
+
+def _outline(covered: np.ndarray, origin: np.ndarray, res: float) -> np.ndarray:
+    """``(N, 2)`` counter-clockwise outer outline (object frame, m) of the covered pixels."""
+    contours, _ = cv2.findContours(covered.astype(np.uint8), cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
+    contour = max(contours, key=cv2.contourArea)
+    contour = cv2.approxPolyDP(contour, 0.5, True)[:, 0, :].astype(np.float64)
+    pts = origin + contour * res
+    signed = np.sum(pts[:, 0] * np.roll(pts[:, 1], -1) - np.roll(pts[:, 0], -1) * pts[:, 1])
+    return pts if signed > 0 else pts[::-1]
