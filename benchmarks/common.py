@@ -2,16 +2,16 @@
 
 from __future__ import annotations
 
-import json
 import os
 import platform
 import statistics
-import tempfile
 import time
 from collections.abc import Callable
 from pathlib import Path
 
 import jax
+
+from texterity_jax.outputs import write_json
 
 RESULTS_DIR = Path(__file__).resolve().parent / "results"
 
@@ -55,11 +55,4 @@ def median_time(fn: Callable[[], object], repeats: int = 20, warmup: int = 3) ->
 
 def write_result(name: str, payload: dict) -> Path:
     """Write ``benchmarks/results/<name>.json`` atomically, with the machine record added."""
-    RESULTS_DIR.mkdir(parents=True, exist_ok=True)
-    payload = {"machine": machine_info(), **payload}
-    path = RESULTS_DIR / f"{name}.json"
-    fd, tmp = tempfile.mkstemp(dir=RESULTS_DIR, suffix=".tmp")
-    with os.fdopen(fd, "w") as f:
-        json.dump(payload, f, indent=2)
-    os.replace(tmp, path)
-    return path
+    return write_json(RESULTS_DIR / f"{name}.json", {"machine": machine_info(), **payload})

@@ -36,7 +36,7 @@ from typing import Any
 
 import numpy as np
 
-__all__ = ["Log", "LogError", "FORMAT", "VERSION", "load", "save"]
+__all__ = ["Log", "LogError", "FORMAT", "VERSION", "load", "save", "sensor_to_dict"]
 
 FORMAT = "texterity-log"
 VERSION = 1
@@ -120,13 +120,24 @@ class Log:
         """The ``SensorModel`` this log was recorded with."""
         from texterity_jax.tactile.sensor import SensorModel
 
-        return SensorModel.from_dict(self.sensor)
+        params = dict(self.sensor)
+        if "shape" in params:
+            params["shape"] = tuple(int(n) for n in params["shape"])
+        try:
+            return SensorModel.create(**params)
+        except (TypeError, ValueError) as exc:
+            raise LogError(f"log field 'sensor': {exc}") from exc
 
     def floor_model(self):
         """The ``geometry.Floor`` of this log."""
         from texterity_jax.geometry import Floor
 
         return Floor(height=float(self.floor["height"]), normal_angle=float(self.floor["normal_angle"]))
+
+
+def sensor_to_dict(sensor) -> dict[str, Any]:
+    """A ``SensorModel`` as the JSON-ready dict stored in a log's ``meta.sensor``."""
+    return {f.name: np.asarray(getattr(sensor, f.name)).tolist() for f in dataclasses.fields(sensor)}
 
 
 def _check_array(where, name, value, shape, *, float_like=False, dtype=None) -> tuple[int, ...]:

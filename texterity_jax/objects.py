@@ -107,7 +107,7 @@ class ObjectModel:
             face_res: contact-face heightmap pixel size (m); coarsened for very large objects so the
                 map stays within 1024 pixels a side.
             name: model name (default: the file stem).
-            allow_open: accept a mesh that stays open after hole filling (its contact face is still
+            allow_open: accept an open (non-watertight) mesh (its contact face is still
                 rendered, but its volume and inertia are not defined for simulation).
 
         Raises:
@@ -183,19 +183,15 @@ def _check_mesh(tm: trimesh.Trimesh, label: str, scale: float, allow_open: bool)
             "the grasp plane must be x-y with thickness along z"
         )
     if not tm.is_watertight:
-        fixed = tm.copy()
-        trimesh.repair.fill_holes(fixed)
-        if fixed.is_watertight:
-            tm.faces, tm.vertices = fixed.faces, fixed.vertices
-        elif not allow_open:
-            open_edges = len(trimesh.grouping.group_rows(fixed.edges_sorted, require_count=1))
+        open_edges = len(trimesh.grouping.group_rows(tm.edges_sorted, require_count=1))
+        if not allow_open:
             raise MeshError(
-                f"mesh {label}: it is not watertight ({open_edges} open edges after hole filling); a closed "
-                "surface is needed for its volume and inertia in simulation. Repair it (e.g. "
-                "trimesh.repair / MeshLab) or pass allow_open=True to use its contact face only"
+                f"mesh {label}: it is not watertight ({open_edges} open edges); a closed surface is needed "
+                "for its volume and inertia in simulation. Repair it (e.g. trimesh.repair.fill_holes, "
+                "MeshLab) or pass allow_open=True to use its contact face only"
             )
-        else:
-            warnings.warn(f"mesh {label} is open: simulation will use its convex hull", stacklevel=3)
+        warnings.warn(f"mesh {label} is open ({open_edges} open edges): simulation will use its convex hull",
+                      stacklevel=3)
 
 
 def _convex_hull_2d(points: np.ndarray) -> np.ndarray:

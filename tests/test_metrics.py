@@ -1,0 +1,18 @@
+import numpy as np
+import pytest
+
+from texterity_jax.metrics import error_summary, normalized_error, rotation_error, translation_error
+
+
+def test_normalized_error_matches_hand_computation():
+    est = np.array([[0.003, -0.004, np.pi - 0.05], [0.0, 0.0, 0.1]])
+    truth = np.array([[0.0, 0.0, -np.pi + 0.05], [0.0, 0.001, 0.0]])
+    l_obj = 0.04
+    # Row 0: 5 mm and a 0.1 rad error across the +-pi seam; row 1: 1 mm and 0.1 rad.
+    np.testing.assert_allclose(translation_error(est, truth), [0.005, 0.001], atol=1e-7)
+    np.testing.assert_allclose(rotation_error(est, truth), [0.1, 0.1], atol=1e-6)
+    np.testing.assert_allclose(normalized_error(est, truth, l_obj), [0.1 + 0.25, 0.1 + 0.05], atol=1e-6)
+    s = error_summary(est, truth, l_obj, valid=np.array([True, False]))
+    assert s["normalized_error"] == pytest.approx(0.35, abs=1e-6)
+    assert s["translation_error_mm"] == pytest.approx(5.0, abs=1e-4)
+    assert s["rotation_error_deg"] == pytest.approx(np.rad2deg(0.1), abs=1e-3)

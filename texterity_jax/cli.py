@@ -1,0 +1,110 @@
+"""The ``texterity`` command line.
+
+    texterity demo [--out DIR]
+    texterity tactile --object NAME|MESH --pose X Y THETA --out DIR
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+__all__ = ["main", "resolve_object"]
+
+
+def resolve_object(spec: str, scale: float | None = None):
+    """A built-in name (case-insensitive) or a mesh path -> ``ObjectModel``; a clear error otherwise."""
+    from texterity_jax.objects import BUILTIN_OBJECTS, ObjectModel
+
+    if spec.lower() in BUILTIN_OBJECTS:
+        return ObjectModel.builtin(spec)
+    if Path(spec).suffix and Path(spec).exists():
+        return ObjectModel.from_mesh(spec, scale=1.0 if scale is None else scale)
+    raise SystemExit(
+        f"--object {spec!r}: not a built-in object ({', '.join(BUILTIN_OBJECTS)}) and not an existing mesh file"
+    )
+
+
+def _cmd_tactile(args) -> int:
+    import jax
+
+    from texterity_jax.outputs import write_json, write_png
+    from texterity_jax.tactile.reconstruct import reconstruct_mask
+    from texterity_jax.tactile.sensor import SensorModel, reference_image, render_depth, render_mask, render_rgb
+
+    obj = resolve_object(args.object, args.scale)
+    sensor = SensorModel.create(noise_std=args.noise)
+    X = np.asarray(args.pose, dtype=np.float32)
+    if not np.all(np.isfinite(X)):
+        raise SystemExit(f"--pose: expected three finite numbers X Y THETA (m, m, rad), got {args.pose}")
+    depth = np.asarray(render_depth(sensor, obj, X))
+    mask = np.asarray(render_mask(sensor, obj, X))
+    rgb = np.asarray(render_rgb(sensor, depth, jax.random.PRNGKey(args.seed)))
+    ref = np.asarray(reference_image(sensor))
+    recon = reconstruct_mask(rgb, ref)
+    union = np.logical_or(mask, recon).sum()
+    iou = float(np.logical_and(mask, recon).sum() / union) if union else 1.0
+    out = Path(args.out)
+    write_png(out / "mask.png", mask)
+    write_png(out / "depth.png", depth / max(float(depth.max()), 1e-12))
+    write_png(out / "rgb.png", rgb)
+    write_png(out / "reference.png", ref)
+    write_png(out / "reconstructed_mask.png", recon)
+    px_area = float(sensor.pad_width * sensor.pad_height) / mask.size
+    summary = {
+        "object": obj.name,
+        "pose": X.tolist(),
+        "mask_area_px": int(mask.sum()),
+        "mask_area_mm2": float(mask.sum() * px_area * 1e6),
+        "reconstructed_area_px": int(recon.sum()),
+        "iou": iou,
+    }
+    write_json(out / "tactile.json", summary)
+    print(f"{obj.name}: contact {summary['mask_area_px']} px ({summary['mask_area_mm2']:.1f} mm^2), "
+          f"reconstruction IoU {iou:.3f} -> {out}/")
+    return 0
+
+
+def _cmd_demo(args) -> int:
+    import jax
+
+    from texterity_jax.demo import run_demo
+
+    t0 = time.perf_counter()
+    run_demo(Path(args.out), key=jax.random.PRNGKey(args.seed))
+    print(f"demo finished in {time.perf_counter() - t0:.1f} s; outputs in {args.out}/")
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="texterity", description="Tactile extrinsic dexterity in JAX")
+    sub = parser.add_subparsers(dest="command", required=True)
+
+    p = sub.add_parser("demo", help="run the built-in demo on the Allen key")
+    p.add_argument("--out", default="texterity_demo", help="output folder (default: texterity_demo)")
+    p.add_argument("--seed", type=int, default=0)
+    p.set_defaults(func=_cmd_demo)
+
+    p = sub.add_parser("tactile", help="render the tactile observation of one relative pose")
+    p.add_argument("--object", required=True, help="built-in object name or mesh file")
+    p.add_argument("--scale", type=float, default=None, help="mesh scale to metres (1e-3 for mm files)")
+    p.add_argument("--pose", nargs=3, type=float, required=True, metavar=("X", "Y", "THETA"),
+                   help="relative pose of the object in the gripper frame (m, m, rad)")
+    p.add_argument("--noise", type=float, default=0.01, help="RGB pixel noise std (default 0.01)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--out", required=True, help="output folder")
+    p.set_defaults(func=_cmd_tactile)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    return args.func(args)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
