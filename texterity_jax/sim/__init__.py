@@ -1,0 +1,1 @@
+"""Synthetic data: kinematic sliding trajectories (no physics) and MuJoCo MJX rollouts."""
