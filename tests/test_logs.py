@@ -48,6 +48,7 @@ def test_round_trip_is_exact(tmp_path):
         ({"timestamps": np.zeros(0)}, r"'gripper_poses' has shape|'timestamps' is empty"),
         ({"masks": None}, "neither 'rgb' frames nor 'masks'"),
         ({"masks": np.zeros((5, 6, 8), np.uint8)}, "'masks' has dtype uint8, expected bool"),
+        ({"masks": np.zeros((5, 3, 4), bool)}, r"'masks' has shape \(5, 3, 4\), expected \(5, 6, 8\)"),
         ({"rgb": np.zeros((5, 6, 8, 3), np.uint8)}, "'rgb_reference'.*required"),
         ({"object": {"file": "x"}}, "field 'object'"),
         ({"floor": {"height": 0.0}}, r"floor.normal_angle"),

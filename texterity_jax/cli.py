@@ -2,6 +2,8 @@
 
     texterity demo [--out DIR]
     texterity tactile --object NAME|MESH --pose X Y THETA --out DIR
+    texterity simulate --kinematic --object NAME|MESH --episodes N --steps T --out DIR
+    texterity estimate LOG... --stage discrete --backend native|pgmax --out FILE.json
 """
 
 from __future__ import annotations
@@ -69,6 +71,49 @@ def _cmd_tactile(args) -> int:
     return 0
 
 
+def _object_ref(spec: str, scale: float | None) -> dict:
+    from texterity_jax.objects import BUILTIN_OBJECTS
+
+    if spec.lower() in BUILTIN_OBJECTS:
+        return {"name": spec.lower()}
+    return {"mesh": str(Path(spec).resolve()), "scale": 1.0 if scale is None else scale}
+
+
+def _cmd_simulate(args) -> int:
+    import jax
+    from tqdm import tqdm
+
+    from texterity_jax.geometry import Floor
+    from texterity_jax.grid import PoseGrid
+    from texterity_jax.logs import save
+    from texterity_jax.sim.kinematic import episode_log, kinematic_episode
+    from texterity_jax.tactile.sensor import SensorModel
+
+    if not args.kinematic:
+        raise SystemExit("simulate: only --kinematic episodes are available in this version")
+    if args.episodes < 1 or args.steps < 2:
+        raise SystemExit(f"simulate: --episodes must be >= 1 and --steps >= 2, got {args.episodes}, {args.steps}")
+    obj = resolve_object(args.object, args.scale)
+    sensor, floor = SensorModel.create(noise_std=args.noise), Floor()
+    starts = np.asarray(PoseGrid.build(obj, sensor).poses)
+    out = Path(args.out)
+    key = jax.random.PRNGKey(args.seed)
+    for i in tqdm(range(args.episodes), desc=f"simulate {obj.name}", unit="episode"):
+        k_ep, k_obs = jax.random.split(jax.random.fold_in(key, i))
+        episode = kinematic_episode(obj, sensor, floor, k_ep, args.steps, starts)
+        log = episode_log(episode, obj, sensor, floor, k_obs, object_ref=_object_ref(args.object, args.scale))
+        save(log, out / f"episode_{i:04d}.npz")
+    print(f"wrote {args.episodes} logs of {args.steps} steps to {out}/")
+    return 0
+
+
+def _cmd_estimate(args) -> int:
+    from texterity_jax.estimate_logs import estimate_files
+
+    estimate_files(args.logs, stage=args.stage, backend=args.backend, out=Path(args.out))
+    return 0
+
+
 def _cmd_demo(args) -> int:
     import jax
 
@@ -98,6 +143,24 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", required=True, help="output folder")
     p.set_defaults(func=_cmd_tactile)
+
+    p = sub.add_parser("simulate", help="write synthetic episodes in the log format")
+    p.add_argument("--kinematic", action="store_true", help="kinematic sliding (no physics)")
+    p.add_argument("--object", required=True, help="built-in object name or mesh file")
+    p.add_argument("--scale", type=float, default=None, help="mesh scale to metres (1e-3 for mm files)")
+    p.add_argument("--episodes", type=int, default=4)
+    p.add_argument("--steps", type=int, default=60)
+    p.add_argument("--noise", type=float, default=0.01, help="RGB pixel noise std (default 0.01)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--out", required=True, help="output folder")
+    p.set_defaults(func=_cmd_simulate)
+
+    p = sub.add_parser("estimate", help="batched offline estimation on log files")
+    p.add_argument("logs", nargs="+", help="log files (.npz)")
+    p.add_argument("--stage", choices=("discrete",), default="discrete")
+    p.add_argument("--backend", choices=("native", "pgmax"), default="native")
+    p.add_argument("--out", required=True, help="output JSON file")
+    p.set_defaults(func=_cmd_estimate)
     return parser
 
 

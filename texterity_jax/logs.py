@@ -18,7 +18,8 @@ and radians):
 ``gripper_poses``   (T, 3) float            measured gripper pose g (proprioception)
 ``rgb``             (T, rows, cols, 3) u8   tactile RGB frames (optional if ``masks`` is given)
 ``rgb_reference``   (rows, cols, 3) u8      the no-contact frame (required with ``rgb``)
-``masks``           (T, rows, cols) bool    contact masks (optional if ``rgb`` is given)
+``masks``           (T, rows, cols) bool    contact masks at the sensor's ``shape`` (optional with ``rgb``,
+                                            whose camera frames may be finer: ``rgb_upsample``)
 ``object_poses``    (T, 3) float            ground-truth object pose o (optional)
 ``contacts``        (T, 2) float            ground-truth extrinsic contact point in W (optional)
 =================  ======================  ======================================================
@@ -86,7 +87,8 @@ class Log:
                 raise LogError(f"{where}: field 'rgb_reference' (the no-contact frame) is required with 'rgb'")
             _check_array(where, "rgb_reference", self.rgb_reference, (rows, cols, 3), dtype=np.uint8)
         if self.masks is not None:
-            shape = (T, None, None) if self.rgb is None else (T, self.rgb.shape[1], self.rgb.shape[2])
+            rows_cols = self.sensor.get("shape") if isinstance(self.sensor, dict) else None
+            shape = (T, None, None) if rows_cols is None else (T, *(int(n) for n in rows_cols))
             _check_array(where, "masks", self.masks, shape, dtype=np.bool_)
         if self.object_poses is not None:
             _check_array(where, "object_poses", self.object_poses, (T, 3), float_like=True)

@@ -69,19 +69,19 @@ class SingleShotModel:
         sensor: SensorModel,
         eps: float = 0.02,
         temperature: float = 1.0,
-        chunk: int = 1024,
+        chunk: int = 256,
     ) -> SingleShotModel:
         """Render the cell occupancies (centre + 8 stratified sub-cell poses) and fold them into weights."""
         if not 0.0 < eps < 0.5:
             raise ValueError(f"SingleShotModel eps: expected a flip probability in (0, 0.5), got {eps!r}")
-        poses = np.asarray(grid.poses)
-        occupancy = np.asarray(grid.masks, dtype=np.float32).reshape(grid.num_cells, -1)
-        quarter = np.array([grid.trans_res, grid.trans_res, grid.rot_res]) / 4
-        offsets = [np.array(s) * quarter for s in itertools.product((-1, 1), repeat=3)]
-        fn = lambda x: render_mask(sensor, obj, x).reshape(-1)  # noqa: E731
-        for off in offsets:
-            occupancy += render_in_chunks(fn, poses + off, chunk).astype(np.float32)
-        occupancy /= 1 + len(offsets)
+        quarter = jnp.array([grid.trans_res, grid.trans_res, grid.rot_res]) / 4
+        offsets = jnp.concatenate([jnp.zeros((1, 3)), jnp.array(list(itertools.product((-1, 1), repeat=3))) * quarter])
+
+        def occupancy_of(X):
+            masks = jax.vmap(lambda off: render_mask(sensor, obj, X + off))(offsets)
+            return masks.reshape(len(offsets), -1).mean(axis=0)
+
+        occupancy = render_in_chunks(occupancy_of, np.asarray(grid.poses), chunk)
         p = eps + (1 - 2 * eps) * occupancy
         return cls(
             weights=jnp.asarray(np.log(p / (1 - p)), dtype=jnp.float32),
@@ -153,9 +153,9 @@ def simulate_observations(
     if noise_std is not None:
         sensor = jdc.replace(sensor, noise_std=noise_std)
     keys = jax.random.split(k_img, num)
-    rgb = jax.jit(jax.vmap(lambda x, k: render_rgb(sensor, render_depth(sensor, obj, x), k)))(poses, keys)
+    rgb = jax.jit(jax.vmap(lambda x, k: render_rgb(sensor, render_depth(sensor, obj, x, fine=True), k)))(poses, keys)
     ref = reference_image(sensor)
-    masks = reconstruct_mask(np.asarray(rgb), np.asarray(ref))
+    masks = reconstruct_mask(np.asarray(rgb), np.asarray(ref), rgb_upsample=sensor.rgb_upsample)
     return poses, cells, masks
 
 

@@ -111,12 +111,12 @@ def observe(sensor: SensorModel, obj: ObjectModel, relative: np.ndarray, key: ja
     """Tactile frames of ``(T, 3)`` relative poses: RGB ``(T, rows, cols, 3)`` uint8, the reference frame
     ``(rows, cols, 3)`` uint8, and the masks reconstructed from them ``(T, rows, cols)`` bool."""
     keys = jax.random.split(key, len(relative))
-    rgb = jax.jit(jax.vmap(lambda X, k: render_rgb(sensor, render_depth(sensor, obj, X), k)))(
+    rgb = jax.jit(jax.vmap(lambda X, k: render_rgb(sensor, render_depth(sensor, obj, X, fine=True), k)))(
         jnp.asarray(relative, jnp.float32), keys
     )
     to_u8 = lambda a: np.clip(np.round(np.asarray(a) * 255), 0, 255).astype(np.uint8)  # noqa: E731
     rgb, ref = to_u8(rgb), to_u8(reference_image(sensor))
-    return rgb, ref, reconstruct_mask(rgb, ref)
+    return rgb, ref, reconstruct_mask(rgb, ref, rgb_upsample=sensor.rgb_upsample)
 
 
 def episode_log(
