@@ -58,20 +58,24 @@ def aux_plug():
 
 
 def pin():
-    """Headed pin: 5 mm shaft with a chamfered end, 8 mm head (38 mm)."""
+    """Dowel pin: 5 mm diameter, 40 mm long, a long 45 deg chamfer at one end and a short one at the other.
+
+    Seen in its middle, the pad cannot tell where along its axis it is: the paper's hardest case."""
     return [
-        frustum(0.0, 2.0, 0.8, 2.5),
-        frustum(0.8, 2.5, 35.0, 2.5),
-        frustum(35.0, 4.0, 38.0, 4.0),
+        frustum(0.0, 1.0, 1.5, 2.5),
+        frustum(1.5, 2.5, 39.6, 2.5),
+        frustum(39.6, 2.5, 40.0, 2.1),
     ]
 
 
 def stud():
-    """Stud: 6 mm shaft with a rounded tip and a 10 mm collar off-centre (32 mm)."""
+    """Square stud: 6 x 6 mm shaft (32 mm) with a tapered tip and a 10 mm wide flange of the same thickness,
+    so the whole top face touches the gel."""
     return [
-        frustum(0.0, 1.8, 1.2, 3.0),
-        frustum(1.2, 3.0, 32.0, 3.0),
-        frustum(20.0, 5.0, 24.0, 5.0),
+        trimesh.convex.convex_hull(np.vstack([box([0.25, 0.0, 0.0], [0.5, 3.0, 3.0]).vertices,
+                                              box([2.0, 0.0, 0.0], [0.1, 6.0, 6.0]).vertices])),
+        box([17.0, 0.0, 0.0], [30.0, 6.0, 6.0]),
+        box([23.5, 0.0, 0.0], [3.0, 10.0, 6.0]),
     ]
 
 
