@@ -18,7 +18,7 @@ import jax_dataclasses as jdc
 import numpy as np
 
 from texterity_jax.objects import ObjectModel
-from texterity_jax.tactile.sensor import SensorModel, render_mask
+from texterity_jax.tactile.sensor import SensorModel, render_masks
 
 __all__ = ["PoseGrid", "NEIGHBOR_OFFSETS", "render_in_chunks"]
 
@@ -114,7 +114,7 @@ class PoseGrid:
         aa, ii, jj = np.meshgrid(np.arange(n_angles), np.arange(len(xs)), np.arange(len(ys)), indexing="ij")
         dense = np.stack([aa.ravel(), ii.ravel(), jj.ravel()], axis=1)
         dense_poses = np.stack([xs[dense[:, 1]], ys[dense[:, 2]], angles[dense[:, 0]]], axis=1)
-        masks = render_in_chunks(lambda x: render_mask(sensor, obj, x), dense_poses, chunk)
+        masks = np.asarray(render_masks(sensor, obj, jnp.asarray(dense_poses, jnp.float32), batch_size=chunk))
         valid = masks.reshape(len(masks), -1).any(axis=1)
         if not valid.any():
             raise ValueError(
