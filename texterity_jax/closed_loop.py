@@ -1,0 +1,136 @@
+"""Closed loop on the friction-model plant: the estimator-controller drives a simulated gripper.
+
+The plant is ``friction.step`` with its own (true) parameters, which differ from the estimator's prior.
+Each step the first planned gripper pose is commanded (clipped to a per-step motion limit), the plant
+moves the object, the sensor renders the contact mask of the true relative pose (with pixel flips as
+noise), the single-shot model turns it into evidence, and the estimator absorbs the noisy gripper pose and
+the evidence. The whole episode is one ``lax.scan``: jit it, vmap it over episodes.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+from texterity_jax.estimator import EstimatorController, Goal
+from texterity_jax.friction import FrictionParams
+from texterity_jax.friction import step as plant_step
+from texterity_jax.geometry import Floor, between, compose, lowest_point, relative, to_se2, to_xyt, wrap_angle
+from texterity_jax.objects import ObjectModel
+from texterity_jax.single_shot import SingleShotModel, log_likelihood
+from texterity_jax.solver import SolveStatus
+from texterity_jax.tactile.sensor import SensorModel, render_mask
+
+__all__ = ["PlantNoise", "Episode", "resting_start", "run_episode", "goal_reached"]
+
+
+class PlantNoise(NamedTuple):
+    """Measurement noise: gripper pose std ``(3,)`` (m, m, rad) and mask pixel flip probability."""
+
+    gripper: jax.Array = jnp.array([1e-4, 1e-4, 1e-3])
+    flip: float = 0.01
+
+
+class Episode(NamedTuple):
+    """A closed-loop episode, ``T`` steps (poses in W; relative poses in the gripper frame).
+
+    gripper / object / contact: true states ``(T, 3) / (T, 3) / (T, 2)``; estimate: ``(T, 3)`` continuous
+    relative-pose estimate; discrete: ``(T, 3)`` discrete-filter MAP; single_shot: ``(T, 3)`` single-shot
+    MAP; estimate_object: ``(T, 3)`` estimated object pose in W; params: ``(T, 2)`` estimated
+    ``[F_max/M_max, mu]``; status: the solves' statuses (``(T,)`` leaves).
+    """
+
+    gripper: jax.Array
+    object: jax.Array
+    contact: jax.Array
+    estimate: jax.Array
+    discrete: jax.Array
+    single_shot: jax.Array
+    estimate_object: jax.Array
+    params: jax.Array
+    status: SolveStatus
+
+
+def resting_start(obj: ObjectModel, floor: Floor, gripper_pose: jax.Array, X: jax.Array):
+    """Shift the gripper along the floor normal so the object at relative pose ``X`` rests on the floor.
+
+    Returns ``(g0, o0, c0)``: gripper pose, object pose (``(3,)`` in W) and contact point ``(2,)``.
+    """
+    o = compose(gripper_pose, X)
+    d, _ = lowest_point(o, obj.hull, floor)
+    shift = jnp.concatenate([-d * floor.normal(), jnp.zeros(1)])
+    g0, o0 = gripper_pose + shift, o + shift
+    return g0, o0, lowest_point(o0, obj.hull, floor)[1]
+
+
+def _limit(g: jax.Array, g_cmd: jax.Array, max_trn: float, max_rot: float) -> jax.Array:
+    """Clip the commanded gripper step (in the gripper frame) to the per-step motion limits."""
+    d = between(g, g_cmd)
+    scale = jnp.minimum(1.0, jnp.minimum(max_trn / (jnp.linalg.norm(d[:2]) + 1e-12), max_rot / (jnp.abs(d[2]) + 1e-12)))
+    return to_xyt(to_se2(g) @ type(to_se2(g)).exp(d * scale))
+
+
+def run_episode(
+    ctrl: EstimatorController,
+    single_shot: SingleShotModel,
+    sensor: SensorModel,
+    obj: ObjectModel,
+    plant: FrictionParams,
+    goal: Goal,
+    g0: jax.Array,
+    X0: jax.Array,
+    steps: int,
+    key: jax.Array,
+    noise: PlantNoise = PlantNoise(),  # noqa: B008 - immutable
+    max_trn: float = 1e-3,
+    max_rot: float = 0.035,
+) -> Episode:
+    """Run ``steps`` closed-loop steps from the object at relative pose ``X0`` resting on the floor below
+    gripper pose ``g0`` (only its x and angle matter: its height is solved)."""
+    floor = ctrl.floor
+    g, o, c = resting_start(obj, floor, g0, X0)
+
+    def observe(g_true, o_true, k):
+        k_g, k_m = jax.random.split(k)
+        mask = render_mask(sensor, obj, relative(g_true, o_true))
+        mask = mask ^ (jax.random.uniform(k_m, mask.shape) < noise.flip)
+        g_meas = g_true + jax.random.normal(k_g, (3,)) * noise.gripper
+        return g_meas, log_likelihood(single_shot, mask)
+
+    k0, key = jax.random.split(key)
+    g_meas, ev = observe(g, o, k0)
+    est_state, est = ctrl.init(g_meas, ev, goal)
+    cells = ctrl.discrete.poses
+
+    def record(g, o, c, est, ev):
+        return (g, o, c, est.relative, est.discrete, cells[jnp.argmax(ev)], est.object,
+                jnp.stack([est.params.ratio, est.params.mu]), est.status)
+
+    def body(carry, k):
+        g, o, c, est_state, est = carry
+        g_cmd = _limit(g, est.plan[0], max_trn, max_rot)
+        res = plant_step(g, o, c, g_cmd, plant, obj.hull, floor)
+        g_meas, ev = observe(g_cmd, res.o_next, k)
+        est_state, est = ctrl.step(est_state, g_meas, ev, goal)
+        return (g_cmd, res.o_next, res.c_next, est_state, est), record(g_cmd, res.o_next, res.c_next, est, ev)
+
+    first = record(g, o, c, est, ev)
+    _, rest = jax.lax.scan(body, (g, o, c, est_state, est), jax.random.split(key, steps - 1))
+    stacked = jax.tree.map(lambda a, b: jnp.concatenate([a[None], b]), first, rest)
+    return Episode(*stacked)
+
+
+def goal_reached(ep: Episode, goal: Goal, floor: Floor, tol_trn: float = 2e-3, tol_rot: float = jnp.deg2rad(3.0)) -> dict:
+    """Success test on the final true state: relative pose within 2 mm / 3 deg of the goal (on the goal's
+    active components), world angle within 3 deg and contact within 2 mm where the goal has them."""
+    X = relative(ep.gripper[-1], ep.object[-1])
+    d = between(goal.relative, X)
+    trn = jnp.linalg.norm(d[:2] * goal.relative_mask[:2])
+    rot = jnp.abs(d[2]) * goal.relative_mask[2]
+    ori = jnp.abs(wrap_angle(ep.object[-1, 2] - goal.orientation)) * goal.use_orientation
+    con = jnp.abs(floor.tangent() @ (ep.contact[-1] - goal.contact)) * goal.use_contact
+    ok = (trn <= tol_trn) & (rot <= tol_rot) & (ori <= tol_rot) & (con <= tol_trn)
+    return {"success": ok, "relative_trn": trn, "relative_rot": rot, "orientation": ori, "contact": con}
+

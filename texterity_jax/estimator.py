@@ -1,0 +1,334 @@
+"""Continuous estimator-controller: one least-squares window whose past steps estimate and whose future
+steps plan the gripper motion toward a goal, solved by Levenberg-Marquardt, slid with marginalisation.
+
+Window layout (fixed shapes, so sliding never recompiles): ``N = past + future`` states of gripper pose
+``g``, object pose ``o`` and contact point ``c`` plus the physics parameters ``v`` (one ``(2,)`` slot, log
+``F_max/M_max`` and log ``mu``). Slots ``0 .. past-1`` are measured steps, slot ``past-1`` is the current
+step ``t``; slots ``past .. N-1`` are the plan ``t+1 .. t+future``. The window is right-aligned: at the
+start of an episode the slots before the first step are *unfilled* and only tie themselves to their
+successor. Each step the window slides by one: the oldest state is marginalised (Schur complement,
+``solver.marginalize``) into a Gaussian prior on the next-oldest state and ``v``, then the new
+measurement fills slot ``past-1`` and the plan shifts forward, warm-starting the solve.
+
+Factors (``factors.py``): past slots carry F_gp (proprioception), F_tac (the discrete filter's MAP every
+``discrete_every`` steps, Cauchy-robust, its sigma scaled by ``1/sqrt(confidence)``), F_cp (floor prior on
+the episode's first contact), F_vp (prior on ``V``; it touches no dropped state, so it is never
+marginalised and stays one factor of every window);
+every consecutive pair carries F_fric, F_cc and every slot F_oc; future pairs carry F_motion and the
+F_cm hinge; the last slot carries the switchable goals F_goal,go / F_goal,o / F_goal,c.
+
+References: TEXterity Sec. III-C; Kim et al., "Simultaneous tactile estimation and control of extrinsic
+contact" (2023) for F_cc, F_oc, F_gp, F_motion.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import jax_dataclasses as jdc
+import numpy as np
+
+from texterity_jax import factors
+from texterity_jax.discrete import DiscreteModel
+from texterity_jax.discrete.viterbi import FilterState
+from texterity_jax.discrete.viterbi import filter_step as discrete_step
+from texterity_jax.discrete.viterbi import init as discrete_init
+from texterity_jax.friction import FrictionParams
+from texterity_jax.geometry import Floor, between, compose, lowest_point, relative
+from texterity_jax.solver import DensePrior, FactorGroup, LMConfig, Problem, SolveStatus, Values, marginalize, solve
+
+__all__ = [
+    "EstimatorConfig",
+    "Goal",
+    "EstimatorController",
+    "EstimatorState",
+    "Estimate",
+    "tie",
+]
+
+_OFF = 1e6
+"""Sigma of a switched-off goal component (its residual then weighs nothing)."""
+
+
+@jdc.pytree_dataclass
+class EstimatorConfig:
+    """Window sizes (static) and factor noise (traced: tuning never recompiles). Units: m, rad.
+
+    Attributes:
+        past: measured steps in the window (the current one included).
+        future: planned steps.
+        discrete_every: the discrete MAP enters the tactile factor every this many steps.
+        lm: solver settings.
+    """
+
+    past: jdc.Static[int] = 20
+    future: jdc.Static[int] = 10
+    discrete_every: jdc.Static[int] = 1
+    sigma_gp: jax.Array = jdc.field(default_factory=lambda: jnp.array([2e-4, 2e-4, 2e-3]))
+    sigma_tac: jax.Array = jdc.field(default_factory=lambda: jnp.array([2.5e-3, 2.5e-3, 0.08]))
+    tac_loss_scale: jax.Array | float = 2.0
+    sigma_fric: jax.Array = jdc.field(default_factory=lambda: jnp.array([3e-4, 3e-4, 6e-3]))
+    sigma_oc: jax.Array | float = 2e-4
+    sigma_cc: jax.Array | float = 2e-4
+    sigma_cp: jax.Array | float = 1e-3
+    sigma_vp: jax.Array = jdc.field(default_factory=lambda: jnp.array([0.5, 0.5]))
+    sigma_motion: jax.Array = jdc.field(default_factory=lambda: jnp.array([2e-3, 2e-3, 0.03]))
+    cm_epsilon: jax.Array | float = 2e-4
+    sigma_cm: jax.Array | float = 2e-4
+    sigma_goal_relative: jax.Array = jdc.field(default_factory=lambda: jnp.array([5e-4, 5e-4, 5e-3]))
+    sigma_goal_orientation: jax.Array | float = 5e-3
+    sigma_goal_contact: jax.Array | float = 5e-4
+    sigma_tie: jax.Array | float = 1e-3
+    lm: LMConfig = jdc.field(default_factory=lambda: LMConfig(max_iterations=15, cost_rtol=1e-5))
+
+
+@jdc.pytree_dataclass
+class Goal:
+    """The manipulation objective at the end of the horizon; each part switchable (1 on, 0 off).
+
+    Attributes:
+        relative: ``(3,)`` goal relative pose ``X_goal`` (object in the gripper frame).
+        relative_mask: ``(3,)`` which tangent components ``[vx, vy, omega]`` of ``log(X_goal^-1 X)`` count.
+        orientation: goal object orientation in W (rad). use_orientation: 0 / 1.
+        contact: ``(2,)`` goal contact point in W. use_contact: 0 / 1.
+    """
+
+    relative: jax.Array
+    relative_mask: jax.Array
+    orientation: jax.Array
+    use_orientation: jax.Array
+    contact: jax.Array
+    use_contact: jax.Array
+
+    @staticmethod
+    def create(relative=None, relative_mask=(1.0, 1.0, 1.0), orientation=None, contact=None) -> Goal:
+        """``relative=None`` switches the relative goal off; likewise ``orientation`` and ``contact``."""
+        f = lambda a: jnp.asarray(a, jnp.float32)  # noqa: E731
+        return Goal(
+            relative=f(np.zeros(3) if relative is None else relative),
+            relative_mask=f(np.zeros(3) if relative is None else relative_mask),
+            orientation=f(0.0 if orientation is None else orientation),
+            use_orientation=f(orientation is not None),
+            contact=f(np.zeros(2) if contact is None else contact),
+            use_contact=f(contact is not None),
+        )
+
+
+class EstimatorState(NamedTuple):
+    """Everything the online loop carries (a pytree of fixed shapes)."""
+
+    values: Values
+    """the window's variables ``g (N,3)``, ``o (N,3)``, ``c (N,2)``, ``v (1,2)``."""
+    g_measured: jax.Array
+    """``(P, 3)`` measured gripper poses of the past slots."""
+    X_map: jax.Array
+    """``(P, 3)`` discrete MAP relative poses fed to F_tac."""
+    map_weight: jax.Array
+    """``(P,)`` confidence of each MAP in [0, 1]; 0 = no tactile factor at that slot."""
+    filled: jax.Array
+    """``(P,)`` bool: the slot holds a measured step."""
+    first_slot: jax.Array
+    """int32 slot of the episode's first step (carries F_cp), -1 once marginalised."""
+    prior: DensePrior
+    """marginal prior on slot 0 (``g, o, c``) and ``v``."""
+    discrete: FilterState
+    """the discrete filter's state."""
+    count: jax.Array
+    """int32 steps absorbed."""
+    status: SolveStatus
+    """the last solve's status."""
+
+
+class Estimate(NamedTuple):
+    """The current estimate and plan (poses in W unless said otherwise).
+
+    gripper, object: ``(3,)``; relative: ``(3,)`` ``X = g^-1 o``; contact: ``(2,)``; params: the estimated
+    friction parameters; plan: ``(future, 3)`` planned gripper poses ``t+1 ..``; discrete: ``(3,)`` the
+    discrete filter's current MAP relative pose; status: the solve.
+    """
+
+    gripper: jax.Array
+    object: jax.Array
+    relative: jax.Array
+    contact: jax.Array
+    params: FrictionParams
+    plan: jax.Array
+    discrete: jax.Array
+    status: SolveStatus
+
+
+def tie(g: jax.Array, o: jax.Array, c: jax.Array, g_next: jax.Array, o_next: jax.Array, c_next: jax.Array):
+    """(8,) residual tying an unfilled slot to its successor (keeps the window well posed at the start)."""
+    return jnp.concatenate([between(g_next, g), between(o_next, o), c - c_next])
+
+
+_PRIOR_SLOTS = (("g", 0), ("o", 0), ("c", 0), ("v", 0))
+_KEEP_SLOTS = (("g", 1), ("o", 1), ("c", 1), ("v", 0))
+_DROP_SLOTS = (("g", 0), ("o", 0), ("c", 0))
+
+
+@jdc.pytree_dataclass
+class EstimatorController:
+    """The estimator-controller for one object, floor and discrete model (a pytree: jit/vmap freely).
+
+    Attributes:
+        config: window sizes and noise.
+        hull: ``(K, 2)`` object hull in the object frame.
+        floor_params: ``(2,)`` ``[height, normal_angle]`` of the floor prior.
+        v_prior: ``(2,)`` prior ``[log F_max/M_max, log mu]``.
+        discrete: the discrete model (its ``poses`` are the grid cells).
+    """
+
+    config: EstimatorConfig
+    hull: jax.Array
+    floor_params: jax.Array
+    v_prior: jax.Array
+    discrete: DiscreteModel
+
+    @staticmethod
+    def create(discrete: DiscreteModel, hull, floor: Floor, prior: FrictionParams,
+               config: EstimatorConfig | None = None) -> EstimatorController:
+        return EstimatorController(
+            config=EstimatorConfig() if config is None else config,
+            hull=jnp.asarray(hull, jnp.float32),
+            floor_params=jnp.stack([jnp.asarray(floor.height, jnp.float32),
+                                    jnp.asarray(floor.normal_angle, jnp.float32)]),
+            v_prior=FrictionParams(jnp.float32(prior.ratio), jnp.float32(prior.mu)).to_log(),
+            discrete=discrete,
+        )
+
+    @property
+    def floor(self) -> Floor:
+        return Floor(height=self.floor_params[0], normal_angle=self.floor_params[1])
+
+    # ------------------------------------------------------------------ problem
+    def _problem(self, s: EstimatorState, goal: Goal, prior: DensePrior) -> Problem:
+        cfg = self.config
+        P, F = cfg.past, cfg.future
+        N = P + F
+        f32 = jnp.float32
+        past = jnp.arange(P)
+        pairs = jnp.arange(1, N)
+        filled = s.filled.astype(f32)
+        filled_all = jnp.concatenate([filled, jnp.ones(F, f32)])
+        hull_p = jnp.broadcast_to(self.hull, (N - 1, *self.hull.shape))
+        floor_p = jnp.broadcast_to(self.floor_params, (N - 1, 2))
+        tac_sigma = cfg.sigma_tac / jnp.sqrt(jnp.maximum(s.map_weight, 1e-3))[:, None]
+        goal_sigma = jnp.where(goal.relative_mask > 0, cfg.sigma_goal_relative, _OFF)
+        last = jnp.array([N - 1])
+        first = jnp.maximum(s.first_slot, 0)[None]
+        groups = (
+            FactorGroup.create(factors.gripper_prior, [("g", past)], (s.g_measured,), cfg.sigma_gp, active=filled),
+            FactorGroup.create(factors.tactile, [("g", past), ("o", past)], (s.X_map,), tac_sigma, loss="cauchy",
+                               loss_scale=cfg.tac_loss_scale, active=filled * (s.map_weight > 0)),
+            FactorGroup.create(factors.contact_prior, [("c", first)], (self.floor_params[None],),
+                               jnp.atleast_1d(cfg.sigma_cp), active=(s.first_slot >= 0).astype(f32)[None]),
+            FactorGroup.create(factors.physics_prior, [("v", jnp.array([0]))], (self.v_prior[None],), cfg.sigma_vp),
+            FactorGroup.create(
+                factors.friction,
+                [("g", pairs - 1), ("o", pairs - 1), ("c", pairs - 1), ("g", pairs), ("o", pairs),
+                 ("v", jnp.zeros(N - 1, jnp.int32))],
+                (hull_p, floor_p), cfg.sigma_fric, active=filled_all[:-1] * filled_all[1:]),
+            FactorGroup.create(factors.contact_on_object, [("o", jnp.arange(N)), ("c", jnp.arange(N))],
+                               (jnp.broadcast_to(self.hull, (N, *self.hull.shape)),
+                                jnp.broadcast_to(self.floor_params, (N, 2))),
+                               jnp.full(2, cfg.sigma_oc), active=filled_all),
+            FactorGroup.create(factors.contact_continuity, [("c", pairs - 1), ("c", pairs)], (floor_p,),
+                               jnp.atleast_1d(cfg.sigma_cc), active=filled_all[:-1] * filled_all[1:]),
+            FactorGroup.create(tie, [("g", past[:-1]), ("o", past[:-1]), ("c", past[:-1]), ("g", past[1:]),
+                                     ("o", past[1:]), ("c", past[1:])], (), jnp.full(8, cfg.sigma_tie),
+                               active=1.0 - filled[:-1]),
+            FactorGroup.create(factors.motion, [("g", jnp.arange(P - 1, N - 1)), ("g", jnp.arange(P, N))], (),
+                               cfg.sigma_motion),
+            FactorGroup.create(factors.contact_maintenance,
+                               [("g", jnp.arange(P - 1, N - 1)), ("c", jnp.arange(P - 1, N - 1)),
+                                ("g", jnp.arange(P, N))],
+                               (jnp.full((F, 1), cfg.cm_epsilon, f32), jnp.broadcast_to(self.floor_params, (F, 2))),
+                               jnp.atleast_1d(cfg.sigma_cm)),
+            FactorGroup.create(factors.goal_relative, [("g", last), ("o", last)], (goal.relative[None],),
+                               goal_sigma, active=(goal.relative_mask.sum() > 0).astype(f32)[None]),
+            FactorGroup.create(factors.goal_orientation, [("o", last)], (goal.orientation[None, None],),
+                               jnp.atleast_1d(cfg.sigma_goal_orientation), active=goal.use_orientation[None]),
+            FactorGroup.create(factors.goal_contact, [("c", last)], (goal.contact[None], self.floor_params[None]),
+                               jnp.atleast_1d(cfg.sigma_goal_contact), active=goal.use_contact[None]),
+            prior.factor(),
+        )
+        return Problem(groups)
+
+    # ------------------------------------------------------------------ online
+    def _map(self, fstate: FilterState) -> tuple[jax.Array, jax.Array]:
+        best = jnp.argmax(fstate.log_msg)
+        confidence = 1.0 / jnp.sum(jnp.exp(fstate.log_msg - fstate.log_msg[best]))
+        return self.discrete.poses[best], confidence
+
+    def init(self, gripper_pose: jax.Array, evidence: jax.Array, goal: Goal) -> tuple[EstimatorState, Estimate]:
+        """Start an episode from the first measurement: gripper pose ``(3,)`` and evidence ``(S,)``."""
+        cfg = self.config
+        P, N = cfg.past, cfg.past + cfg.future
+        fstate = discrete_init(self.discrete, evidence, gripper_pose)
+        X0, conf = self._map(fstate)
+        o0 = compose(gripper_pose, X0)
+        c0 = lowest_point(o0, self.hull, self.floor)[1]
+        values = Values.create(
+            se2={"g": jnp.tile(gripper_pose, (N, 1)), "o": jnp.tile(o0, (N, 1))},
+            euclidean={"c": jnp.tile(c0, (N, 1)), "v": self.v_prior[None]},
+        )
+        s = EstimatorState(
+            values=values,
+            g_measured=jnp.tile(gripper_pose, (P, 1)),
+            X_map=jnp.tile(X0, (P, 1)),
+            map_weight=jnp.zeros(P).at[P - 1].set(conf),
+            filled=jnp.zeros(P, bool).at[P - 1].set(True),
+            first_slot=jnp.int32(P - 1),
+            prior=DensePrior.create(values, _PRIOR_SLOTS),
+            discrete=fstate,
+            count=jnp.int32(1),
+            status=None,
+        )
+        return self._solve(s, goal)
+
+    def _solve(self, s: EstimatorState, goal: Goal) -> tuple[EstimatorState, Estimate]:
+        values, status = solve(self._problem(s, goal, s.prior), s.values, self.config.lm)
+        s = s._replace(values=values, status=status)
+        P = self.config.past
+        g, o = values["g"][P - 1], values["o"][P - 1]
+        X_disc, _ = self._map(s.discrete)
+        est = Estimate(
+            gripper=g, object=o, relative=relative(g, o), contact=values["c"][P - 1],
+            params=FrictionParams.from_log(values["v"][0]), plan=values["g"][P:], discrete=X_disc, status=status,
+        )
+        return s, est
+
+    def step(self, s: EstimatorState, gripper_pose: jax.Array, evidence: jax.Array,
+             goal: Goal) -> tuple[EstimatorState, Estimate]:
+        """Absorb one measurement (gripper pose ``(3,)`` in W, evidence ``(S,)``), slide, re-solve."""
+        cfg = self.config
+        P = cfg.past
+        full = s.filled[0]
+        prior = jax.lax.cond(
+            full,
+            lambda: marginalize(self._problem(s, goal, s.prior), s.values, _DROP_SLOTS, _KEEP_SLOTS).with_slots(
+                _PRIOR_SLOTS),
+            lambda: s.prior,
+        )
+        roll = lambda a: jnp.concatenate([a[1:], a[-1:]])  # noqa: E731
+        v = s.values
+        values = v.set(g=roll(v["g"]).at[P - 1].set(gripper_pose), o=roll(v["o"]), c=roll(v["c"]))
+        fstate = discrete_step(self.discrete, s.discrete, evidence, gripper_pose)
+        X_map, conf = self._map(fstate)
+        use_map = (s.count % cfg.discrete_every) == 0
+        s = EstimatorState(
+            values=values,
+            g_measured=roll(s.g_measured).at[P - 1].set(gripper_pose),
+            X_map=roll(s.X_map).at[P - 1].set(X_map),
+            map_weight=roll(s.map_weight).at[P - 1].set(jnp.where(use_map, conf, 0.0)),
+            filled=roll(s.filled).at[P - 1].set(True),
+            first_slot=jnp.where(s.first_slot >= 0, s.first_slot - 1, -1).astype(jnp.int32),
+            prior=prior,
+            discrete=fstate,
+            count=s.count + 1,
+            status=s.status,
+        )
+        return self._solve(s, goal)

@@ -1,0 +1,112 @@
+"""Residual functions of every factor of the continuous estimator-controller (TEXterity, Sec. III-C).
+
+Each factor is one small pure function of single (unbatched) variables followed by its data, in the
+signature :class:`texterity_jax.solver.FactorGroup` expects: ``residual(*variables, *data) -> (r,)``.
+Variables: gripper pose ``g`` and object pose ``o`` (``(3,)`` SE(2) ``[x, y, theta]`` in W), contact
+point ``c`` (``(2,)`` in W; the contact frame's orientation is the floor's, fixed, so only its position is
+a variable), physics parameters ``v = [log(F_max/M_max), log(mu)]`` (``(2,)``, log so they stay positive).
+Pose residuals are tangent vectors ``log(a^-1 b)`` in jaxlie order ``[vx, vy, omega]``. ``floor`` data is
+``(2,)`` ``[height, normal_angle]``.
+
+Estimation: F_gp, F_tac, F_cp, F_vp, F_fric, F_oc, F_cc. Control: F_motion, F_cm, F_goal,go, F_goal,o,
+F_goal,c.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+
+from texterity_jax.friction import FrictionParams
+from texterity_jax.friction import step as friction_step
+from texterity_jax.geometry import Floor, between, lowest_point, relative, to_se2, wrap_angle
+
+__all__ = [
+    "gripper_prior",
+    "tactile",
+    "contact_prior",
+    "physics_prior",
+    "friction",
+    "contact_on_object",
+    "contact_continuity",
+    "motion",
+    "contact_maintenance",
+    "goal_relative",
+    "goal_orientation",
+    "goal_contact",
+]
+
+
+def _floor(floor: jax.Array) -> Floor:
+    return Floor(height=floor[0], normal_angle=floor[1])
+
+
+def gripper_prior(g: jax.Array, g_measured: jax.Array) -> jax.Array:
+    """F_gp (3,): the gripper pose against proprioception, ``log(g_meas^-1 g)``."""
+    return between(g_measured, g)
+
+
+def tactile(g: jax.Array, o: jax.Array, X_map: jax.Array) -> jax.Array:
+    """F_tac (3,): the relative pose ``g^-1 o`` against the discrete MAP ``X_map``, ``log(X_map^-1 g^-1 o)``."""
+    return between(X_map, relative(g, o))
+
+
+def contact_prior(c: jax.Array, floor: jax.Array) -> jax.Array:
+    """F_cp (1,): the first contact on the prior floor line (its height along the normal)."""
+    return _floor(floor).signed_distance(c)[None]
+
+
+def physics_prior(v: jax.Array, v_prior: jax.Array) -> jax.Array:
+    """F_vp (2,): ``v - v*`` in log parameters."""
+    return v - v_prior
+
+
+def friction(
+    g_prev: jax.Array, o_prev: jax.Array, c_prev: jax.Array, g: jax.Array, o: jax.Array, v: jax.Array,
+    hull: jax.Array, floor: jax.Array,
+) -> jax.Array:
+    """F_fric (3,): the object pose against the friction model's prediction, ``log(o*^-1 o)`` with
+    ``o* = f(g_{i-1}, o_{i-1}, c_{i-1}, g_i, V)`` (``texterity_jax.friction.step``)."""
+    pred = friction_step(g_prev, o_prev, c_prev, g, FrictionParams(ratio=jnp.exp(v[0]), mu=jnp.exp(v[1])),
+                         hull, _floor(floor))
+    return between(pred.o_next, o)
+
+
+def contact_on_object(o: jax.Array, c: jax.Array, hull: jax.Array, floor: jax.Array) -> jax.Array:
+    """F_oc (2,): the contact point is the object's lowest point (``c - p_low(o)`` in W)."""
+    return c - lowest_point(o, hull, _floor(floor))[1]
+
+
+def contact_continuity(c_prev: jax.Array, c: jax.Array, floor: jax.Array) -> jax.Array:
+    """F_cc (1,): consecutive contacts lie on the same (flat) floor line: ``n . (c_i - c_{i-1})``."""
+    return (_floor(floor).normal() @ (c - c_prev))[None]
+
+
+def motion(g_prev: jax.Array, g: jax.Array) -> jax.Array:
+    """F_motion (3,): gripper motion between consecutive steps, ``log(g_{i-1}^-1 g_i)`` (smoothness)."""
+    return between(g_prev, g)
+
+
+def contact_maintenance(g_prev: jax.Array, c_prev: jax.Array, g: jax.Array, epsilon: jax.Array,
+                        floor: jax.Array) -> jax.Array:
+    """F_cm (1,): hinge ``max(0, zeta + eps)``; ``zeta`` is the normal component of the virtual
+    displacement of the contact point carried by the gripper motion, so the plan keeps pushing into the
+    floor (``zeta <= -eps``)."""
+    carried = (to_se2(g) @ to_se2(g_prev).inverse()) @ c_prev
+    zeta = _floor(floor).normal() @ (carried - c_prev)
+    return jnp.maximum(0.0, zeta + epsilon[0])[None]
+
+
+def goal_relative(g: jax.Array, o: jax.Array, X_goal: jax.Array) -> jax.Array:
+    """F_goal,go (3,): the relative pose at the end of the horizon against the goal grasp."""
+    return between(X_goal, relative(g, o))
+
+
+def goal_orientation(o: jax.Array, theta_goal: jax.Array) -> jax.Array:
+    """F_goal,o (1,): the object's orientation in W against the goal (wrapped, rad)."""
+    return wrap_angle(o[2] - theta_goal[0])[None]
+
+
+def goal_contact(c: jax.Array, c_goal: jax.Array, floor: jax.Array) -> jax.Array:
+    """F_goal,c (1,): the contact location along the floor against the goal contact point."""
+    return (_floor(floor).tangent() @ (c - c_goal))[None]
