@@ -107,7 +107,8 @@ def _check_mask(model: SingleShotModel, mask: jax.Array) -> None:
 @jax.jit
 def _log_likelihood(model: SingleShotModel, mask: jax.Array) -> jax.Array:
     m = mask.reshape(*mask.shape[:-2], -1).astype(jnp.float32)
-    return model.temperature * (m @ model.weights.T + model.bias)
+    # einsum, not ``m @ W.T + b``: XLA:CPU fuses that bias add into a slow matrix-vector path (30x).
+    return model.temperature * (jnp.einsum("...p,sp->...s", m, model.weights) + model.bias)
 
 
 def log_likelihood(model: SingleShotModel, mask: jax.Array) -> jax.Array:
