@@ -13,6 +13,7 @@ from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from texterity_jax.estimator import EstimatorController, Goal
 from texterity_jax.friction import FrictionParams
@@ -68,7 +69,8 @@ def resting_start(obj: ObjectModel, floor: Floor, gripper_pose: jax.Array, X: ja
 def _limit(g: jax.Array, g_cmd: jax.Array, max_trn: float, max_rot: float) -> jax.Array:
     """Clip the commanded gripper step (in the gripper frame) to the per-step motion limits."""
     d = between(g, g_cmd)
-    scale = jnp.minimum(1.0, jnp.minimum(max_trn / (jnp.linalg.norm(d[:2]) + 1e-12), max_rot / (jnp.abs(d[2]) + 1e-12)))
+    scale = jnp.minimum(max_trn / (jnp.linalg.norm(d[:2]) + 1e-12), max_rot / (jnp.abs(d[2]) + 1e-12))
+    scale = jnp.minimum(1.0, scale)
     return to_xyt(to_se2(g) @ type(to_se2(g)).exp(d * scale))
 
 
@@ -99,30 +101,24 @@ def run_episode(
         g_meas = g_true + jax.random.normal(k_g, (3,)) * noise.gripper
         return g_meas, log_likelihood(single_shot, mask)
 
-    k0, key = jax.random.split(key)
-    g_meas, ev = observe(g, o, k0)
-    est_state, est = ctrl.init(g_meas, ev, goal)
     cells = ctrl.discrete.poses
 
-    def record(g, o, c, est, ev):
-        return (g, o, c, est.relative, est.discrete, cells[jnp.argmax(ev)], est.object,
-                jnp.stack([est.params.ratio, est.params.mu]), est.status)
-
     def body(carry, k):
-        g, o, c, est_state, est = carry
+        g, o, c, est_state = carry
+        g_meas, ev = observe(g, o, k)
+        est_state, est = ctrl.step(est_state, g_meas, ev, goal)
+        out = (g, o, c, est.relative, est.discrete, cells[jnp.argmax(ev)], est.object,
+               jnp.stack([est.params.ratio, est.params.mu]), est.status)
         g_cmd = _limit(g, est.plan[0], max_trn, max_rot)
         res = plant_step(g, o, c, g_cmd, plant, obj.hull, floor)
-        g_meas, ev = observe(g_cmd, res.o_next, k)
-        est_state, est = ctrl.step(est_state, g_meas, ev, goal)
-        return (g_cmd, res.o_next, res.c_next, est_state, est), record(g_cmd, res.o_next, res.c_next, est, ev)
+        return (g_cmd, res.o_next, res.c_next, est_state), out
 
-    first = record(g, o, c, est, ev)
-    _, rest = jax.lax.scan(body, (g, o, c, est_state, est), jax.random.split(key, steps - 1))
-    stacked = jax.tree.map(lambda a, b: jnp.concatenate([a[None], b]), first, rest)
-    return Episode(*stacked)
+    _, out = jax.lax.scan(body, (g, o, c, ctrl.empty_state()), jax.random.split(key, steps))
+    return Episode(*out)
 
 
-def goal_reached(ep: Episode, goal: Goal, floor: Floor, tol_trn: float = 2e-3, tol_rot: float = jnp.deg2rad(3.0)) -> dict:
+def goal_reached(ep: Episode, goal: Goal, floor: Floor, tol_trn: float = 2e-3,
+                 tol_rot: float = float(np.deg2rad(3.0))) -> dict:
     """Success test on the final true state: relative pose within 2 mm / 3 deg of the goal (on the goal's
     active components), world angle within 3 deg and contact within 2 mm where the goal has them."""
     X = relative(ep.gripper[-1], ep.object[-1])

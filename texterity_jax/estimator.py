@@ -263,31 +263,27 @@ class EstimatorController:
         confidence = 1.0 / jnp.sum(jnp.exp(fstate.log_msg - fstate.log_msg[best]))
         return self.discrete.poses[best], confidence
 
-    def init(self, gripper_pose: jax.Array, evidence: jax.Array, goal: Goal) -> tuple[EstimatorState, Estimate]:
-        """Start an episode from the first measurement: gripper pose ``(3,)`` and evidence ``(S,)``."""
+    def empty_state(self) -> EstimatorState:
+        """The state before the first measurement (``count == 0``): :meth:`step` then starts the episode."""
         cfg = self.config
         P, N = cfg.past, cfg.past + cfg.future
-        fstate = discrete_init(self.discrete, evidence, gripper_pose)
-        X0, conf = self._map(fstate)
-        o0 = compose(gripper_pose, X0)
-        c0 = lowest_point(o0, self.hull, self.floor)[1]
         values = Values.create(
-            se2={"g": jnp.tile(gripper_pose, (N, 1)), "o": jnp.tile(o0, (N, 1))},
-            euclidean={"c": jnp.tile(c0, (N, 1)), "v": self.v_prior[None]},
+            se2={"g": jnp.zeros((N, 3)), "o": jnp.zeros((N, 3))},
+            euclidean={"c": jnp.zeros((N, 2)), "v": self.v_prior[None]},
         )
-        s = EstimatorState(
-            values=values,
-            g_measured=jnp.tile(gripper_pose, (P, 1)),
-            X_map=jnp.tile(X0, (P, 1)),
-            map_weight=jnp.zeros(P).at[P - 1].set(conf),
-            filled=jnp.zeros(P, bool).at[P - 1].set(True),
-            first_slot=jnp.int32(P - 1),
-            prior=DensePrior.create(values, _PRIOR_SLOTS),
-            discrete=fstate,
-            count=jnp.int32(1),
-            status=None,
+        zero_status = SolveStatus(status=jnp.int32(0), iterations=jnp.int32(0), initial_cost=jnp.float32(0),
+                                  final_cost=jnp.float32(0), lambda_final=jnp.float32(0),
+                                  gradient_norm=jnp.float32(0))
+        return EstimatorState(
+            values=values, g_measured=jnp.zeros((P, 3)), X_map=jnp.zeros((P, 3)), map_weight=jnp.zeros(P),
+            filled=jnp.zeros(P, bool), first_slot=jnp.int32(P), prior=DensePrior.create(values, _PRIOR_SLOTS),
+            discrete=discrete_init(self.discrete, jnp.zeros(self.discrete.num_cells), jnp.zeros(3)),
+            count=jnp.int32(0), status=zero_status,
         )
-        return self._solve(s, goal)
+
+    def init(self, gripper_pose: jax.Array, evidence: jax.Array, goal: Goal) -> tuple[EstimatorState, Estimate]:
+        """Start an episode from the first measurement: gripper pose ``(3,)`` and evidence ``(S,)``."""
+        return self.step(self.empty_state(), gripper_pose, evidence, goal)
 
     def _solve(self, s: EstimatorState, goal: Goal) -> tuple[EstimatorState, Estimate]:
         values, status = solve(self._problem(s, goal, s.prior), s.values, self.config.lm)
@@ -314,10 +310,19 @@ class EstimatorController:
             lambda: s.prior,
         )
         roll = lambda a: jnp.concatenate([a[1:], a[-1:]])  # noqa: E731
-        v = s.values
-        values = v.set(g=roll(v["g"]).at[P - 1].set(gripper_pose), o=roll(v["o"]), c=roll(v["c"]))
-        fstate = discrete_step(self.discrete, s.discrete, evidence, gripper_pose)
+        fresh = s.count == 0
+        fstate = jax.tree.map(
+            lambda a, b: jnp.where(fresh, a, b),
+            discrete_init(self.discrete, evidence, gripper_pose),
+            discrete_step(self.discrete, s.discrete, evidence, gripper_pose),
+        )
         X_map, conf = self._map(fstate)
+        v = s.values
+        o_new = compose(gripper_pose, X_map)
+        c_new = lowest_point(o_new, self.hull, self.floor)[1]
+        start = lambda a, x: jnp.where(fresh, jnp.broadcast_to(x, a.shape), roll(a))  # noqa: E731
+        values = v.set(g=start(v["g"], gripper_pose).at[P - 1].set(gripper_pose), o=start(v["o"], o_new),
+                       c=start(v["c"], c_new))
         use_map = (s.count % cfg.discrete_every) == 0
         s = EstimatorState(
             values=values,
