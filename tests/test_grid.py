@@ -48,8 +48,11 @@ def test_neighbour_table_matches_dense_lookup_with_angle_wrap(usb_grid):
 def test_nearest_cell_round_trip(usb_grid):
     _, _, grid = usb_grid
     poses = np.asarray(grid.poses)
-    jitter = np.random.default_rng(2).uniform(-0.45, 0.45, size=poses.shape) * [grid.trans_res, grid.trans_res,
-                                                                                  grid.rot_res]
+    jitter = np.random.default_rng(2).uniform(-0.45, 0.45, size=poses.shape) * [
+        grid.trans_res,
+        grid.trans_res,
+        grid.rot_res,
+    ]
     found = np.asarray(jax.jit(grid.nearest_cell)(poses + jitter))
     np.testing.assert_array_equal(found, np.arange(grid.num_cells))
     assert int(grid.nearest_cell(np.array([1.0, 1.0, 0.0]))) == -1

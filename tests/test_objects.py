@@ -24,7 +24,9 @@ def test_builtin_geometry_matches_mesh(name):
     # Every vertex lies inside the convex hull; the contact face touches the top plane.
     hull = np.asarray(model.hull, dtype=np.float64)
     edges = np.roll(hull, -1, axis=0) - hull
-    cross = edges[None, :, 0] * (xy[:, None, 1] - hull[None, :, 1]) - edges[None, :, 1] * (xy[:, None, 0] - hull[None, :, 0])
+    cross = edges[None, :, 0] * (xy[:, None, 1] - hull[None, :, 1]) - edges[None, :, 1] * (
+        xy[:, None, 0] - hull[None, :, 0]
+    )
     assert np.all(cross >= -1e-7)
     assert float(model.face_depth.min()) == pytest.approx(0.0, abs=1e-6)
     assert float(model.z_extent[1]) == pytest.approx(mesh.bounds[1, 2] * 1e-3, abs=1e-7)
@@ -120,7 +122,8 @@ def test_open_mesh_is_refused_unless_allowed():
 
 
 def test_flat_mesh_is_refused():
-    flat = trimesh.Trimesh(vertices=[[0, 0, 0], [0.02, 0, 0], [0, 0.02, 0], [0.02, 0.02, 0]],
-                           faces=[[0, 1, 2], [1, 3, 2]])
+    flat = trimesh.Trimesh(
+        vertices=[[0, 0, 0], [0.02, 0, 0], [0, 0.02, 0], [0.02, 0.02, 0]], faces=[[0, 1, 2], [1, 3, 2]]
+    )
     with pytest.raises(MeshError, match="flat"):
         ObjectModel.from_mesh(flat)

@@ -82,10 +82,13 @@ def test_temperature_calibration_gives_honest_probabilities(stud):
     post = np.exp(np.asarray(log_posterior(calibrated, masks[80:])))
     top1 = np.mean(post.argmax(axis=1) == cells[80:])
     assert abs(post.max(axis=1).mean() - top1) < 0.12
+
     # And the calibrated temperature beats a 3x hotter or colder one on held-out log-loss.
     def nll(m):
         return -np.mean(np.asarray(log_posterior(m, masks[80:]))[np.arange(80), cells[80:]])
+
     import jax_dataclasses as jdc
+
     for factor in (3.0, 1 / 3):
         assert nll(calibrated) < nll(jdc.replace(calibrated, temperature=calibrated.temperature * factor))
 

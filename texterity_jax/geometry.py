@@ -50,8 +50,22 @@ def relative(g: jax.Array, o: jax.Array) -> jax.Array:
 
 
 def between(a: jax.Array, b: jax.Array) -> jax.Array:
-    """Tangent-space error ``log(a^-1 b)`` as ``(..., 3)`` ``[vx, vy, omega]`` (jaxlie order)."""
-    return (to_se2(a).inverse() @ to_se2(b)).log()
+    """Tangent-space error ``log(a^-1 b)`` as ``(..., 3)`` ``[vx, vy, omega]`` (jaxlie order).
+
+    Written out rather than ``jaxlie.SE2.log``: in float32 jaxlie's log loses ~1e-3 relative precision
+    at angles of a few milliradians, exactly the size of residuals near an optimum. Here
+    ``u = [[h cot h, h], [-h, h cot h]] R_a^T (t_b - t_a)`` with ``h = omega / 2`` and a Taylor branch
+    (double ``where``) near zero, so values and gradients stay accurate and finite.
+    """
+    c, s = jnp.cos(a[..., 2]), jnp.sin(a[..., 2])
+    dx, dy = b[..., 0] - a[..., 0], b[..., 1] - a[..., 1]
+    tx, ty = c * dx + s * dy, -s * dx + c * dy
+    omega = wrap_angle(b[..., 2] - a[..., 2])
+    h = 0.5 * omega
+    small = jnp.abs(h) < 1e-3
+    h_safe = jnp.where(small, 1.0, h)
+    cot = jnp.where(small, 1.0 - h**2 / 3.0, h_safe / jnp.tan(h_safe))
+    return jnp.stack([cot * tx + h * ty, -h * tx + cot * ty, omega], axis=-1)
 
 
 def transform_points(pose: jax.Array, points: jax.Array) -> jax.Array:

@@ -33,7 +33,10 @@ __all__ = [
     "DiscreteModel",
     "GridLike",
     "HullLike",
+    "Lattice",
+    "OFFSETS",
     "cell_heights",
+    "height_terms",
     "log_prior",
     "log_transition",
     "path_log_prob",
@@ -76,12 +79,42 @@ class DiscreteConfig:
     height_sigma: jax.Array | float = 0.003
 
 
+OFFSETS: tuple[tuple[int, int, int], ...] = tuple(
+    (da, dx, dy) for da in (-1, 0, 1) for dx in (-1, 0, 1) for dy in (-1, 0, 1)
+)
+"""The 27 lattice offsets ``(d_angle, d_x, d_y)`` of a 3x3x3 neighbourhood (the cell itself included)."""
+
+_MAX_FILL = 4
+"""A dense lattice box may hold at most this many lattice points per grid cell (else gathers are cheaper)."""
+
+
+@jdc.pytree_dataclass
+class Lattice:
+    """Dense layout of a grid whose cells sit on a regular ``(angle, x, y)`` lattice.
+
+    Present on a :class:`DiscreteModel` when the neighbour table is exactly the lattice's 3x3x3
+    neighbourhood (angle wraps around the full circle, x and y do not); the max-product step then runs
+    as 27 shifted slices of a dense box instead of index gathers (several times faster on a CPU).
+
+    Attributes:
+        shape: ``(NA, NX, NY)`` lattice points along angle, x and y.
+        dense_index: ``(S,)`` int32 flat index of each cell in the row-major ``(NA, NX, NY)`` box.
+        origin: ``(2,)`` gripper-frame ``x, y`` (m) of lattice point ``(., 0, 0)``.
+        spacing: ``(2,)`` lattice spacing along ``x, y`` (m); lattice angles are ``2 pi / NA`` apart.
+    """
+
+    shape: jdc.Static[tuple[int, int, int]]
+    dense_index: jax.Array
+    origin: jax.Array
+    spacing: jax.Array
+
+
 @jdc.pytree_dataclass
 class DiscreteModel:
     """The discrete model over ``S`` grid cells, ready for the Viterbi and PGMax backends.
 
     Build it with :meth:`create` or :meth:`from_grid` (host-side, once per grid and object); the arrays
-    below are derived there so that a filter step does no per-cell geometry beyond one dot product.
+    below are derived there so that a filter step needs no per-cell trigonometry.
 
     Attributes:
         poses: ``(S, 3)`` relative poses ``X`` of the cells, ``[x, y, theta]`` in the gripper frame.
@@ -89,9 +122,10 @@ class DiscreteModel:
             padded by repeating one of the row's own entries, which changes no max.
         predecessors: ``(S, P)`` int32 cells from which each cell is reachable in one step (the transposed
             neighbour relation), padded the same way.
-        angle_index: ``(S,)`` int32 index of each cell's orientation among the distinct cell orientations.
-        rotated_hulls: ``(A, K, 2)`` hull vertices rotated by each distinct cell orientation (object frame
-            turned into gripper-frame axes, not translated).
+        angle_index: ``(S,)`` int32 row of ``rotated_hulls`` holding each cell's orientation.
+        rotated_hulls: ``(A, K, 2)`` hull vertices rotated by each cell orientation (the distinct cell
+            angles, or the ``NA`` lattice angles when there is a lattice), not translated.
+        lattice: the dense layout when the grid is a regular lattice (see :class:`Lattice`), else ``None``.
         floor: the floor line in W (the environment).
         config: the numeric knobs.
     """
@@ -101,6 +135,7 @@ class DiscreteModel:
     predecessors: jax.Array
     angle_index: jax.Array
     rotated_hulls: jax.Array
+    lattice: Lattice | None
     floor: Floor
     config: DiscreteConfig
 
@@ -116,6 +151,7 @@ class DiscreteModel:
         hull: jax.Array | np.ndarray,
         floor: Floor | None = None,
         config: DiscreteConfig | None = None,
+        dense_stencil: bool = True,
     ) -> DiscreteModel:
         """Build the model from explicit arrays (host-side; not jittable).
 
@@ -127,6 +163,9 @@ class DiscreteModel:
             hull: ``(K, 2)`` convex-hull vertices of the object's silhouette in the object frame.
             floor: the floor line in W; default level at height 0.
             config: numeric knobs; default :class:`DiscreteConfig`.
+            dense_stencil: look for a regular lattice behind ``poses`` whose 3x3x3 neighbourhood is
+                exactly ``neighbors`` and, when found, run the filter on it as dense slices (same results,
+                faster). ``False`` always uses index gathers.
 
         Raises:
             ValueError: on bad shapes or neighbour indices; the message names the argument.
@@ -149,16 +188,15 @@ class DiscreteModel:
             raise ValueError(f"hull: expected shape (K, 2) with K > 0, got {hull.shape}")
 
         successors = _pad_rows(neighbors.astype(np.int64), "neighbors", "has no neighbour")
-        src = np.repeat(np.arange(num_cells), successors.shape[1])
-        dst = successors.reshape(-1)
-        edges = np.unique(np.stack([dst, src], axis=1), axis=0)  # sorted by destination
-        counts = np.bincount(edges[:, 0], minlength=num_cells)
-        table = np.full((num_cells, max(int(counts.max()), 1)), -1, dtype=np.int64)
-        slot = np.arange(len(edges)) - np.repeat(np.cumsum(counts) - counts, counts)
-        table[edges[:, 0], slot] = edges[:, 1]
-        predecessors = _pad_rows(table, "neighbors", "is no cell's neighbour")
+        edges = _edges(successors)
+        predecessors = _pad_rows(_rows(edges[:, ::-1], num_cells), "neighbors", "is no cell's neighbour")
 
-        angles, angle_index = np.unique(poses[:, 2], return_inverse=True)
+        found = _find_lattice(poses, edges) if dense_stencil else None
+        if found is None:
+            angles, angle_index = np.unique(poses[:, 2], return_inverse=True)
+            lattice = None
+        else:
+            angles, angle_index, lattice = found
         c, s = np.cos(angles)[:, None], np.sin(angles)[:, None]
         rotated = np.stack([c * hull[:, 0] - s * hull[:, 1], s * hull[:, 0] + c * hull[:, 1]], axis=-1)
         return DiscreteModel(
@@ -167,16 +205,21 @@ class DiscreteModel:
             predecessors=jnp.asarray(predecessors, dtype=jnp.int32),
             angle_index=jnp.asarray(angle_index.reshape(-1), dtype=jnp.int32),
             rotated_hulls=jnp.asarray(rotated, dtype=jnp.float32),
+            lattice=lattice,
             floor=Floor() if floor is None else floor,
             config=DiscreteConfig() if config is None else config,
         )
 
     @staticmethod
     def from_grid(
-        grid: GridLike, obj: HullLike, floor: Floor | None = None, config: DiscreteConfig | None = None
+        grid: GridLike,
+        obj: HullLike,
+        floor: Floor | None = None,
+        config: DiscreteConfig | None = None,
+        dense_stencil: bool = True,
     ) -> DiscreteModel:
         """:meth:`create` from a pose grid (``.poses``, ``.neighbors``) and an object (``.hull``)."""
-        return DiscreteModel.create(grid.poses, grid.neighbors, obj.hull, floor, config)
+        return DiscreteModel.create(grid.poses, grid.neighbors, obj.hull, floor, config, dense_stencil)
 
 
 def _pad_rows(table: np.ndarray, name: str, what: str) -> np.ndarray:
@@ -189,26 +232,120 @@ def _pad_rows(table: np.ndarray, name: str, what: str) -> np.ndarray:
     return np.where(valid, table, first[:, None])
 
 
-def cell_heights(model: DiscreteModel, gripper_pose: jax.Array) -> jax.Array:
-    """Heights ``d(X)`` of all cells for one gripper pose.
+def _edges(table: np.ndarray) -> np.ndarray:
+    """``(E, 2)`` distinct ``(row, entry)`` pairs of a neighbour table, ``-1`` entries dropped, sorted."""
+    rows = np.repeat(np.arange(len(table)), table.shape[1])
+    pairs = np.stack([rows, table.reshape(-1)], axis=1)
+    return np.unique(pairs[pairs[:, 1] >= 0], axis=0)
+
+
+def _rows(pairs: np.ndarray, num_rows: int) -> np.ndarray:
+    """Sorted distinct ``(row, entry)`` pairs -> ``(num_rows, max count)`` table padded with ``-1``."""
+    counts = np.bincount(pairs[:, 0], minlength=num_rows)
+    order = np.lexsort((pairs[:, 1], pairs[:, 0]))
+    pairs = pairs[order]
+    table = np.full((num_rows, max(int(counts.max()), 1)), -1, dtype=np.int64)
+    slot = np.arange(len(pairs)) - np.repeat(np.cumsum(counts) - counts, counts)
+    table[pairs[:, 0], slot] = pairs[:, 1]
+    return table
+
+
+def _axis(values: np.ndarray, tol: float) -> tuple[np.ndarray, float, float, int] | None:
+    """Integer coordinates of values on a regular 1-D lattice: ``(index, origin, spacing, count)``."""
+    distinct = np.unique(values)
+    if len(distinct) == 1:
+        return np.zeros(len(values), np.int64), float(distinct[0]), 1.0, 1
+    index = np.round((values - distinct[0]) / np.diff(distinct).min())
+    spacing, origin = np.linalg.lstsq(np.stack([index, np.ones_like(index)], 1), values, rcond=None)[0]
+    if np.abs(index * spacing + origin - values).max() > tol * spacing:
+        return None
+    return index.astype(np.int64), float(origin), float(spacing), int(index.max()) + 1
+
+
+def _find_lattice(poses: np.ndarray, edges: np.ndarray) -> tuple[np.ndarray, np.ndarray, Lattice] | None:
+    """The regular lattice behind ``poses`` whose 3x3x3 neighbourhood (angle wrapping) is ``edges``.
+
+    Returns ``(lattice angles (NA,), cell angle index (S,), Lattice)``, or ``None`` when the cells are
+    not on such a lattice, the neighbour table differs from its neighbourhood, or the dense box would be
+    mostly empty.
+    """
+    poses = poses.astype(np.float64)
+    theta = poses[:, 2]
+    distinct = np.unique(theta)
+    num_angles = 1
+    if len(distinct) > 1:
+        gaps = np.diff(np.append(distinct, distinct[0] + 2 * np.pi))
+        num_angles = int(np.round(2 * np.pi / gaps.min()))
+    step = 2 * np.pi / num_angles
+    a = np.round((theta - distinct[0]) / step)
+    off = (theta - distinct[0] - a * step + np.pi) % (2 * np.pi) - np.pi
+    x, y = _axis(poses[:, 0], 1e-4), _axis(poses[:, 1], 1e-4)
+    if np.abs(off).max() > 1e-4 * step or x is None or y is None:
+        return None
+    shape = (num_angles, x[3], y[3])
+    if np.prod(shape) > _MAX_FILL * len(poses):
+        return None
+    coords = np.stack([a.astype(np.int64) % num_angles, x[0], y[0]], axis=1)
+    flat = np.ravel_multi_index(coords.T, shape)
+    box = np.full(shape, -1, np.int64)
+    box.reshape(-1)[flat] = np.arange(len(poses))
+    if (box >= 0).sum() != len(poses):  # two cells on one lattice point
+        return None
+    expected = []
+    for da, dx, dy in OFFSETS:
+        na, nx, ny = (coords[:, 0] + da) % num_angles, coords[:, 1] + dx, coords[:, 2] + dy
+        inside = (nx >= 0) & (nx < shape[1]) & (ny >= 0) & (ny < shape[2])
+        expected.append(np.where(inside, box[na, nx.clip(0, shape[1] - 1), ny.clip(0, shape[2] - 1)], -1))
+    lattice_edges = _edges(np.stack(expected, axis=1))
+    if lattice_edges.shape != edges.shape or np.any(lattice_edges != edges):
+        return None
+    angles = distinct[0] + step * np.arange(num_angles)
+    lattice = Lattice(
+        shape=shape,
+        dense_index=jnp.asarray(flat, dtype=jnp.int32),
+        origin=jnp.asarray([x[1], y[1]], dtype=jnp.float32),
+        spacing=jnp.asarray([x[2], y[2]], dtype=jnp.float32),
+    )
+    return angles, coords[:, 0], lattice
+
+
+def cell_heights(model: DiscreteModel, gripper_pose: jax.Array, cells: jax.Array | None = None) -> jax.Array:
+    """Heights ``d(X)`` of the cells for one gripper pose.
 
     Args:
         model: the discrete model.
         gripper_pose: ``(3,)`` gripper pose ``g`` in W.
+        cells: optional int array of cell indices (any shape); default all ``S`` cells.
 
     Returns:
-        ``(S,)`` signed distance (m) above the floor of the object's lowest point for the object pose
-        ``o = g X`` of every cell (negative when the object would penetrate the floor). Same value as
-        ``geometry.lowest_point(compose(g, X), hull, floor)[0]``, computed as the floor normal in the
-        gripper frame against the hull's distinct rotations.
+        ``(S,)`` (or ``cells.shape``) signed distance (m) above the floor of the object's lowest point for
+        the object pose ``o = g X`` of each cell (negative when the object would penetrate the floor).
+        Same value as ``geometry.lowest_point(compose(g, X), hull, floor)[0]``, computed as the floor
+        normal in the gripper frame against the hull's distinct rotations.
+    """
+    support, normal, offset = height_terms(model, gripper_pose)
+    if cells is None:
+        return support[model.angle_index] + model.poses[:, :2] @ normal + offset
+    return support[model.angle_index[cells]] + model.poses[cells, :2] @ normal + offset
+
+
+def height_terms(model: DiscreteModel, gripper_pose: jax.Array) -> tuple[jax.Array, jax.Array, jax.Array]:
+    """The pieces of :func:`cell_heights` for one ``(3,)`` gripper pose in W.
+
+    A cell's height is ``support[angle_index] + t . normal + offset`` with ``t`` its gripper-frame
+    translation.
+
+    Returns:
+        ``support``: ``(A,)`` lowest hull vertex along the floor normal for each orientation of
+        ``rotated_hulls`` (m, in the gripper frame); ``normal``: ``(2,)`` floor normal in the gripper
+        frame; ``offset``: scalar height (m) of the gripper origin above the floor.
     """
     floor = model.floor
-    normal = floor.normal()
+    n = floor.normal()
     c, s = jnp.cos(gripper_pose[2]), jnp.sin(gripper_pose[2])
-    u = jnp.stack([c * normal[0] + s * normal[1], -s * normal[0] + c * normal[1]])  # normal in gripper frame
-    support = jnp.min(model.rotated_hulls @ u, axis=1)  # (A,)
-    offset = gripper_pose[:2] @ normal - floor.height
-    return support[model.angle_index] + model.poses[:, :2] @ u + offset
+    normal = jnp.stack([c * n[0] + s * n[1], -s * n[0] + c * n[1]])
+    support = jnp.min(model.rotated_hulls @ normal, axis=1)
+    return support, normal, gripper_pose[:2] @ n - floor.height
 
 
 def log_prior(model: DiscreteModel, heights: jax.Array) -> jax.Array:
@@ -235,6 +372,7 @@ def _log_normal(x: jax.Array, sigma: jax.Array | float) -> jax.Array:
     return -0.5 * jnp.square(x / sigma) - jnp.log(sigma) - _LOG_SQRT_2PI
 
 
+@jax.jit
 def path_log_prob(
     model: DiscreteModel,
     evidence: jax.Array,
@@ -262,7 +400,7 @@ def path_log_prob(
     def step(carry, xs):
         prev, d_prev, total, started = carry
         e, g, cell, ok = xs
-        d = cell_heights(model, g)[cell]
+        d = cell_heights(model, g, cell)
         allowed = jnp.any(model.successors[prev] == cell)
         move = jnp.where(allowed, log_transition(model, d_prev, d), -jnp.inf)
         term = e[cell] + jnp.where(started, move, log_prior(model, d))

@@ -1,0 +1,710 @@
+"""Generic Levenberg-Marquardt on SE(2) and Euclidean variables, with sliding-window marginalisation.
+
+The pieces:
+
+- :class:`Values`: named variable groups. An SE(2) group is an ``(N, 3)`` array of poses ``[x, y, theta]``
+  updated by ``x (+) delta = x * Exp(delta)`` (right perturbation, jaxlie tangent order
+  ``[vx, vy, omega]``, i.e. ``delta`` is expressed in the pose's own frame); a Euclidean group is an
+  ``(N, d)`` array updated by ``x + delta``. The tangent vector of the whole problem concatenates the groups
+  in the order of :attr:`Values.kinds`, each group row-major (element 0's tangent, then element 1's...).
+- :class:`FactorGroup`: ``M`` factors of one type. A factor is a pure residual function
+  ``residual(*variables, *data) -> (r,)`` of single (unbatched) variables and data; the group stacks the
+  instances and the solver vmaps over them. Residuals are whitened by ``sigma``, optionally passed
+  through a robust loss (Huber, Cauchy), and can be switched off per instance by ``active`` without
+  changing any shape.
+- :func:`solve`: damped Gauss-Newton (Levenberg-Marquardt) inside ``lax.while_loop``: Jacobians by
+  forward-mode autodiff in the tangent space, dense normal equations assembled by scatter-add and solved
+  by Cholesky, Nielsen's accept/reject rule for the damping. Returns the values and a
+  :class:`SolveStatus` record instead of raising.
+- :func:`marginalize` and :class:`DensePrior`: when a window slides, the factors on the dropped states
+  are linearised and the dropped states eliminated by a Schur complement; what remains is a Gaussian
+  prior on a fixed list of variable slots, itself a one-instance :class:`FactorGroup` of the next window.
+
+Everything is fixed-shape: a problem whose data, values, sigmas, active masks or tolerances change
+reuses the same compiled :func:`solve`, and a batch of problems of the same structure can be solved with
+``jax.vmap``. The compiled program depends only on the *structure*: the residual functions (use
+module-level functions; a fresh ``lambda`` per call is a new structure and compiles again), variable
+names and kinds, array shapes and loss kinds.
+
+Cost convention (GTSAM's): with ``e = || r / sigma ||`` the whitened norm of one factor instance,
+the total cost is ``sum(active * rho(e))`` where ``rho(e) = e^2 / 2`` without a robust loss,
+Huber ``rho(e) = e^2/2 if e <= k else k e - k^2/2`` and Cauchy ``rho(e) = k^2/2 log(1 + e^2/k^2)``
+(``k = loss_scale``, in whitened units). Robust losses act through IRLS weights ``w(e) = rho'(e)/e`` on
+the whole instance (not per residual component), as GTSAM's ``noiseModel.Robust`` does.
+
+References: K. Madsen, H. B. Nielsen, O. Tingleff, "Methods for non-linear least squares problems"
+(2004), Sec. 3.2 (damping update); G. Sibley et al., "Sliding window filter with application to
+planetary landing", JFR 2010 (marginalisation by Schur complement).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import enum
+import functools
+from collections.abc import Callable, Mapping, Sequence
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import jax_dataclasses as jdc
+import jaxlie
+import numpy as np
+from jax.scipy.linalg import cho_factor, cho_solve
+
+from texterity_jax.geometry import between, to_se2, to_xyt, transform_points
+
+__all__ = [
+    "SE2",
+    "EUCLIDEAN",
+    "Slot",
+    "Status",
+    "Values",
+    "FactorGroup",
+    "Problem",
+    "LMConfig",
+    "SolveStatus",
+    "DensePrior",
+    "linearize",
+    "solve",
+    "marginalize",
+    "covariance",
+]
+
+SE2 = "se2"
+"""Kind of a variable group of ``(N, 3)`` SE(2) poses ``[x, y, theta]`` (tangent ``[vx, vy, omega]``)."""
+EUCLIDEAN = "euclidean"
+"""Kind of a variable group of ``(N, d)`` vectors in R^d (tangent = the vector itself)."""
+
+_LOSSES = (None, "huber", "cauchy")
+
+Slot = tuple[str, int]
+"""One variable: ``(group name, element index)``, e.g. ``("g", 0)`` for the first gripper pose."""
+
+
+class Status(enum.IntEnum):
+    """Outcome of :func:`solve` (stored as an int32 array in :class:`SolveStatus`)."""
+
+    CONVERGED = 0
+    """A tolerance of :class:`LMConfig` was met."""
+    MAX_ITERATIONS = 1
+    """``max_iterations`` iterations ran without meeting a tolerance."""
+    FAILED = 2
+    """Non-finite initial cost or linearisation (values returned unchanged), or the damping exceeded
+    ``lambda_max`` without finding a step that lowers the cost."""
+
+
+_RUNNING = -1
+
+
+def _retract(kind: str, x: jax.Array, delta: jax.Array) -> jax.Array:
+    """``x (+) delta`` for ``(..., d)`` elements of one kind (SE(2): ``x * Exp(delta)``)."""
+    if kind == SE2:
+        return to_xyt(to_se2(x) @ jaxlie.SE2.exp(delta))
+    return x + delta
+
+
+def _retract_first_order(kind: str, x: jax.Array, delta: jax.Array) -> jax.Array:
+    """A retraction equal to :func:`_retract` to first order at ``delta = 0``, used for Jacobians only.
+
+    For SE(2) it moves the translation by ``Rot(theta) [vx, vy]`` and adds ``omega`` to the angle. Its
+    derivative at zero is the same as that of ``x * Exp(delta)`` (``Exp``'s translation ``V(omega) v``
+    has ``V(0) = I`` and a zero ``omega``-derivative at ``v = 0``), so the Jacobians are the tangent-space
+    ones, at a fraction of the compiled size of the exact group operations.
+    """
+    if kind == SE2:
+        xy = transform_points(x, delta[..., :2])
+        return jnp.concatenate([xy, x[..., 2:] + delta[..., 2:]], axis=-1)
+    return x + delta
+
+
+def _local(kind: str, x0: jax.Array, x: jax.Array) -> jax.Array:
+    """``x (-) x0``, the inverse of :func:`_retract` (SE(2): ``log(x0^-1 x)``)."""
+    if kind == SE2:
+        return between(x0, x)
+    return x - x0
+
+
+@jdc.pytree_dataclass
+class Values:
+    """Named variable groups: the unknowns of a :class:`Problem`.
+
+    Attributes:
+        arrays: group name -> ``(N, 3)`` poses ``[x, y, theta]`` (kind :data:`SE2`, metres and radians)
+            or ``(N, d)`` vectors (kind :data:`EUCLIDEAN`).
+        kinds: static ``((name, kind), ...)``; its order is the order of the groups in the tangent vector.
+    """
+
+    arrays: dict[str, jax.Array]
+    kinds: jdc.Static[tuple[tuple[str, str], ...]]
+
+    @staticmethod
+    def create(se2: Mapping[str, jax.Array] | None = None, euclidean: Mapping[str, jax.Array] | None = None) -> Values:
+        """Build values from ``{name: (N, 3) poses}`` and ``{name: (N, d) vectors}``.
+
+        The tangent order is the SE(2) groups in the given order, then the Euclidean ones. Arrays are
+        cast to the default float dtype (float32 unless x64 is enabled).
+        """
+        se2, euclidean = dict(se2 or {}), dict(euclidean or {})
+        if set(se2) & set(euclidean):
+            raise ValueError(f"group names used twice: {sorted(set(se2) & set(euclidean))}")
+        arrays, kinds = {}, []
+        for kind, groups in ((SE2, se2), (EUCLIDEAN, euclidean)):
+            for name, array in groups.items():
+                array = jnp.asarray(array, dtype=jnp.result_type(float))
+                if array.ndim != 2 or (kind == SE2 and array.shape[1] != 3):
+                    raise ValueError(
+                        f"group {name!r} ({kind}) must be (N, {3 if kind == SE2 else 'd'}), got {array.shape}"
+                    )
+                arrays[name] = array
+                kinds.append((name, kind))
+        return Values(arrays=arrays, kinds=tuple(kinds))
+
+    def __getitem__(self, name: str) -> jax.Array:
+        return self.arrays[name]
+
+    def kind(self, name: str) -> str:
+        """The kind (:data:`SE2` or :data:`EUCLIDEAN`) of group ``name``."""
+        return dict(self.kinds)[name]
+
+    def set(self, **arrays: jax.Array) -> Values:
+        """A copy with some groups replaced by arrays of the same shape."""
+        for name, array in arrays.items():
+            if jnp.shape(array) != self.arrays[name].shape:
+                raise ValueError(f"group {name!r}: shape {jnp.shape(array)} != {self.arrays[name].shape}")
+        return Values(arrays={**self.arrays, **arrays}, kinds=self.kinds)
+
+    def layout(self) -> dict[str, tuple[int, int]]:
+        """Group name -> ``(offset, d)``: element ``i`` of the group owns tangent entries
+        ``offset + i*d ... offset + i*d + d - 1`` (static Python ints)."""
+        out, offset = {}, 0
+        for name, _ in self.kinds:
+            n, d = self.arrays[name].shape
+            out[name] = (offset, d)
+            offset += n * d
+        return out
+
+    @property
+    def tangent_dim(self) -> int:
+        """Length ``D`` of the problem's tangent vector."""
+        return sum(a.shape[0] * a.shape[1] for a in self.arrays.values())
+
+    def slot_indices(self, slots: Sequence[Slot]) -> np.ndarray:
+        """``(P,)`` tangent indices of the listed slots, in order (static NumPy ints)."""
+        layout = self.layout()
+        idx = []
+        for name, i in slots:
+            offset, d = layout[name]
+            if not 0 <= i < self.arrays[name].shape[0]:
+                raise IndexError(f"slot {(name, i)} out of range for a group of {self.arrays[name].shape[0]}")
+            idx.extend(range(offset + i * d, offset + (i + 1) * d))
+        return np.asarray(idx, dtype=np.int32)
+
+    def retract(self, delta: jax.Array) -> Values:
+        """``self (+) delta`` for a ``(D,)`` tangent vector."""
+        arrays = {}
+        for name, (offset, _) in self.layout().items():
+            x = self.arrays[name]
+            step = delta[offset : offset + x.size].reshape(x.shape)
+            arrays[name] = _retract(self.kind(name), x, step)
+        return Values(arrays=arrays, kinds=self.kinds)
+
+
+@jdc.pytree_dataclass
+class FactorGroup:
+    """``M`` factors of one type: residual function, variables, data, noise, robust loss, on/off mask.
+
+    Attributes:
+        residual: static pure function ``residual(*variables, *data) -> (r,)`` for *one* instance: each
+            variable is one element of its group (``(3,)`` pose or ``(d,)`` vector), each data argument
+            one row of the arrays in ``data``. Keep it a module-level function (its identity is part of
+            the compiled structure).
+        variables: static group name of each variable argument, e.g. ``("g", "g")`` for a between factor.
+        indices: ``(M,)`` int32 element index per variable argument (same order as ``variables``); they
+            must be in range (JAX clamps an out-of-range gather instead of raising).
+        data: arrays with leading axis ``M``, passed after the variables.
+        sigma: ``(M, r)`` standard deviations (residual units); residuals are divided by them.
+        active: ``(M,)`` weight, 1 = on, 0 = off (an off instance contributes nothing, even when its
+            residual is not finite).
+        loss: static ``None`` (least squares), ``"huber"`` or ``"cauchy"``.
+        loss_scale: ``()`` robust-loss threshold ``k`` in whitened units (ignored without a loss).
+    """
+
+    residual: jdc.Static[Callable[..., jax.Array]]
+    variables: jdc.Static[tuple[str, ...]]
+    indices: tuple[jax.Array, ...]
+    data: tuple[jax.Array, ...]
+    sigma: jax.Array
+    active: jax.Array
+    loss: jdc.Static[str | None]
+    loss_scale: jax.Array
+
+    @staticmethod
+    def create(
+        residual: Callable[..., jax.Array],
+        variables: Sequence[tuple[str, jax.Array]],
+        data: Sequence[jax.Array] = (),
+        sigma: jax.Array | Sequence[float] = (1.0,),
+        loss: str | None = None,
+        loss_scale: float | jax.Array = 1.0,
+        active: jax.Array | None = None,
+    ) -> FactorGroup:
+        """Build a group from ``[(group name, (M,) indices), ...]``, data ``(M, ...)`` arrays and ``sigma``
+        of shape ``(r,)`` (shared by all instances) or ``(M, r)``; ``active`` defaults to all on."""
+        if loss not in _LOSSES:
+            raise ValueError(f"loss must be one of {_LOSSES}, got {loss!r}")
+        if not variables:
+            raise ValueError("a factor needs at least one variable")
+        names = tuple(name for name, _ in variables)
+        indices = tuple(jnp.asarray(idx, dtype=jnp.int32).reshape(-1) for _, idx in variables)
+        m = indices[0].shape[0]
+        if any(idx.shape != (m,) for idx in indices):
+            raise ValueError("all index arrays of a factor group must have the same length M")
+        fdt = jnp.result_type(float)
+        data = tuple(jnp.asarray(a) for a in data)
+        if any(a.ndim == 0 or a.shape[0] != m for a in data):
+            raise ValueError(f"every data array needs leading axis M={m}")
+        sigma = jnp.asarray(sigma, dtype=fdt)
+        if sigma.ndim not in (1, 2):
+            raise ValueError(f"sigma must be (r,) or (M, r), got {sigma.shape}")
+        sigma = jnp.broadcast_to(sigma, (m, sigma.shape[-1]))
+        active = jnp.ones(m, fdt) if active is None else jnp.asarray(active, dtype=fdt).reshape(m)
+        return FactorGroup(
+            residual=residual,
+            variables=names,
+            indices=indices,
+            data=data,
+            sigma=sigma,
+            active=active,
+            loss=loss,
+            loss_scale=jnp.asarray(loss_scale, dtype=fdt),
+        )
+
+    @property
+    def num_factors(self) -> int:
+        """``M``."""
+        return int(self.indices[0].shape[0])
+
+
+@jdc.pytree_dataclass
+class Problem:
+    """A nonlinear least-squares problem: a tuple of factor groups over the variables of a :class:`Values`."""
+
+    factors: tuple[FactorGroup, ...]
+
+
+@jdc.pytree_dataclass
+class LMConfig:
+    """Levenberg-Marquardt settings, all traced (changing any of them, ``max_iterations`` included, reuses the
+    compiled solver; ``lax.while_loop`` needs no static trip count).
+
+    Attributes:
+        max_iterations: cap on iterations (one damped solve + one candidate evaluation each).
+        cost_rtol: converged when an accepted step lowers the cost by less than ``cost_rtol * cost``
+            (in float32, values much below 1e-7 are under the rounding of the cost: ``step_tol`` then
+            ends the solve). Robust losses converge linearly, so tighten this for them when accuracy
+            matters more than iterations.
+        cost_atol: converged when an accepted step reaches a cost below this.
+        grad_tol: converged when ``max |g|`` of the gradient at the current values is below this.
+        step_tol: converged when a computed step (accepted or not) has
+            ``max |delta| <= step_tol * (max |values| + step_tol)``: relative to the largest stored
+            coordinate, since a float32 step much below ``eps * |values|`` cannot change anything.
+        lambda_init: initial damping.
+        lambda_min: floor of the damping.
+        lambda_max: failure when the damping grows past this (no step lowers the cost).
+        min_diagonal: floor of the Marquardt scaling ``diag(H)`` (keeps unconstrained directions damped).
+    """
+
+    max_iterations: int | jax.Array = 50
+    cost_rtol: float | jax.Array = 1e-6
+    cost_atol: float | jax.Array = 0.0
+    grad_tol: float | jax.Array = 1e-10
+    step_tol: float | jax.Array = 1e-6
+    lambda_init: float | jax.Array = 1e-4
+    lambda_min: float | jax.Array = 1e-12
+    lambda_max: float | jax.Array = 1e10
+    min_diagonal: float | jax.Array = 1e-6
+
+
+@jdc.pytree_dataclass
+class SolveStatus:
+    """What :func:`solve` did (all fields are arrays, batched under ``vmap``).
+
+    Attributes:
+        status: int32 :class:`Status` code.
+        iterations: int32 iterations run (accepted and rejected steps).
+        initial_cost, final_cost: cost at the initial and at the returned values.
+        lambda_final: damping at exit.
+        gradient_norm: ``max |g|`` at the returned values.
+    """
+
+    status: jax.Array
+    iterations: jax.Array
+    initial_cost: jax.Array
+    final_cost: jax.Array
+    lambda_final: jax.Array
+    gradient_norm: jax.Array
+
+
+def _robust(loss: str | None, k: jax.Array, s: jax.Array) -> tuple[jax.Array, jax.Array]:
+    """``(rho, w)`` for squared whitened norms ``s = e^2``: the loss ``rho(e)`` and IRLS weight ``rho'(e)/e``."""
+    if loss is None:
+        return 0.5 * s, jnp.ones_like(s)
+    k2 = k * k
+    if loss == "huber":
+        inside = s <= k2
+        e = jnp.sqrt(jnp.where(inside, k2, s))  # the outer branch only, so no sqrt(0) gradient
+        return jnp.where(inside, 0.5 * s, k * e - 0.5 * k2), jnp.where(inside, 1.0, k / e)
+    return 0.5 * k2 * jnp.log1p(s / k2), 1.0 / (1.0 + s / k2)
+
+
+def _group_terms(fg: FactorGroup, values: Values) -> tuple[jax.Array, jax.Array, jax.Array, jax.Array]:
+    """Linearise one factor group at ``values``.
+
+    Returns:
+        ``(cost, cols, blocks, grads)``: the group's cost ``()``, ``(M, Dk)`` tangent indices of the
+        instance's variables, ``(M, Dk, Dk)`` weighted ``J^T W J`` and ``(M, Dk)`` ``J^T W r`` blocks
+        (``Dk`` = sum of the argument tangent dims, whitened residuals, IRLS weights and ``active``).
+    """
+    layout = values.layout()
+    kinds = [values.kind(name) for name in fg.variables]
+    dims = [layout[name][1] for name in fg.variables]
+    splits = list(np.cumsum(dims)[:-1])
+    xs = tuple(values[name][idx] for name, idx in zip(fg.variables, fg.indices, strict=True))
+    dtype = xs[0].dtype
+
+    def one(x_args, data):
+        def residual_at(delta):
+            parts = jnp.split(delta, splits)
+            moved = (_retract_first_order(k, x, p) for k, x, p in zip(kinds, x_args, parts, strict=True))
+            r = fg.residual(*moved, *data)
+            return r, r
+
+        jac, r = jax.jacfwd(residual_at, has_aux=True)(jnp.zeros(sum(dims), dtype))
+        return r, jac
+
+    r, jac = jax.vmap(one)(xs, fg.data)
+    on = fg.active != 0
+    rw = jnp.where(on[:, None], r / fg.sigma, 0.0)
+    jw = jnp.where(on[:, None, None], jac / fg.sigma[..., None], 0.0)
+    rho, w = _robust(fg.loss, fg.loss_scale, jnp.sum(rw * rw, axis=-1))
+    cost = jnp.sum(jnp.where(on, fg.active * rho, 0.0))
+    w = jnp.where(on, fg.active * w, 0.0)
+    jw_weighted = jw * w[:, None, None]
+    blocks = jnp.einsum("mri,mrj->mij", jw_weighted, jw)
+    grads = jnp.einsum("mri,mr->mi", jw_weighted, rw)
+    cols = jnp.concatenate(
+        [
+            layout[name][0] + idx[:, None] * d + jnp.arange(d)
+            for name, idx, d in zip(fg.variables, fg.indices, dims, strict=True)
+        ],
+        axis=1,
+    )
+    return cost, cols, blocks, grads
+
+
+@jax.jit
+def linearize(problem: Problem, values: Values) -> tuple[jax.Array, jax.Array, jax.Array]:
+    """Cost and Gauss-Newton normal equations at ``values``.
+
+    Returns:
+        ``(cost, g, H)``: the cost ``()``, gradient ``g = J^T W r`` ``(D,)`` and ``H = J^T W J`` ``(D, D)``
+        (tangent coordinates of :meth:`Values.layout`; ``W`` = whitening, IRLS weights and ``active``).
+    """
+    dim = values.tangent_dim
+    dtype = jnp.result_type(float)
+    cost = jnp.zeros((), dtype)
+    g = jnp.zeros(dim, dtype)
+    h = jnp.zeros((dim, dim), dtype)
+    for fg in problem.factors:
+        c, cols, blocks, grads = _group_terms(fg, values)
+        cost = cost + c
+        g = g.at[cols].add(grads)
+        h = h.at[cols[:, :, None], cols[:, None, :]].add(blocks)
+    return cost, g, h
+
+
+def _max_abs(values: Values) -> jax.Array:
+    return jnp.max(jnp.stack([jnp.max(jnp.abs(a)) for a in values.arrays.values()]))
+
+
+class _LMState(NamedTuple):
+    values: Values  # current (accepted) values
+    cost: jax.Array
+    g: jax.Array
+    h: jax.Array
+    candidate: Values  # the values the next body call evaluates
+    delta: jax.Array  # the step that made ``candidate`` (zero for the initial values)
+    delta_ok: jax.Array  # False when the Cholesky of that step failed (``candidate`` = ``values``)
+    initial_cost: jax.Array
+    lam: jax.Array
+    nu: jax.Array
+    evaluations: jax.Array  # body calls so far; iterations = evaluations - 1
+    status: jax.Array
+
+
+@jax.jit
+def solve(problem: Problem, init: Values, config: LMConfig | None = None) -> tuple[Values, SolveStatus]:
+    """Minimise the problem's cost from ``init`` by Levenberg-Marquardt.
+
+    Each iteration solves ``(H + lambda * D) delta = -g`` by Cholesky, with Marquardt scaling
+    ``D = diag(max(diag(H), min_diagonal))``, and evaluates ``values (+) delta``. The step is accepted
+    when it lowers the cost (once the predicted decrease is below ``sqrt(eps) * cost``, where float32
+    cost differences are mostly rounding, the decrease is measured from the gradients at both ends of the
+    step instead); the damping then follows Nielsen's rule ``lambda *= max(1/3, 1 - (2 rho - 1)^3)``
+    (``rho`` = actual / predicted decrease), and a rejected step (including a failed Cholesky or a
+    non-finite candidate) multiplies it by ``nu = 2, 4, 8, ...``. It stops on the first tolerance of
+    :class:`LMConfig` met, on ``max_iterations``, or with ``FAILED`` when ``lambda > lambda_max``.
+
+    Args:
+        problem: the factors (structure static, everything else traced).
+        init: initial values.
+        config: settings (default :class:`LMConfig`).
+
+    Returns:
+        ``(values, status)``. A non-finite initial cost or linearisation gives ``Status.FAILED`` after 0
+        iterations with the values of ``init``. Under ``vmap`` every problem of the batch keeps its own
+        status and stops changing once it has stopped.
+    """
+    config = LMConfig() if config is None else config
+    dtype = jnp.result_type(float)
+    dim = init.tangent_dim
+    sqrt_eps = float(np.sqrt(np.finfo(dtype).eps))
+
+    # One linearisation site (the candidate's, in the loop body) keeps the compiled program small: the
+    # first body call evaluates ``init`` itself and always takes it.
+    def cond(s: _LMState) -> jax.Array:
+        return (s.status == _RUNNING) & (s.evaluations <= config.max_iterations)
+
+    def body(s: _LMState) -> _LMState:
+        first = s.evaluations == 0
+        cost_c, g_c, h_c = linearize(problem, s.candidate)
+        finite = jnp.isfinite(cost_c) & jnp.all(jnp.isfinite(g_c))  # a non-finite J in an active row reaches g
+        scale = jnp.maximum(jnp.diagonal(s.h), config.min_diagonal)
+        predicted = 0.5 * jnp.dot(s.delta, s.lam * scale * s.delta - s.g)
+        # Near the optimum the cost difference drowns in rounding (in float32 the cost of a pose window
+        # carries a relative error ~1e-5..1e-4); there the decrease is measured by the trapezoid rule on
+        # the directional derivatives at both ends, -(g + g_c) . delta / 2: exact for a quadratic and free
+        # of cancellation (g_c . delta is the derivative of t -> cost(values (+) t delta) at t = 1 in the
+        # candidate's right-perturbation tangent). A cost rise beyond the rounding level still rejects.
+        noise = sqrt_eps * jnp.abs(s.cost)
+        difference = s.cost - cost_c
+        gain = jnp.where(predicted <= noise, -0.5 * jnp.dot(s.g + g_c, s.delta), difference)
+        accept = finite & (first | ((gain > 0) & (difference > -noise)))
+        rho = gain / jnp.where(predicted > 0, predicted, 1.0)
+        lam = jnp.where(accept, s.lam * jnp.maximum(1.0 / 3.0, 1.0 - (2.0 * rho - 1.0) ** 3), s.lam * s.nu)
+        lam = jnp.where(first, s.lam, jnp.maximum(lam, config.lambda_min))
+        nu = jnp.where(accept, 2.0, 2.0 * s.nu)
+        values = jax.tree.map(lambda a, b: jnp.where(accept, a, b), s.candidate, s.values)
+        take = accept | first  # a non-finite ``init`` keeps its values but reports its cost
+        cost = jnp.where(take, cost_c, s.cost)
+        g = jnp.where(take, g_c, s.g)
+        h = jnp.where(take, h_c, s.h)
+
+        small_decrease = accept & ((gain <= config.cost_rtol * s.cost) | (cost_c <= config.cost_atol))
+        step_bound = config.step_tol * (_max_abs(s.values) + config.step_tol)
+        small_step = s.delta_ok & (jnp.max(jnp.abs(s.delta)) <= step_bound)
+        converged = (jnp.max(jnp.abs(g)) <= config.grad_tol) | (~first & (small_decrease | small_step))
+        failed = jnp.where(first, ~finite, lam > config.lambda_max)
+        status = jnp.where(converged & ~failed, Status.CONVERGED, jnp.where(failed, Status.FAILED, _RUNNING))
+
+        def damped_step(_):
+            damping = lam * jnp.maximum(jnp.diagonal(h), config.min_diagonal)
+            return -cho_solve(cho_factor(h + jnp.diag(damping), lower=True), g)
+
+        # No step after the last evaluation (under vmap both branches run, and nothing is lost).
+        more = (status == _RUNNING) & (s.evaluations < config.max_iterations)
+        delta = jax.lax.cond(more, damped_step, jnp.zeros_like, g)
+        # A failed Cholesky (NaN step) is a rejected step: evaluate the current values again, which cannot
+        # lower the cost, so the damping grows.
+        delta_ok = jnp.all(jnp.isfinite(delta))
+        delta = jnp.where(delta_ok, delta, 0.0)
+        return _LMState(
+            values=values,
+            cost=cost,
+            g=g,
+            h=h,
+            candidate=values.retract(delta),
+            delta=delta,
+            delta_ok=delta_ok,
+            initial_cost=jnp.where(first, cost_c, s.initial_cost),
+            lam=lam,
+            nu=nu,
+            evaluations=s.evaluations + 1,
+            status=status.astype(jnp.int32),
+        )
+
+    state = _LMState(
+        values=init,
+        cost=jnp.asarray(jnp.inf, dtype),
+        g=jnp.zeros(dim, dtype),
+        h=jnp.zeros((dim, dim), dtype),
+        candidate=init,
+        delta=jnp.zeros(dim, dtype),
+        delta_ok=jnp.asarray(True),
+        initial_cost=jnp.asarray(jnp.nan, dtype),
+        lam=jnp.asarray(config.lambda_init, dtype),
+        nu=jnp.asarray(2.0, dtype),
+        evaluations=jnp.zeros((), jnp.int32),
+        status=jnp.asarray(_RUNNING, jnp.int32),
+    )
+    state = jax.lax.while_loop(cond, body, state)
+    status = jnp.where(state.status == _RUNNING, Status.MAX_ITERATIONS, state.status).astype(jnp.int32)
+    iterations = jnp.maximum(state.evaluations - 1, 0)
+    return state.values, SolveStatus(
+        status=status,
+        iterations=iterations,
+        initial_cost=state.initial_cost,
+        final_cost=state.cost,
+        lambda_final=state.lam,
+        gradient_norm=jnp.max(jnp.abs(state.g)),
+    )
+
+
+@dataclasses.dataclass(frozen=True)
+class _PriorResidual:
+    """Residual ``R [x_1 (-) mean_1; ...; x_P (-) mean_P] + b`` of a :class:`DensePrior` (hashable by value,
+    so a prior rebuilt at every slide keeps the compiled structure)."""
+
+    kinds: tuple[str, ...]
+
+    def __call__(self, *args: jax.Array) -> jax.Array:
+        n = len(self.kinds)
+        xs, means, (sqrt_info, offset) = args[:n], args[n : 2 * n], args[2 * n :]
+        err = jnp.concatenate([_local(k, m, x) for k, m, x in zip(self.kinds, means, xs, strict=True)])
+        return sqrt_info @ err + offset
+
+
+@jdc.pytree_dataclass
+class DensePrior:
+    """Gaussian prior ``0.5 || R (x_s (-) mean) + b ||^2`` on a fixed list of variable slots ``s``.
+
+    Its quadratic part is ``0.5 dx^T (R^T R) dx + (R^T b)^T dx`` in the tangent ``dx`` at ``mean``: the
+    information matrix and gradient of the marginalised factors. A prior with ``R = 0`` carries no
+    information and has the same structure, so the first window of a sliding estimator can use it and
+    every window compiles once.
+
+    Attributes:
+        mean: per slot, the linearisation point in the group's storage form (``(3,)`` pose or ``(d,)``).
+        sqrt_info: ``(P, P)`` square-root information ``R`` (``P`` = sum of the slots' tangent dims).
+        offset: ``(P,)`` ``b``.
+        slots: static ``((group, index), ...)`` the prior applies to.
+        kinds: static kind of each slot.
+    """
+
+    mean: tuple[jax.Array, ...]
+    sqrt_info: jax.Array
+    offset: jax.Array
+    slots: jdc.Static[tuple[Slot, ...]]
+    kinds: jdc.Static[tuple[str, ...]]
+
+    @staticmethod
+    def create(values: Values, slots: Sequence[Slot], sqrt_info: jax.Array | None = None) -> DensePrior:
+        """A prior about ``values`` at ``slots`` with square-root information ``sqrt_info`` ``(P, P)``
+        (default zero: no information) and zero offset."""
+        slots = tuple((str(name), int(i)) for name, i in slots)
+        dim = len(values.slot_indices(slots))
+        dtype = jnp.result_type(float)
+        sqrt_info = jnp.zeros((dim, dim), dtype) if sqrt_info is None else jnp.asarray(sqrt_info, dtype)
+        return DensePrior(
+            mean=tuple(values[name][i] for name, i in slots),
+            sqrt_info=sqrt_info,
+            offset=jnp.zeros(dim, dtype),
+            slots=slots,
+            kinds=tuple(values.kind(name) for name, _ in slots),
+        )
+
+    def with_slots(self, slots: Sequence[Slot]) -> DensePrior:
+        """The same prior applied to other slots (same kinds and sizes), e.g. ``("g", 1) -> ("g", 0)``
+        when the next window starts one step later."""
+        slots = tuple((str(name), int(i)) for name, i in slots)
+        if len(slots) != len(self.slots):
+            raise ValueError(f"{len(slots)} slots given for a prior on {len(self.slots)}")
+        return dataclasses.replace(self, slots=slots)
+
+    def factor(self) -> FactorGroup:
+        """This prior as a one-instance :class:`FactorGroup` (unit sigmas, no robust loss)."""
+        return FactorGroup.create(
+            _PriorResidual(self.kinds),
+            [(name, jnp.array([i])) for name, i in self.slots],
+            data=(*(m[None] for m in self.mean), self.sqrt_info[None], self.offset[None]),
+            sigma=jnp.ones_like(self.offset),
+        )
+
+
+def _psd_eigen(a: jax.Array) -> tuple[jax.Array, jax.Array, jax.Array, jax.Array]:
+    """Equilibrated eigen-decomposition of a symmetric PSD matrix: ``a = S^-1 U diag(l) U^T S^-1``.
+
+    ``S = diag(1/sqrt(diag(a)))`` (1 where the diagonal is zero) brings the diagonal to one first, so
+    variables of very different information (a pose known to 1 mm next to a poorly known parameter) keep
+    their small eigenvalues in float32. Returns ``(l, U, s, keep)``, ``s`` the diagonal of ``S`` and
+    ``keep`` the eigenvalues above ``size * eps * max(l)`` (the others are treated as zero).
+    """
+    d = jnp.diagonal(a)
+    s = jnp.where(d > 0, 1.0 / jnp.sqrt(jnp.where(d > 0, d, 1.0)), 1.0)
+    scaled = s[:, None] * a * s[None, :]
+    evals, evecs = jnp.linalg.eigh(0.5 * (scaled + scaled.T))
+    tol = a.shape[0] * jnp.finfo(a.dtype).eps * jnp.maximum(jnp.max(evals), jnp.finfo(a.dtype).tiny)
+    return evals, evecs, s, evals > tol
+
+
+@functools.partial(jax.jit, static_argnames=("drop", "keep"))
+def marginalize(problem: Problem, values: Values, drop: tuple[Slot, ...], keep: tuple[Slot, ...]) -> DensePrior:
+    """Eliminate the ``drop`` slots into a :class:`DensePrior` on the ``keep`` slots.
+
+    The factors of ``problem`` that touch a dropped slot (found per instance; the others are masked out)
+    are linearised at ``values`` into ``H``, ``g``, and the dropped block is eliminated by the Schur
+    complement ``H' = H_kk - H_kd H_dd^+ H_dk``, ``g' = g_k - H_kd H_dd^+ g_d`` (``+``: pseudo-inverse, so
+    an unconstrained dropped direction does not produce NaN). The prior's square root comes from the
+    equilibrated eigen-decomposition ``H' = S^-1 U diag(l) U^T S^-1`` (``S`` scales the diagonal to one):
+    ``R = diag(sqrt(l)) U^T S^-1``, ``b = diag(1/sqrt(l)) U^T S g'`` (zero rows where ``l`` is numerically
+    zero), so ``R^T R = H'`` and ``R^T b = g'`` even when a kept slot received no information and while
+    kept slots differ in information by many orders of magnitude. Exact for linear-Gaussian factors;
+    otherwise a linearisation at ``values``.
+
+    Args:
+        problem: the current window's factors.
+        values: the linearisation point (normally the current window's solution).
+        drop: static slots to eliminate.
+        keep: static slots of the prior: every variable that a factor touching ``drop`` also touches must
+            be listed here (information to any other variable is lost).
+
+    Returns:
+        The prior about ``values`` at ``keep``; move it with :meth:`DensePrior.with_slots` to the slots of
+        the next window and add :meth:`DensePrior.factor` to its problem.
+    """
+    dropped_by_group: dict[str, list[int]] = {}
+    for name, i in drop:
+        dropped_by_group.setdefault(name, []).append(i)
+    touching = []
+    for fg in problem.factors:
+        hit = jnp.zeros(fg.num_factors, bool)
+        for name, idx in zip(fg.variables, fg.indices, strict=True):
+            if name in dropped_by_group:
+                hit = hit | jnp.isin(idx, jnp.asarray(dropped_by_group[name]))
+        touching.append(dataclasses.replace(fg, active=jnp.where(hit, fg.active, 0.0)))
+    _, g, h = linearize(Problem(tuple(touching)), values)
+    di, ki = values.slot_indices(drop), values.slot_indices(keep)
+    h_dd, h_dk, h_kk = h[np.ix_(di, di)], h[np.ix_(di, ki)], h[np.ix_(ki, ki)]
+    evals, evecs, s, ok = _psd_eigen(h_dd)
+    inv_evals = jnp.where(ok, 1.0 / jnp.where(ok, evals, 1.0), 0.0)
+    h_dd_pinv = s[:, None] * ((evecs * inv_evals) @ evecs.T) * s[None, :]
+    h_marg = h_kk - h_dk.T @ h_dd_pinv @ h_dk
+    g_marg = g[ki] - h_dk.T @ h_dd_pinv @ g[di]
+    evals, evecs, s, ok = _psd_eigen(h_marg)
+    root = jnp.sqrt(jnp.where(ok, evals, 1.0))
+    sqrt_info = jnp.where(ok[:, None], root[:, None] * evecs.T / s[None, :], 0.0)
+    offset = jnp.where(ok, (evecs.T @ (s * g_marg)) / root, 0.0)
+    prior = DensePrior.create(values, keep)
+    return dataclasses.replace(prior, sqrt_info=sqrt_info, offset=offset)
+
+
+@functools.partial(jax.jit, static_argnames=("slots",))
+def covariance(problem: Problem, values: Values, slots: tuple[Slot, ...]) -> jax.Array:
+    """``(P, P)`` marginal covariance of ``slots`` in tangent coordinates: the block of ``H^-1`` at
+    ``values`` (Laplace approximation; right-perturbation tangent, so an SE(2) slot's covariance is in its
+    own frame, order ``[vx, vy, omega]``). NaN when ``H`` is singular (a gauge freedom left open)."""
+    _, _, h = linearize(problem, values)
+    idx = values.slot_indices(slots)
+    selector = jnp.eye(h.shape[0], dtype=h.dtype)[:, idx]
+    return cho_solve(cho_factor(h, lower=True), selector)[idx]
