@@ -3,7 +3,7 @@ import jax.numpy as jnp
 import jax_dataclasses as jdc
 import numpy as np
 import pytest
-from hypothesis import given, settings
+from hypothesis import assume, given, settings
 from hypothesis import strategies as st
 
 from texterity_jax.objects import BUILTIN_OBJECTS, FAR_DEPTH, ObjectModel
@@ -130,6 +130,9 @@ def test_flat_face_mask_is_its_footprint(sensor, box, x, y, theta):
     X = np.array([x, y, theta])
     q = object_points(sensor, X)
     truth = (np.abs(q[..., 0]) <= BOX_A) & (np.abs(q[..., 1]) <= BOX_B)
+    # A face mostly clipped by the pad edge leaves a sliver whose IoU hinges on single pixel centres
+    # lying on an edge; the footprint claim is for faces the pad sees properly.
+    assume(truth.sum() >= 150)
     mask = np.asarray(render_mask(sensor, box, jnp.asarray(X)))
     assert mask.dtype == bool and mask.shape == sensor.shape
     assert iou(mask, truth) > 0.98

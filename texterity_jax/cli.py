@@ -45,9 +45,10 @@ def _cmd_tactile(args) -> int:
         raise SystemExit(f"--pose: expected three finite numbers X Y THETA (m, m, rad), got {args.pose}")
     depth = np.asarray(render_depth(sensor, obj, X))
     mask = np.asarray(render_mask(sensor, obj, X))
-    rgb = np.asarray(render_rgb(sensor, depth, jax.random.PRNGKey(args.seed)))
+    fine = render_depth(sensor, obj, X, fine=True)
+    rgb = np.asarray(render_rgb(sensor, fine, jax.random.PRNGKey(args.seed)))
     ref = np.asarray(reference_image(sensor))
-    recon = reconstruct_mask(rgb, ref)
+    recon = reconstruct_mask(rgb, ref, rgb_upsample=sensor.rgb_upsample)
     union = np.logical_or(mask, recon).sum()
     iou = float(np.logical_and(mask, recon).sum() / union) if union else 1.0
     out = Path(args.out)

@@ -127,7 +127,9 @@ def estimate_discrete(
         results, chains = [], {}
         for log, e in zip(logs, evidence, strict=True):
             t1 = time.perf_counter()
-            chain = chains.setdefault(len(e), build_chain(prep.discrete, len(e)))
+            if len(e) not in chains:
+                chains[len(e)] = build_chain(prep.discrete, len(e))
+            chain = chains[len(e)]
             r = decode_pgmax(prep.discrete, jnp.asarray(e), jnp.asarray(log.gripper_poses, jnp.float32), chain)
             results.append((np.asarray(r.path), np.asarray(r.confidence), float(r.score), time.perf_counter() - t1))
     return [
