@@ -2,7 +2,8 @@
 
 Measures, on the default JAX device: rollout throughput (one trajectory, and vmapped over many), the
 time to fit ``V = (F_max/M_max, mu)`` to a batch of logs, parameter recovery from a prior off by 2x
-(noise-free logs, and 1 mm / 1 deg noise on the logged object poses plus 1 mm on the contacts), whether
+(noise-free logs, and 1 mm / 1 deg noise on the logged object poses plus 1 mm on the contacts, with the
+default exclusion of steps on a face and without it), whether
 ``mu`` is reported unidentified on stick-only logs, and the share of each contact mode over random
 gripper motions (along rollouts, and single steps from fresh grasps). All logs come from
 ``friction.synthetic_data`` on the built-in objects' hulls; ``V_true = (150 1/m, 0.5)``.
@@ -62,6 +63,7 @@ def throughput(hull, n_traj: int, n_steps: int) -> dict:
 
 def summary(fit: fr.FitResult) -> dict:
     return {
+        "steps": int(fit.steps),
         "ratio": float(fit.params.ratio),
         "mu": float(fit.params.mu),
         "ratio_rel_err": float(fit.params.ratio) / TRUTH.ratio - 1,
@@ -83,6 +85,7 @@ def fitting(name: str, hull, n_logs: int, n_steps: int) -> dict:
     warm = median_time(lambda: fr.fit_friction(data, PRIOR), repeats=3, warmup=0)
     noisy_data, _ = fr.synthetic_data(3, TRUTH, hull, n_logs, n_steps, **NOISE)
     noisy = fr.fit_friction(noisy_data, PRIOR, noise=0.06)
+    noisy_faces = fr.fit_friction(noisy_data, PRIOR, noise=0.06, face_tol=None)  # face steps counted too
     stick = np.asarray(roll.mode[:, 1:]) == fr.Mode.STICK  # keep entries whose steps on both sides stick
     valid = np.ones(stick.shape[0:1] + (n_steps,), bool)
     valid[:, :-1] &= stick
@@ -98,7 +101,8 @@ def fitting(name: str, hull, n_logs: int, n_steps: int) -> dict:
         "fit_s": warm,
         "clean": summary(clean),
         "noisy": summary(noisy),
-        "stick_only": {**summary(stick_only), "steps": int((valid[:, :-1] & valid[:, 1:]).sum())},
+        "noisy_with_face_steps": summary(noisy_faces),
+        "stick_only": summary(stick_only),
     }
 
 
@@ -125,13 +129,14 @@ def main() -> None:
 
     fits = [fitting(name, hull, n_logs, n_steps) for name, hull in hulls.items()]
     print(f"fit from a prior off by 2x, {n_logs} logs x {n_steps - 1} steps; errors and std relative to the truth")
-    print("  object      first s  warm s | clean: ratio     mu | noisy: ratio     mu  (std)        | stick-only mu id")
+    print("  object     first s warm s | clean: ratio     mu | noisy: ratio     mu  (std)         | noisy, face"
+          " steps in | stick-only mu identified")
     for f in fits:
-        c, n, s = f["clean"], f["noisy"], f["stick_only"]
-        print(f"  {f['object']:10} {f['fit_first_call_s']:7.1f} {f['fit_s']:7.2f} |   {c['ratio_rel_err']:+7.2%} "
+        c, n, a, s = f["clean"], f["noisy"], f["noisy_with_face_steps"], f["stick_only"]
+        print(f"  {f['object']:10} {f['fit_first_call_s']:6.1f} {f['fit_s']:6.2f} |   {c['ratio_rel_err']:+7.2%} "
               f"{c['mu_rel_err']:+7.2%} |   {n['ratio_rel_err']:+7.2%} {n['mu_rel_err']:+7.2%}  "
-              f"({n['ratio_rel_std']:.1%}, {n['mu_rel_std']:.1%}) | {s['identified'][1]!s:5} "
-              f"(std {s['mu_rel_std']:.0%})")
+              f"({n['ratio_rel_std']:.1%}, {n['mu_rel_std']:.1%}) | {a['ratio_rel_err']:+7.2%} {a['mu_rel_err']:+7.2%} "
+              f"| {s['identified'][1]!s:5} (std {s['mu_rel_std']:.0%}, {s['steps']} steps)")
 
     path = write_result("friction", {
         "quick": args.quick,

@@ -72,6 +72,7 @@ def bench_classic(scene, obj, steps: int, nstep: int, key: jax.Array) -> dict:
     (gripper held still), and the whole prescribed rollout."""
     X0 = start_poses(1, key)
     gripper = np.asarray(validation_trajectories(obj, X0, steps, key, scene.params.floor)[0], np.float64)
+    rollout_mujoco(scene, gripper, np.asarray(X0[0]))  # compiles the jitted pose bookkeeping
     t0 = time.perf_counter()
     ref = rollout_mujoco(scene, gripper, np.asarray(X0[0]))
     rollout_time = time.perf_counter() - t0

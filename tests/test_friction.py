@@ -440,6 +440,7 @@ def test_fit_recovers_parameters_without_noise(logs):
     assert max(_rel_err(fit)) < 0.02, _rel_err(fit)
     assert bool(fit.identified.ratio) and bool(fit.identified.mu)
     assert float(fit.residual_rms) < 1e-4
+    assert 1000 < int(fit.steps) < B * (T - 1)  # steps on a face are left out by default
     hist = np.asarray(fit.loss_history)
     assert hist.shape == (100 + 50,)
     assert hist[-1] < 0.5  # the prior term 0.5 * 2 * ln(2)^2 = 0.48 is all that is left
@@ -460,13 +461,14 @@ def test_fit_ignores_padding(logs):
         fits.append(fr.fit_friction(padded, prior))
     a, b = fits
     assert np.isfinite(a.loss_history).all() and max(_rel_err(a)) < 0.02
+    assert int(a.steps) == int(b.steps) <= B * 39
     np.testing.assert_allclose(a.params.ratio, b.params.ratio, rtol=1e-6)
     np.testing.assert_allclose(a.params.mu, b.params.mu, rtol=1e-6)
 
 
 def test_fit_recovers_parameters_with_noise():
     """1 mm / 1 deg noise on the logged object poses and 1 mm on the contacts: within 10 % (the reported
-    std is about 3 %)."""
+    std is about 3-4 %)."""
     data, _ = fr.synthetic_data(1, TRUTH, HULL, B, T, noise_trn=1e-3, noise_rot=float(np.deg2rad(1.0)))
     fit = fr.fit_friction(data, fr.FrictionParams(TRUTH.ratio / 2, TRUTH.mu * 2), noise=0.06)
     assert fit.status == fr.FitStatus.CONVERGED

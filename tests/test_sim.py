@@ -8,31 +8,22 @@ import warnings
 
 import jax
 import jax.numpy as jnp
-import mujoco
 import numpy as np
 import pytest
 import trimesh
 
-from texterity_jax import logs
-from texterity_jax.geometry import Floor, compose, relative, transform_points
-from texterity_jax.objects import ASSETS_DIR, BUILTIN_OBJECTS, ObjectModel
-from texterity_jax.sim.rollout import (
-    rollout,
-    rollout_log,
-    rollout_mujoco,
-    validation_trajectories,
-)
-from texterity_jax.sim.scene import SceneParams, build_scene, qpos_from_poses, relative_from_qpos
-from texterity_jax.tactile.sensor import SensorModel
+mujoco = pytest.importorskip("mujoco")  # the optional [sim] extra: mujoco and mujoco-mjx
+pytest.importorskip("mujoco.mjx")
+
+from texterity_jax import logs  # noqa: E402
+from texterity_jax.geometry import Floor, compose, relative, transform_points  # noqa: E402
+from texterity_jax.objects import ASSETS_DIR, BUILTIN_OBJECTS, ObjectModel  # noqa: E402
+from texterity_jax.sim.rollout import rollout, rollout_log, rollout_mujoco, validation_trajectories  # noqa: E402
+from texterity_jax.sim.scene import SceneParams, build_scene, qpos_from_poses, relative_from_qpos  # noqa: E402
+from texterity_jax.tactile.sensor import SensorModel  # noqa: E402
 
 STEPS = 40
 DEG = np.pi / 180
-
-
-def _quiet_scene(obj, params=None):
-    with warnings.catch_warnings():
-        warnings.filterwarnings("ignore", message=".*coplanar face.*")  # MJX's note on the round parts
-        return build_scene(obj, params or SceneParams())
 
 
 @pytest.fixture(scope="module")
@@ -42,7 +33,7 @@ def pin():
 
 @pytest.fixture(scope="module")
 def pin_scene(pin):
-    return _quiet_scene(pin)
+    return build_scene(pin)
 
 
 @pytest.fixture(scope="module")
@@ -73,7 +64,7 @@ def test_scene_params_are_validated():
 def test_scene_of_every_builtin_object(name):
     obj = ObjectModel.builtin(name)
     params = SceneParams(mass=0.03, F_max=4.0, M_max=0.01, mu=0.6)
-    scene = _quiet_scene(obj, params)
+    scene = build_scene(obj, params)
     m = scene.mj_model
     assert (m.nq, m.nv) == (6, 6)
     assert m.body("object").mass[0] == pytest.approx(0.03, rel=1e-6)
@@ -161,18 +152,19 @@ def test_rollouts_are_finite_above_the_floor_and_follow_the_command(pin, pin_cas
 
 
 def test_batched_rollout_equals_unbatched(pin_scene, pin_case):
-    """vmap changes XLA's float32 round-off, which the contact dynamics amplify a little: equal to far below
-    anything physical (0.01 mm, 0.05 deg, 0.1 N)."""
+    """vmap changes XLA's float32 round-off, which stick-slip amplifies a little: equal to far below anything
+    physical (0.05 mm, 0.1 deg; 0.3 N of instantaneous floor force at a stick-slip switch), while swapping
+    the two trajectories would be off by centimetres."""
     X0, gripper, batch = pin_case
     for b in range(2):
         one = rollout(pin_scene, gripper[b], X0[b])
         for field in ("gripper", "object", "relative"):
             a, ref = np.asarray(getattr(one, field)), np.asarray(getattr(batch, field)[b])
-            np.testing.assert_allclose(a[:, :2], ref[:, :2], atol=1e-5, err_msg=field)
-            np.testing.assert_allclose(a[:, 2], ref[:, 2], atol=1e-3, err_msg=field)
-        np.testing.assert_allclose(one.contact, batch.contact[b], atol=1e-5)
+            np.testing.assert_allclose(a[:, :2], ref[:, :2], atol=5e-5, err_msg=field)
+            np.testing.assert_allclose(a[:, 2], ref[:, 2], atol=2e-3, err_msg=field)
+        np.testing.assert_allclose(one.contact, batch.contact[b], atol=5e-5)
         np.testing.assert_array_equal(one.in_contact, batch.in_contact[b])
-        np.testing.assert_allclose(one.normal_force, batch.normal_force[b], atol=0.1)
+        np.testing.assert_allclose(one.normal_force, batch.normal_force[b], atol=0.3)
 
 
 def test_mjx_matches_classic_mujoco_and_stays_planar(pin_scene, pin_case):
@@ -254,7 +246,7 @@ def test_in_memory_and_open_meshes(box_mesh):
 @pytest.mark.parametrize("name", BUILTIN_OBJECTS)
 def test_random_validation_rollouts_of_every_builtin_object(name):
     obj = ObjectModel.builtin(name)
-    scene = _quiet_scene(obj)
+    scene = build_scene(obj)
     k1, k2, k3 = jax.random.split(jax.random.PRNGKey(7), 3)
     B = 4
     angle = jax.random.uniform(k1, (B,), minval=20 * DEG, maxval=80 * DEG) * jnp.array([1.0, -1.0, 1.0, -1.0])

@@ -163,8 +163,9 @@ class StepResult(NamedTuple):
     the step (paper order, not jaxlie's): ``g^-1 o`` goes to about ``Exp(slip) g^-1 o`` (plus the lift of
     a switching step)."""
     switched: jax.Array
-    """``()`` bool: the contact's hull vertex (the one nearest ``c_prev``) is no longer the lowest after
-    the step, by more than ``SWITCH_TOL``: a hull face reached the floor. A loaded object is then turned
+    """``()`` bool: the contact's hull vertex (the lowest before the step; of a face on the floor, the end
+    nearest ``c_prev``) is no longer the lowest after the step, by more than ``SWITCH_TOL``: a hull face
+    reached the floor. A loaded object is then turned
     about its old contact vertex until the face lies on the floor, and the contact moves to the face's
     other end; a free object is lifted out of the floor and the contact moves to its lowest vertex. (The
     point contact cannot carry both ends of a face; this projection stands in for the second contact.)"""
@@ -195,16 +196,20 @@ def _dot(a: jax.Array, b: jax.Array) -> jax.Array:
 def _switch_contact(o_prev, c_prev, o_next, moved, loaded, hull, floor: Floor):
     """Contact switching after a step -> ``(o_next, c_next, switched)``.
 
-    Vertex against vertex (robust to a contact point a little off the object): the contact's vertex ``P``
-    (the hull vertex nearest ``c_prev``) against the lowest vertex after the step. When that is lower by
+    Vertex against vertex (robust to a contact point and a pose a little off each other, as in noisy
+    estimates): the contact's vertex ``P`` (the lowest vertex before the step; of a face lying on the
+    floor, the end nearest ``c_prev``) against the lowest vertex after the step. When that is lower by
     more than ``SWITCH_TOL`` a hull face has reached the floor, and the point contact cannot carry its
     second contact. A loaded object is turned about ``P`` until the first vertex on the sinking side is
     level with ``P`` (the face lies on the floor; relative to ``P``, so noise in ``o_prev`` moves both
     alike) and the contact moves to that vertex; a free object is lifted out of the floor along ``n``.
     """
     n, t = floor.normal(), floor.tangent()
-    offsets = transform_points(o_prev, hull) - c_prev
-    old = jnp.argmin(offsets[:, 0] ** 2 + offsets[:, 1] ** 2)
+    before = transform_points(o_prev, hull)
+    height = floor.signed_distance(before)
+    lowest = height <= jnp.min(height) + SWITCH_TOL  # usually one vertex; both ends of a face on the floor
+    offsets = before - c_prev
+    old = jnp.argmin(jnp.where(lowest, offsets[:, 0] ** 2 + offsets[:, 1] ** 2, jnp.inf))
     vertices = transform_points(o_next, hull)
     dist = floor.signed_distance(vertices)
     low = jnp.argmin(dist)
@@ -498,15 +503,29 @@ class FitResult(NamedTuple):
     status: jax.Array
     """``()`` int32 ``FitStatus``."""
     iterations: jax.Array
-    """``()`` int32 Adam steps plus Levenberg-Marquardt iterations run (one objective evaluation each)."""
+    """``()`` int32 Adam steps plus Levenberg-Marquardt iterations run (one objective evaluation each; the
+    four probes for ``std`` come on top)."""
     residual_rms: jax.Array
-    """``()`` RMS of the scaled residual components over the valid steps at the optimum (compare with
+    """``()`` RMS of the scaled residual components over the counted steps at the optimum (compare with
     ``noise``)."""
+    steps: jax.Array
+    """``()`` int32 steps counted: valid, and not on a face (``face_tol``)."""
 
 
-def _step_residuals(log_params, data: FrictionData, length_scale) -> jax.Array:
+def _on_face(obj: jax.Array, hull: jax.Array, floor: Floor, face_tol, face_len) -> jax.Array:
+    """``(B, T)`` bool: the object pose lies on a face, i.e. a hull vertex at least ``face_len`` from the
+    lowest one is within ``face_tol`` of its height above the floor."""
+    pts = transform_points(obj[..., None, :], hull)  # (B, T, K, 2)
+    height = floor.signed_distance(pts)
+    low = jnp.take_along_axis(pts, jnp.argmin(height, axis=-1)[..., None, None], axis=-2)
+    far = jnp.sum((pts - low) ** 2, axis=-1) > face_len**2
+    near = height - jnp.min(height, axis=-1, keepdims=True) < face_tol
+    return jnp.any(far & near, axis=-1)
+
+
+def _step_residuals(log_params, data: FrictionData, length_scale, counted) -> jax.Array:
     """``(B, T-1, 3)`` SE(2) residuals ``log(o_pred^-1 o_logged)`` (jaxlie order ``[vx, vy, omega]``) with
-    translation divided by ``length_scale``; zero on masked steps."""
+    translation divided by ``length_scale``; zero where the ``(B, T-1)`` mask ``counted`` is off."""
     params = FrictionParams.from_log(log_params)
 
     def one(g0, o0, c0, g1, o1):
@@ -518,8 +537,7 @@ def _step_residuals(log_params, data: FrictionData, length_scale) -> jax.Array:
         data.object[:, 1:],
     )
     res = res * jnp.stack([1.0 / length_scale, 1.0 / length_scale, jnp.ones_like(length_scale)])
-    pair = data.valid[:, :-1] & data.valid[:, 1:]
-    return jnp.where(pair[..., None], res, 0.0)
+    return jnp.where(counted[..., None], res, 0.0)
 
 
 class _FitState(NamedTuple):
@@ -561,7 +579,7 @@ def _one_sided_std(hess: jax.Array, rise: jax.Array) -> jax.Array:
 
 
 @functools.partial(jax.jit, static_argnames=("adam_steps", "max_iters"))
-def _fit(theta_prior, data, noise, prior_log_std, length_scale, adam_lr, xtol, rel_std, *,
+def _fit(theta_prior, data, counted, noise, prior_log_std, length_scale, adam_lr, xtol, rel_std, *,
          adam_steps: int, max_iters: int):
     """Adam, then Levenberg-Marquardt, then four probes of the objective (for ``_one_sided_std``), all in
     one ``while_loop`` with a single evaluation per iteration (residuals and their forward-mode Jacobian
@@ -572,7 +590,7 @@ def _fit(theta_prior, data, noise, prior_log_std, length_scale, adam_lr, xtol, r
     dtype = theta_prior.dtype
 
     def residuals(theta):
-        r = _step_residuals(theta, data, length_scale).reshape(-1)
+        r = _step_residuals(theta, data, length_scale, counted).reshape(-1)
         return r, r
 
     def body(state: _FitState) -> _FitState:
@@ -623,7 +641,7 @@ def _fit(theta_prior, data, noise, prior_log_std, length_scale, adam_lr, xtol, r
     history = jnp.where(jnp.arange(adam_steps + max_iters) < iterations, final.history, final.objective)
     std_log = _one_sided_std(final.hess, final.rise)
     value = jnp.exp(final.theta)
-    n_res = 3 * jnp.sum(data.valid[:, :-1] & data.valid[:, 1:])
+    n_res = 3 * jnp.sum(counted)
     return FitResult(
         params=FrictionParams.from_log(final.theta),
         std=FrictionParams(ratio=value[0] * std_log[0], mu=value[1] * std_log[1]),
@@ -632,6 +650,7 @@ def _fit(theta_prior, data, noise, prior_log_std, length_scale, adam_lr, xtol, r
         status=jnp.where(final.converged, FitStatus.CONVERGED, FitStatus.MAX_ITERS).astype(jnp.int32),
         iterations=iterations.astype(jnp.int32),
         residual_rms=jnp.sqrt(final.rss / n_res),
+        steps=jnp.sum(counted).astype(jnp.int32),
     )
 
 
@@ -647,6 +666,8 @@ def fit_friction(
     max_iters: int = 50,
     xtol: float = 1e-5,
     identified_rel_std: float = 0.2,
+    face_tol: float | None = 2e-3,
+    face_len: float = 3e-3,
 ) -> FitResult:
     """Fit ``V = (F_max/M_max, mu)`` to logged trajectories by one-step prediction.
 
@@ -677,6 +698,14 @@ def fit_friction(
         adam_steps, adam_lr: the Adam warm-up (log units).
         max_iters, xtol: Levenberg-Marquardt limit and step tolerance (log units).
         identified_rel_std: a parameter is ``identified`` when ``std / value`` is below this.
+        face_tol, face_len: leave out steps where the logged object lies on a face at either end (a hull
+            vertex at least ``face_len`` (m) from the lowest one within ``face_tol`` (m) of its height);
+            ``None`` counts every valid step. There the point contact holds only through the geometric
+            projection of ``StepResult.switched``, not through friction, and pose noise of 1 mm / 1 deg
+            biased the fitted ratio by 5-30 % on the built-in objects when such steps counted.
+
+    Raises:
+        ValueError: a non-positive or non-finite prior, or no step left to count.
 
     Returns:
         ``FitResult``.
@@ -688,9 +717,16 @@ def fit_friction(
     if length_scale is None:
         hull = data.hull
         length_scale = 0.5 * jnp.max(jnp.linalg.norm(hull[:, None] - hull[None], axis=-1))
+    counted = data.valid[:, :-1] & data.valid[:, 1:]
+    if face_tol is not None:
+        face = _on_face(data.object, data.hull, data.floor, face_tol, face_len)
+        counted = counted & ~face[:, :-1] & ~face[:, 1:]
+    if not bool(jnp.any(counted)):
+        raise ValueError("fit_friction: no valid step off a face is left to fit; check data.valid or pass "
+                         "face_tol=None")
     dtype = data.object.dtype
     return _fit(
-        prior.to_log().astype(dtype), data, jnp.asarray(noise, dtype), jnp.asarray(prior_log_std, dtype),
+        prior.to_log().astype(dtype), data, counted, jnp.asarray(noise, dtype), jnp.asarray(prior_log_std, dtype),
         jnp.asarray(length_scale, dtype), jnp.asarray(adam_lr, dtype), jnp.asarray(xtol, dtype),
         jnp.asarray(identified_rel_std, dtype), adam_steps=adam_steps, max_iters=max_iters,
     )

@@ -163,8 +163,8 @@ def rollout_mujoco(scene: Scene, gripper: np.ndarray, relative0: np.ndarray) -> 
     d = mujoco.MjData(m)
     d.qpos[:] = np.asarray(qpos_from_poses(jnp.asarray(gripper[0]), jnp.asarray(relative0)), np.float64)
     S = scene.params.substeps
-    floor = scene.params.floor
-    records = []
+    qpos, normal = [], []
+    force = np.zeros(6)
     for t in range(len(gripper)):
         g_prev = gripper[max(t - 1, 0)]
         delta = gripper[t] - g_prev
@@ -174,17 +174,24 @@ def rollout_mujoco(scene: Scene, gripper: np.ndarray, relative0: np.ndarray) -> 
             d.qpos[GRIPPER_DOFS] = g_prev + delta * (k / S)
             d.qvel[GRIPPER_DOFS] = vel
             mujoco.mj_step(m, d)
-        g = d.qpos[GRIPPER_DOFS].copy()
-        X = np.asarray(relative_from_qpos(jnp.asarray(d.qpos)), np.float64)
-        o = np.asarray(compose(jnp.asarray(g), jnp.asarray(X)), np.float64)
-        contact, touching = (np.asarray(a) for a in _floor_contact(jnp.asarray(o), scene.hull, floor))
-        force = np.zeros(6)
-        normal = 0.0
+        qpos.append(d.qpos.copy())
+        total = 0.0
         for j in range(d.ncon):
             mujoco.mj_contactForce(m, d, j, force)
-            normal += force[0]
-        records.append((g, o, X, contact, touching, normal))
-    return Rollout(*(np.asarray(a) for a in zip(*records, strict=True)))
+            total += force[0]
+        normal.append(total)
+    records = _records_of_qpos(jnp.asarray(np.array(qpos)), scene.hull, scene.params.floor)
+    return Rollout(*(np.asarray(a) for a in records), normal_force=np.array(normal))
+
+
+@jax.jit
+def _records_of_qpos(qpos: jax.Array, hull: jax.Array, floor: Floor) -> tuple:
+    """``(T, 6)`` ``qpos`` -> gripper, object, relative poses, contact points and flags (``(T, ...)``)."""
+    g = qpos[:, GRIPPER_DOFS]
+    X = jax.vmap(relative_from_qpos)(qpos)
+    o = compose(g, X)
+    contact, touching = jax.vmap(_floor_contact, in_axes=(0, None, None))(o, hull, floor)
+    return g, o, X, contact, touching
 
 
 def _smoothstep(u: jax.Array) -> jax.Array:
@@ -245,18 +252,16 @@ def validation_trajectories(
     """Gripper trajectories that press the object on the floor and make it pivot and slide in the grasp.
 
     Each trajectory starts with the object at rest on the floor (the gripper height is solved so the
-    object's lowest point touches it, from a gripper at ``x = 0``, ``theta = 0``), presses down by
-    ``press`` (along the floor normal) over the first ``press_fraction`` of the steps, then presses by as
-    much again while it follows the
-    nominal motion of a pivot: the object turns about its initial contact point by ``phi`` (in W) while a
-    fraction ``slip`` of that turn is rotation in the grasp (about the pad centre), so the gripper turns by
-    ``(1 - slip) phi``; ``slip = 1`` is a pure sideways push. The sign of ``phi`` is the one that would push
-    the contact into the floor if the object stuck in the grasp (the floor then makes it slip; the other
-    way round the contact would open), and ``|phi|`` is clipped to 80 % of the turn that keeps every hull
-    vertex above the floor. The physics decides what really happens:
-    the press makes the object slide in the grasp (that slide shifts the real contact off the nominal
-    pivot, and the continued press keeps the contact loaded), the grasp and floor friction decide pivot or
-    slide.
+    object's lowest point touches it, from a gripper at ``x = 0``, ``theta = 0``), presses down by ``press``
+    (along the floor normal) over the first ``press_fraction`` of the steps, then presses by as much again
+    while it follows the nominal motion of a pivot: the object turns about its initial contact point by
+    ``phi`` (in W) while a fraction ``slip`` of that turn is rotation in the grasp (about the pad centre),
+    so the gripper turns by ``(1 - slip) phi``; ``slip = 1`` is a pure sideways push. The sign of ``phi`` is
+    the one that would push the contact into the floor if the object stuck in the grasp (the floor then
+    makes it slip; the other way round the contact would open), and ``|phi|`` is clipped to 80 % of the
+    turn that keeps every hull vertex above the floor. The physics decides what really happens: the press
+    makes the object slide in the grasp (which shifts the real contact off the nominal pivot; the continued
+    press keeps it loaded), and the grasp and floor friction decide between pivoting and sliding.
 
     Args:
         obj: the object (its silhouette hull is used).
