@@ -41,8 +41,8 @@ def machine_info() -> dict:
     return info
 
 
-def median_time(fn: Callable[[], object], repeats: int = 20, warmup: int = 3) -> float:
-    """Median wall time (s) of ``fn()`` after ``warmup`` calls; blocks on JAX outputs."""
+def sample_times(fn: Callable[[], object], repeats: int = 20, warmup: int = 3) -> list[float]:
+    """Wall times (s) of ``repeats`` calls of ``fn()`` after ``warmup`` calls; blocks on JAX outputs."""
     for _ in range(warmup):
         jax.block_until_ready(fn())
     times = []
@@ -50,7 +50,12 @@ def median_time(fn: Callable[[], object], repeats: int = 20, warmup: int = 3) ->
         t0 = time.perf_counter()
         jax.block_until_ready(fn())
         times.append(time.perf_counter() - t0)
-    return statistics.median(times)
+    return times
+
+
+def median_time(fn: Callable[[], object], repeats: int = 20, warmup: int = 3) -> float:
+    """Median wall time (s) of ``fn()`` after ``warmup`` calls."""
+    return statistics.median(sample_times(fn, repeats, warmup))
 
 
 def write_result(name: str, payload: dict) -> Path:

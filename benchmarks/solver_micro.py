@@ -23,7 +23,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from benchmarks.common import write_result
+from benchmarks.common import sample_times, write_result
 from texterity_jax.geometry import between, compose, relative, transform_points
 from texterity_jax.solver import FactorGroup, LMConfig, Problem, Values, linearize, marginalize, solve
 
@@ -89,13 +89,7 @@ def build_window(steps: int, seed: int = 0) -> tuple[Problem, Values]:
 def timings(fn, repeats: int, warmup: int = 3) -> dict[str, float]:
     """Median and minimum wall time (ms) of ``fn()`` after ``warmup`` calls (the minimum estimates the
     unloaded time on a busy host)."""
-    for _ in range(warmup):
-        jax.block_until_ready(fn())
-    times = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        jax.block_until_ready(fn())
-        times.append(time.perf_counter() - t0)
+    times = sample_times(fn, repeats, warmup)
     return {"median_ms": 1e3 * float(np.median(times)), "min_ms": 1e3 * float(np.min(times))}
 
 
