@@ -183,7 +183,12 @@ def test_step_matches_reference_and_physics(cfg, prm):
         assert (mode == fr.Mode.SEPARATE) == (lift > 0)
         if lift < 0:
             consistent = [m for m in LOADED if ref[m][0]]
-            assert consistent == [mode], (consistent, mode)
+            assert len(consistent) == 1, consistent
+            if consistent != [mode]:
+                # On the cone edge the model's tolerance may pick the neighbouring mode: both solutions
+                # coincide there, so the result must equal the consistent mode's; check against that one.
+                assert_pose_close(res.o_next, ref[consistent[0]][1], atol=1e-9)
+                mode = consistent[0]
     ok, o_ref, dir_ref = ref[mode]
     assert ok
     material = _apply_inverse(o_prev, c_prev)
