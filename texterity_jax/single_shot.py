@@ -33,7 +33,7 @@ import numpy as np
 from texterity_jax.grid import PoseGrid, render_in_chunks
 from texterity_jax.objects import ObjectModel
 from texterity_jax.tactile.reconstruct import reconstruct_mask
-from texterity_jax.tactile.sensor import SensorModel, reference_image, render_depth, render_mask, render_rgb
+from texterity_jax.tactile.sensor import SensorModel, reference_image, render_mask, render_rgb_frames
 
 __all__ = [
     "SingleShotModel",
@@ -154,7 +154,7 @@ def simulate_observations(
     if noise_std is not None:
         sensor = jdc.replace(sensor, noise_std=noise_std)
     keys = jax.random.split(k_img, num)
-    rgb = jax.jit(jax.vmap(lambda x, k: render_rgb(sensor, render_depth(sensor, obj, x, fine=True), k)))(poses, keys)
+    rgb = render_rgb_frames(sensor, obj, jnp.asarray(poses), keys)
     ref = reference_image(sensor)
     masks = reconstruct_mask(np.asarray(rgb), np.asarray(ref), rgb_upsample=sensor.rgb_upsample)
     return poses, cells, masks

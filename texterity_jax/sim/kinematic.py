@@ -16,7 +16,7 @@ from texterity_jax.geometry import Floor, compose, transform_points
 from texterity_jax.logs import Log, sensor_to_dict
 from texterity_jax.objects import ObjectModel
 from texterity_jax.tactile.reconstruct import reconstruct_mask
-from texterity_jax.tactile.sensor import SensorModel, reference_image, render_depth, render_mask, render_rgb
+from texterity_jax.tactile.sensor import SensorModel, reference_image, render_masks, render_rgb_frames
 
 __all__ = ["KinematicEpisode", "kinematic_episode", "observe", "episode_log"]
 
@@ -84,7 +84,6 @@ def kinematic_episode(
         raise ValueError(f"kinematic_episode: no start pose of {obj.name!r} sticks out below the sensor pad")
     half = np.array([float(sensor.pad_width), float(sensor.pad_height)]) / 2
     pad_corners = np.array([[-1, -1], [1, -1], [-1, 1], [1, 1]]) * half
-    masks_fn = jax.jit(jax.vmap(lambda X: render_mask(sensor, obj, X).any()))
     for _ in range(max_tries):
         key, k_start, k_walk, k_g = jax.random.split(key, 4)
         X0 = jnp.asarray(cands[int(jax.random.randint(k_start, (), 0, len(cands)))], jnp.float32)
@@ -100,7 +99,8 @@ def kinematic_episode(
         g = g - d[:, None] * jnp.concatenate([floor.normal(), jnp.zeros(1)])[None]
         o = compose(g, rel)
         pad_w = jax.vmap(lambda p: transform_points(p, jnp.asarray(pad_corners, jnp.float32)))(g)
-        if not bool(masks_fn(rel).all()) or float(floor.signed_distance(pad_w).min()) < 1e-3:
+        touching = render_masks(sensor, obj, rel).reshape(steps, -1).any(axis=1)
+        if not bool(touching.all()) or float(floor.signed_distance(pad_w).min()) < 1e-3:
             continue
         contacts = jax.vmap(lambda p: obj.lowest_point(p, floor)[1])(o)
         return KinematicEpisode(*(np.asarray(a, np.float64) for a in (g, o, rel, contacts)))
@@ -111,9 +111,7 @@ def observe(sensor: SensorModel, obj: ObjectModel, relative: np.ndarray, key: ja
     """Tactile frames of ``(T, 3)`` relative poses: RGB ``(T, rows, cols, 3)`` uint8, the reference frame
     ``(rows, cols, 3)`` uint8, and the masks reconstructed from them ``(T, rows, cols)`` bool."""
     keys = jax.random.split(key, len(relative))
-    rgb = jax.jit(jax.vmap(lambda X, k: render_rgb(sensor, render_depth(sensor, obj, X, fine=True), k)))(
-        jnp.asarray(relative, jnp.float32), keys
-    )
+    rgb = render_rgb_frames(sensor, obj, jnp.asarray(relative, jnp.float32), keys)
     to_u8 = lambda a: np.clip(np.round(np.asarray(a) * 255), 0, 255).astype(np.uint8)  # noqa: E731
     rgb, ref = to_u8(rgb), to_u8(reference_image(sensor))
     return rgb, ref, reconstruct_mask(rgb, ref, rgb_upsample=sensor.rgb_upsample)

@@ -46,6 +46,7 @@ __all__ = [
     "render_soft_mask",
     "render_masks",
     "render_rgb",
+    "render_rgb_frames",
     "reference_image",
 ]
 
@@ -455,3 +456,10 @@ def reference_image(sensor: SensorModel, key: jax.Array | None = None, markers: 
     With ``key=None`` it is noise-free, like the average of many frames that a real reference is.
     """
     return render_rgb(sensor, jnp.zeros(sensor.rgb_shape), key, markers=markers)
+
+
+@jax.jit
+def render_rgb_frames(sensor: SensorModel, obj: ObjectModel, poses: jax.Array, keys: jax.Array) -> jax.Array:
+    """RGB frames of many poses: ``(N, 3)`` relative poses and ``(N,)`` PRNG keys ->
+    ``(N, *sensor.rgb_shape, 3)`` float32 in [0, 1] (camera-resolution depth, noise from each key)."""
+    return jax.vmap(lambda X, k: render_rgb(sensor, render_depth(sensor, obj, X, fine=True), k))(poses, keys)
