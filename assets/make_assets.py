@@ -72,8 +72,9 @@ def stud():
     """Square stud: 6 x 6 mm shaft (32 mm) with a tapered tip and a 10 mm wide flange of the same thickness,
     so the whole top face touches the gel."""
     return [
-        trimesh.convex.convex_hull(np.vstack([box([0.25, 0.0, 0.0], [0.5, 3.0, 3.0]).vertices,
-                                              box([2.0, 0.0, 0.0], [0.1, 6.0, 6.0]).vertices])),
+        trimesh.convex.convex_hull(
+            np.vstack([box([0.25, 0.0, 0.0], [0.5, 3.0, 3.0]).vertices, box([2.0, 0.0, 0.0], [0.1, 6.0, 6.0]).vertices])
+        ),
         box([17.0, 0.0, 0.0], [30.0, 6.0, 6.0]),
         box([23.5, 0.0, 0.0], [3.0, 10.0, 6.0]),
     ]

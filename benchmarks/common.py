@@ -31,10 +31,16 @@ def machine_info() -> dict:
         try:
             import subprocess
 
-            out = subprocess.run(
-                ["nvidia-smi", "--query-gpu=name,driver_version", "--format=csv,noheader"],
-                capture_output=True, text=True, timeout=10,
-            ).stdout.strip().splitlines()[0]
+            out = (
+                subprocess.run(
+                    ["nvidia-smi", "--query-gpu=name,driver_version", "--format=csv,noheader"],
+                    capture_output=True,
+                    text=True,
+                    timeout=10,
+                )
+                .stdout.strip()
+                .splitlines()[0]
+            )
             info["gpu"], info["driver"] = (s.strip() for s in out.split(","))
         except Exception:  # noqa: BLE001 - the record is informative only
             pass
@@ -59,5 +65,7 @@ def median_time(fn: Callable[[], object], repeats: int = 20, warmup: int = 3) ->
 
 
 def write_result(name: str, payload: dict) -> Path:
-    """Write ``benchmarks/results/<name>.json`` atomically, with the machine record added."""
-    return write_json(RESULTS_DIR / f"{name}.json", {"machine": machine_info(), **payload})
+    """Write ``benchmarks/results/<name>.json`` (``<name>_gpu.json`` when JAX runs on a GPU) atomically,
+    with the machine record added, so that CPU and GPU runs of one script sit side by side."""
+    suffix = "_gpu" if jax.default_backend() == "gpu" else ""
+    return write_json(RESULTS_DIR / f"{name}{suffix}.json", {"machine": machine_info(), **payload})

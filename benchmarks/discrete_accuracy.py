@@ -53,10 +53,18 @@ def main() -> None:
         est = estimate_discrete(prep, logs)
         seconds = time.perf_counter() - t0
         truth = [np.asarray(relative(log.gripper_poses, log.object_poses)) for log in logs]
-        row = {"object": name, "cells": prep.grid.num_cells, "episodes": episodes, "steps": steps,
-               "estimate_s": seconds}
+        row = {
+            "object": name,
+            "cells": prep.grid.num_cells,
+            "episodes": episodes,
+            "steps": steps,
+            "estimate_s": seconds,
+        }
         for stage in ("single_shot", "discrete"):
-            per = [error_summary(getattr(e, stage), t, float(obj.l_obj)) for e, t in zip(est, truth, strict=True)]
+            per = [
+                error_summary(getattr(e, stage), t, float(obj.l_obj), symmetries=obj.symmetries)
+                for e, t in zip(est, truth, strict=True)
+            ]
             row[stage] = {k: float(np.mean([p[k] for p in per])) for k in per[0]}
             row[stage]["median_normalized_error"] = float(np.median([p["normalized_error"] for p in per]))
         row["paper"] = dict(zip(("single_shot", "discrete"), PAPER[name], strict=True)) if name in PAPER else None
@@ -68,10 +76,14 @@ def main() -> None:
         d = r["discrete"]
         paper = f"{r['paper']['single_shot']:.2f} / {r['paper']['discrete']:.2f}" if r["paper"] else "-"
         mm_deg = f"{d['translation_error_mm']:7.2f} / {d['rotation_error_deg']:6.2f}"
-        print(f"{r['object']:10s} {r['cells']:6d} {r['single_shot']['normalized_error']:12.3f} "
-              f"{d['normalized_error']:9.3f} {mm_deg} {paper:>12s}")
-    print(f"{'overall':10s} {'':6s} {overall['single_shot']:12.3f} {overall['discrete']:9.3f} {'':16s} "
-          f"{'1.52 / 0.20':>12s}")
+        print(
+            f"{r['object']:10s} {r['cells']:6d} {r['single_shot']['normalized_error']:12.3f} "
+            f"{d['normalized_error']:9.3f} {mm_deg} {paper:>12s}"
+        )
+    print(
+        f"{'overall':10s} {'':6s} {overall['single_shot']:12.3f} {overall['discrete']:9.3f} {'':16s} "
+        f"{'1.52 / 0.20':>12s}"
+    )
     write_result("discrete_accuracy", {"quick": args.quick, "rows": rows, "overall": overall})
 
 

@@ -118,34 +118,45 @@ def main() -> None:
     print(f"friction benchmark on {info['backend']} ({info['device']}), jax {info['jax']}")
     speed = throughput(hulls["usb"], n_traj, 100)
     print(f"rollout, T = {speed['steps_per_trajectory']} steps (usb)")
-    print(f"  single trajectory  {speed['single_s'] * 1e3:9.2f} ms  {speed['single_steps_per_s']:12,.0f} steps/s"
-          f"   (first call {speed['single_compile_s']:.1f} s)")
+    print(
+        f"  single trajectory  {speed['single_s'] * 1e3:9.2f} ms  {speed['single_steps_per_s']:12,.0f} steps/s"
+        f"   (first call {speed['single_compile_s']:.1f} s)"
+    )
     print(f"  vmap x {n_traj:<6}      {speed['batch_s'] * 1e3:9.1f} ms  {speed['batch_steps_per_s']:12,.0f} steps/s")
     print("mode shares           stick  slide+  slide-  separate  inconsistent  switched")
     for label in ("modes_along_rollouts", "modes_single_steps"):
         m = speed[label]
-        print(f"  {label[6:]:18}  {m['stick']:5.1%}  {m['slide_pos']:6.1%}  {m['slide_neg']:6.1%}  "
-              f"{m['separate']:8.1%}  {m['inconsistent']:12.1%}  {m['switched']:8.1%}")
+        print(
+            f"  {label[6:]:18}  {m['stick']:5.1%}  {m['slide_pos']:6.1%}  {m['slide_neg']:6.1%}  "
+            f"{m['separate']:8.1%}  {m['inconsistent']:12.1%}  {m['switched']:8.1%}"
+        )
 
     fits = [fitting(name, hull, n_logs, n_steps) for name, hull in hulls.items()]
     print(f"fit from a prior off by 2x, {n_logs} logs x {n_steps - 1} steps; errors and std relative to the truth")
-    print("  object     first s warm s | clean: ratio     mu | noisy: ratio     mu  (std)         | noisy, face"
-          " steps in | stick-only mu identified")
+    print(
+        "  object     first s warm s | clean: ratio     mu | noisy: ratio     mu  (std)         | noisy, face"
+        " steps in | stick-only mu identified"
+    )
     for f in fits:
         c, n, a, s = f["clean"], f["noisy"], f["noisy_with_face_steps"], f["stick_only"]
-        print(f"  {f['object']:10} {f['fit_first_call_s']:6.1f} {f['fit_s']:6.2f} |   {c['ratio_rel_err']:+7.2%} "
-              f"{c['mu_rel_err']:+7.2%} |   {n['ratio_rel_err']:+7.2%} {n['mu_rel_err']:+7.2%}  "
-              f"({n['ratio_rel_std']:.1%}, {n['mu_rel_std']:.1%}) | {a['ratio_rel_err']:+7.2%} {a['mu_rel_err']:+7.2%} "
-              f"| {s['identified'][1]!s:5} (std {s['mu_rel_std']:.0%}, {s['steps']} steps)")
+        print(
+            f"  {f['object']:10} {f['fit_first_call_s']:6.1f} {f['fit_s']:6.2f} |   {c['ratio_rel_err']:+7.2%} "
+            f"{c['mu_rel_err']:+7.2%} |   {n['ratio_rel_err']:+7.2%} {n['mu_rel_err']:+7.2%}  "
+            f"({n['ratio_rel_std']:.1%}, {n['mu_rel_std']:.1%}) | {a['ratio_rel_err']:+7.2%} {a['mu_rel_err']:+7.2%} "
+            f"| {s['identified'][1]!s:5} (std {s['mu_rel_std']:.0%}, {s['steps']} steps)"
+        )
 
-    path = write_result("friction", {
-        "quick": args.quick,
-        "truth": {"ratio": TRUTH.ratio, "mu": TRUTH.mu},
-        "prior": {"ratio": PRIOR.ratio, "mu": PRIOR.mu},
-        "noise": NOISE,
-        "rollout": speed,
-        "fit": fits,
-    })
+    path = write_result(
+        "friction",
+        {
+            "quick": args.quick,
+            "truth": {"ratio": TRUTH.ratio, "mu": TRUTH.mu},
+            "prior": {"ratio": PRIOR.ratio, "mu": PRIOR.mu},
+            "noise": NOISE,
+            "rollout": speed,
+            "fit": fits,
+        },
+    )
     print(f"wrote {path}")
 
 

@@ -97,8 +97,9 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--quick", action="store_true", help="10 control steps per rollout, fewer repeats")
     parser.add_argument("--object", default="pin", help="built-in object to simulate")
-    parser.add_argument("--batches", type=int, nargs="*", default=None,
-                        help="batch sizes (default 1 64 on a CPU, 1 1024 8192 on a GPU)")
+    parser.add_argument(
+        "--batches", type=int, nargs="*", default=None, help="batch sizes (default 1 64 on a CPU, 1 1024 8192 on a GPU)"
+    )
     args = parser.parse_args()
     gpu = jax.default_backend() == "gpu"
     batches = args.batches or ([1, 1024, 8192] if gpu else [1, 64])
@@ -111,25 +112,38 @@ def main() -> None:
         scene = build_scene(obj)
     key = jax.random.PRNGKey(0)
     classic = bench_classic(scene, obj, steps, 2000 if args.quick else 20000, key)
-    print(f"classic mj_step: {classic['steps_per_s']:,.0f} steps/s; "
-          f"classic rollout (Python loop): {classic['rollout_steps_per_s']:,.0f} steps/s")
+    print(
+        f"classic mj_step: {classic['steps_per_s']:,.0f} steps/s; "
+        f"classic rollout (Python loop): {classic['rollout_steps_per_s']:,.0f} steps/s"
+    )
     rows = []
     print(f"\n{'batch':>6} {'compile s':>10} {'run s':>8} {'steps/s':>12} {'x classic':>10}")
     for batch in batches:
         row = bench_mjx(scene, obj, batch, steps, repeats, jax.random.fold_in(key, batch))
         row["ratio_to_classic"] = row["steps_per_s"] / classic["steps_per_s"]
         rows.append(row)
-        print(f"{batch:>6} {row['compile_s']:10.1f} {row['run_s']:8.3f} {row['steps_per_s']:12,.0f} "
-              f"{row['ratio_to_classic']:10.3f}", flush=True)
+        print(
+            f"{batch:>6} {row['compile_s']:10.1f} {row['run_s']:8.3f} {row['steps_per_s']:12,.0f} "
+            f"{row['ratio_to_classic']:10.3f}",
+            flush=True,
+        )
     p = scene.params
-    path = write_result("mjx", {
-        "quick": args.quick,
-        "object": args.object,
-        "scene": {"timestep": p.timestep, "substeps": p.substeps, "iterations": p.iterations,
-                  "ls_iterations": p.ls_iterations, "contacts": len(obj.hull)},
-        "classic": classic,
-        "mjx": rows,
-    })
+    path = write_result(
+        "mjx",
+        {
+            "quick": args.quick,
+            "object": args.object,
+            "scene": {
+                "timestep": p.timestep,
+                "substeps": p.substeps,
+                "iterations": p.iterations,
+                "ls_iterations": p.ls_iterations,
+                "contacts": len(obj.hull),
+            },
+            "classic": classic,
+            "mjx": rows,
+        },
+    )
     print(f"wrote {path}")
 
 

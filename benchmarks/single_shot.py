@@ -39,7 +39,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from common import machine_info, median_time, write_result  # noqa: E402
 
 from texterity_jax.grid import PoseGrid  # noqa: E402
-from texterity_jax.metrics import error_summary, normalized_error  # noqa: E402
+from texterity_jax.metrics import error_summary, nearest_twin, normalized_error  # noqa: E402
 from texterity_jax.objects import BUILTIN_OBJECTS, ObjectModel  # noqa: E402
 from texterity_jax.single_shot import (  # noqa: E402
     SingleShotModel,
@@ -143,9 +143,10 @@ def single_shot_accuracy(grid, obj, sensor, model, key, calib_frames: int, eval_
     estimate = np.asarray(grid.poses)[best]
     post = np.asarray(log_posterior(model, jnp.asarray(masks)))
     neighbours = np.asarray(grid.neighbors)[best]
-    e_norm = np.asarray(normalized_error(jnp.asarray(estimate), jnp.asarray(poses), obj.l_obj))
+    twins = nearest_twin(jnp.asarray(estimate), jnp.asarray(poses), obj.l_obj, obj.symmetries)
+    e_norm = np.asarray(normalized_error(jnp.asarray(estimate), twins, obj.l_obj))
     out = {
-        **error_summary(estimate, poses, obj.l_obj),
+        **error_summary(estimate, poses, obj.l_obj, symmetries=obj.symmetries),
         "median_normalized_error": float(np.median(e_norm)),
         "top1": float(np.mean(best == cells)),
         "top1_neighbourhood": float(np.mean((neighbours == cells[:, None]).any(axis=1))),

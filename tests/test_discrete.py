@@ -87,6 +87,12 @@ def log_normal_np(x, sigma):
     return -0.5 * (x / sigma) ** 2 - np.log(sigma) - 0.5 * np.log(2 * np.pi)
 
 
+def unaries_np(evidence, h, config):
+    """``(T, S)`` float64 evidence plus the per-step floor-contact term (none when its sigma is inf)."""
+    sigma = float(config.contact_sigma)
+    return np.asarray(evidence, np.float64) + (log_normal_np(h, sigma) if np.isfinite(sigma) else 0.0)
+
+
 def dense_log_transitions(neighbors, h_prev, h, sigma):
     """``(S, S)`` float64 log-weights ``[i, j]`` of moving from ``i`` to ``j``; ``-inf`` off the table."""
     allowed = np.zeros((len(neighbors),) * 2, bool)
@@ -98,8 +104,8 @@ def dense_log_transitions(neighbors, h_prev, h, sigma):
 
 def viterbi_np(neighbors, poses, evidence, gripper_poses, config=DEFAULT):
     """Textbook float64 Viterbi with backpointers and dense S x S tables: (path, score)."""
-    evidence = np.asarray(evidence, np.float64)
     h = heights_np(poses, gripper_poses)
+    evidence = unaries_np(evidence, h, config)
     alpha = log_normal_np(h[0], config.prior_sigma) + evidence[0]
     back = []
     for t in range(1, len(evidence)):
@@ -114,6 +120,7 @@ def viterbi_np(neighbors, poses, evidence, gripper_poses, config=DEFAULT):
 
 def path_score_np(neighbors, poses, evidence, gripper_poses, path, config=DEFAULT):
     h = heights_np(poses, gripper_poses)
+    evidence = unaries_np(evidence, h, config)
     total = log_normal_np(h[0, path[0]], config.prior_sigma) + evidence[0, path[0]]
     for t in range(1, len(path)):
         trans = dense_log_transitions(neighbors, h[t - 1], h[t], config.height_sigma)
@@ -123,9 +130,9 @@ def path_score_np(neighbors, poses, evidence, gripper_poses, path, config=DEFAUL
 
 def brute_force(neighbors, poses, evidence, gripper_poses, config=DEFAULT):
     """All S^T paths in float64 -> (best path, best score, max-marginal confidence of its cells)."""
-    evidence = np.asarray(evidence, np.float64)
     num_steps, num_cells = evidence.shape
     h = heights_np(poses, gripper_poses)
+    evidence = unaries_np(evidence, h, config)
     paths = np.array(list(itertools.product(range(num_cells), repeat=num_steps)))
     score = log_normal_np(h[0, paths[:, 0]], config.prior_sigma) + evidence[0, paths[:, 0]]
     for t in range(1, num_steps):
@@ -228,9 +235,10 @@ def test_decode_is_exact_against_brute_force(dense_stencil):
     scale=st.floats(0.0, 5.0),
     prior_sigma=st.floats(0.002, 0.05),
     height_sigma=st.floats(0.001, 0.02),
+    contact_sigma=st.one_of(st.just(np.inf), st.floats(0.002, 0.05)),
 )
-def test_decode_property_brute_force(seed, scale, prior_sigma, height_sigma):
-    config = DiscreteConfig(jnp.float32(prior_sigma), jnp.float32(height_sigma))
+def test_decode_property_brute_force(seed, scale, prior_sigma, height_sigma, contact_sigma):
+    config = DiscreteConfig(jnp.float32(prior_sigma), jnp.float32(height_sigma), jnp.float32(contact_sigma))
     model, neighbors = make_model(3, 2, 1, config=config)
     evidence, gripper_poses = random_log(6, 4, seed, scale)
     path, score, conf = brute_force(neighbors, model.poses, evidence, gripper_poses, config)

@@ -320,9 +320,15 @@ def test_gradients_match_finite_differences():
         batch = jax.jit(jax.vmap(_flat_step, in_axes=(0, None, None)))
         for _ in range(40):
             cfg = (
-                rng.uniform(-np.pi, np.pi), rng.uniform(0.05, 1.0, len(HULL)), rng.uniform(-0.3, 0.3),
-                rng.uniform(-np.pi, np.pi), rng.uniform(5e-4, 1e-3), rng.uniform(-0.017, 0.017),
-                np.pi / 2 + rng.uniform(-0.2, 0.2), rng.uniform(-0.02, 0.02), rng.uniform(-0.02, 0.02),
+                rng.uniform(-np.pi, np.pi),
+                rng.uniform(0.05, 1.0, len(HULL)),
+                rng.uniform(-0.3, 0.3),
+                rng.uniform(-np.pi, np.pi),
+                rng.uniform(5e-4, 1e-3),
+                rng.uniform(-0.017, 0.017),
+                np.pi / 2 + rng.uniform(-0.2, 0.2),
+                rng.uniform(-0.02, 0.02),
+                rng.uniform(-0.02, 0.02),
             )
             floor = Floor(height=jnp.asarray(cfg[7]), normal_angle=jnp.asarray(cfg[6]))
             ratio, mu = rng.uniform(50, 300), rng.uniform(0.2, 1.0)
@@ -428,8 +434,7 @@ def test_rollouts_stay_on_the_floor(logs):
     assert float(jnp.min(dist)) > -1e-6
     modes = np.asarray(roll.mode[:, 1:])
     loaded = np.isin(modes, LOADED)
-    np.testing.assert_allclose(np.asarray(data.floor.signed_distance(roll.contact[:, 1:]))[loaded], 0.0,
-                               atol=1e-6)
+    np.testing.assert_allclose(np.asarray(data.floor.signed_distance(roll.contact[:, 1:]))[loaded], 0.0, atol=1e-6)
     counts = np.bincount(modes.ravel(), minlength=5)
     assert (counts[:4] > 0.05 * modes.size).all() and counts[fr.Mode.INCONSISTENT] == 0, counts
 

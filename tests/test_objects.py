@@ -61,6 +61,37 @@ def test_cylinder_heightmap_matches_analytic_profile():
     np.testing.assert_allclose(depth[sel, col], truth, atol=2e-5)
 
 
+def _symmetry_angles(model) -> list[float]:
+    return sorted(np.round(np.rad2deg(np.asarray(model.symmetries)[:, 2])).tolist())
+
+
+def test_symmetries_of_known_shapes():
+    # Rectangular bar: C2 about its centre; square bar: C4; the bar with a narrower plug at one end: none.
+    bar = ObjectModel.from_mesh(_box((0.03, 0.01, 0.004)))
+    assert _symmetry_angles(bar) == [0.0, 180.0]
+    square = ObjectModel.from_mesh(_box((0.02, 0.02, 0.004)))
+    assert _symmetry_angles(square) == [0.0, 90.0, 180.0, 270.0]
+    shifted = _box((0.03, 0.01, 0.004))
+    shifted.apply_translation([0.007, -0.002, 0.0])
+    twin = np.asarray(ObjectModel.from_mesh(shifted).symmetries)[1]
+    # A half turn about the bar's centre c = (7, -2) mm: S = (2c, pi).
+    np.testing.assert_allclose(twin, [0.014, -0.004, np.pi], atol=3e-4)
+    tip = _box((0.01, 0.006, 0.003)).apply_translation([0.02, 0, 0])
+    plug = trimesh.util.concatenate([_box((0.03, 0.01, 0.004)), tip])
+    assert _symmetry_angles(ObjectModel.from_mesh(plug)) == [0.0]
+    # A face that is the same outline but a different depth profile under the half turn is not symmetric.
+    wedge = trimesh.creation.box(extents=(0.03, 0.01, 0.004))
+    wedge.vertices[:, 2] += np.where(wedge.vertices[:, 2] > 0, 0.002 * (wedge.vertices[:, 0] / 0.015), 0.0)
+    assert _symmetry_angles(ObjectModel.from_mesh(wedge)) == [0.0]
+
+
+@pytest.mark.parametrize(
+    "name,angles", [("pin", [0.0, 180.0]), ("stud", [0.0]), ("usb", [0.0]), ("aux", [0.0]), ("allen_key", [0.0])]
+)
+def test_builtin_symmetries(name, angles):
+    assert _symmetry_angles(ObjectModel.builtin(name)) == angles
+
+
 def test_lowest_point_of_rotated_box_is_analytic():
     model = ObjectModel.from_mesh(_box((0.04, 0.01, 0.004)))
     floor = Floor(height=0.0)

@@ -48,6 +48,7 @@ def heightmap_object(depth_fn, name="synthetic") -> ObjectModel:
         z_extent=f([-2 * CYL_R, 0.0]),
         source=name,
         scale=1.0,
+        symmetries=f(np.zeros((1, 3))),
     )
 
 

@@ -42,10 +42,12 @@ def pin_case(pin, pin_scene):
     as ``(X0 (2, 3), gripper (2, T, 3), batched Rollout)``."""
     X0 = jnp.array([[0.003, -0.008, -60 * DEG], [-0.002, -0.006, 50 * DEG]])
     key = jax.random.PRNGKey(3)
-    push = validation_trajectories(pin, X0[:1], STEPS, key, pin_scene.params.floor, press=(8e-4, 8e-4),
-                                   pivot=(20 * DEG, 20 * DEG), slip=(1.0, 1.0))
-    turn = validation_trajectories(pin, X0[1:], STEPS, key, pin_scene.params.floor, press=(6e-4, 6e-4),
-                                   pivot=(15 * DEG, 15 * DEG), slip=(0.5, 0.5))
+    push = validation_trajectories(
+        pin, X0[:1], STEPS, key, pin_scene.params.floor, press=(8e-4, 8e-4), pivot=(20 * DEG, 20 * DEG), slip=(1.0, 1.0)
+    )
+    turn = validation_trajectories(
+        pin, X0[1:], STEPS, key, pin_scene.params.floor, press=(6e-4, 6e-4), pivot=(15 * DEG, 15 * DEG), slip=(0.5, 0.5)
+    )
     gripper = jnp.concatenate([push, turn])
     return X0, gripper, rollout(pin_scene, gripper, X0)
 
@@ -103,8 +105,9 @@ def test_validation_trajectories_pivot_about_the_initial_contact(pin):
     straight down: that material point keeps its x while it sinks to twice the press depth."""
     X0 = jnp.array([[0.003, -0.008, -60 * DEG], [0.0, -0.005, 40 * DEG], [0.001, -0.004, -30 * DEG]])
     press = 7e-4
-    g = validation_trajectories(pin, X0, 30, jax.random.PRNGKey(0), press=(press, press),
-                                pivot=(10 * DEG, 25 * DEG), slip=(0.0, 0.0))
+    g = validation_trajectories(
+        pin, X0, 30, jax.random.PRNGKey(0), press=(press, press), pivot=(10 * DEG, 25 * DEG), slip=(0.0, 0.0)
+    )
     assert g.shape == (3, 30, 3)
     for b in range(3):
         o = compose(g[b], X0[b])
@@ -133,7 +136,7 @@ def test_pressed_push_pivots_about_the_floor_contact(pin_case):
     assert abs(o[-1, 2] - o[0, 2]) > 10 * DEG
     assert abs(X[-1, 2] - X[0, 2]) > 10 * DEG
     # the press: the floor pushes with about the grasp's force limit, and the object slid in the grasp
-    force = np.asarray(r.normal_force[0, STEPS // 4:])
+    force = np.asarray(r.normal_force[0, STEPS // 4 :])
     assert np.all(force > 0.5) and np.all(force < 3 * SceneParams().F_max)
     assert np.linalg.norm(X[STEPS // 4, :2] - X[0, :2]) > 2e-4
 

@@ -1,9 +1,9 @@
 """The ``texterity`` command line.
 
-    texterity demo [--out DIR]
-    texterity tactile --object NAME|MESH --pose X Y THETA --out DIR
-    texterity simulate --kinematic --object NAME|MESH --episodes N --steps T --out DIR
-    texterity estimate LOG... --stage discrete --backend native|pgmax --out FILE.json
+texterity demo [--out DIR]
+texterity tactile --object NAME|MESH --pose X Y THETA --out DIR
+texterity simulate --kinematic --object NAME|MESH --episodes N --steps T --out DIR
+texterity estimate LOG... --stage discrete --backend native|pgmax --out FILE.json
 """
 
 from __future__ import annotations
@@ -67,8 +67,10 @@ def _cmd_tactile(args) -> int:
         "iou": iou,
     }
     write_json(out / "tactile.json", summary)
-    print(f"{obj.name}: contact {summary['mask_area_px']} px ({summary['mask_area_mm2']:.1f} mm^2), "
-          f"reconstruction IoU {iou:.3f} -> {out}/")
+    print(
+        f"{obj.name}: contact {summary['mask_area_px']} px ({summary['mask_area_mm2']:.1f} mm^2), "
+        f"reconstruction IoU {iou:.3f} -> {out}/"
+    )
     return 0
 
 
@@ -138,8 +140,14 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("tactile", help="render the tactile observation of one relative pose")
     p.add_argument("--object", required=True, help="built-in object name or mesh file")
     p.add_argument("--scale", type=float, default=None, help="mesh scale to metres (1e-3 for mm files)")
-    p.add_argument("--pose", nargs=3, type=float, required=True, metavar=("X", "Y", "THETA"),
-                   help="relative pose of the object in the gripper frame (m, m, rad)")
+    p.add_argument(
+        "--pose",
+        nargs=3,
+        type=float,
+        required=True,
+        metavar=("X", "Y", "THETA"),
+        help="relative pose of the object in the gripper frame (m, m, rad)",
+    )
     p.add_argument("--noise", type=float, default=0.01, help="RGB pixel noise std (default 0.01)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", required=True, help="output folder")

@@ -107,8 +107,17 @@ def run_episode(
         g, o, c, est_state = carry
         g_meas, ev = observe(g, o, k)
         est_state, est = ctrl.step(est_state, g_meas, ev, goal)
-        out = (g, o, c, est.relative, est.discrete, cells[jnp.argmax(ev)], est.object,
-               jnp.stack([est.params.ratio, est.params.mu]), est.status)
+        out = (
+            g,
+            o,
+            c,
+            est.relative,
+            est.discrete,
+            cells[jnp.argmax(ev)],
+            est.object,
+            jnp.stack([est.params.ratio, est.params.mu]),
+            est.status,
+        )
         g_cmd = _limit(g, est.plan[0], max_trn, max_rot)
         res = plant_step(g, o, c, g_cmd, plant, obj.hull, floor)
         return (g_cmd, res.o_next, res.c_next, est_state), out
@@ -117,8 +126,9 @@ def run_episode(
     return Episode(*out)
 
 
-def goal_reached(ep: Episode, goal: Goal, floor: Floor, tol_trn: float = 2e-3,
-                 tol_rot: float = float(np.deg2rad(3.0))) -> dict:
+def goal_reached(
+    ep: Episode, goal: Goal, floor: Floor, tol_trn: float = 2e-3, tol_rot: float = float(np.deg2rad(3.0))
+) -> dict:
     """Success test on the final true state: relative pose within 2 mm / 3 deg of the goal (on the goal's
     active components), world angle within 3 deg and contact within 2 mm where the goal has them."""
     X = relative(ep.gripper[-1], ep.object[-1])
@@ -129,4 +139,3 @@ def goal_reached(ep: Episode, goal: Goal, floor: Floor, tol_trn: float = 2e-3,
     con = jnp.abs(floor.tangent() @ (ep.contact[-1] - goal.contact)) * goal.use_contact
     ok = (trn <= tol_trn) & (rot <= tol_rot) & (ori <= tol_rot) & (con <= tol_trn)
     return {"success": ok, "relative_trn": trn, "relative_rot": rot, "orientation": ori, "contact": con}
-

@@ -14,7 +14,7 @@ import jax
 import numpy as np
 
 from texterity_jax.geometry import Floor, compose, relative
-from texterity_jax.metrics import error_summary, normalized_error
+from texterity_jax.metrics import error_summary, nearest_twin, normalized_error
 from texterity_jax.objects import ObjectModel
 from texterity_jax.outputs import write_json
 from texterity_jax.pipeline import estimate_discrete, prepare
@@ -44,7 +44,7 @@ def run_demo(out: Path, key: jax.Array, steps: int = 80) -> dict:
     truth = np.asarray(relative(log.gripper_poses, log.object_poses))
     l_obj = float(obj.l_obj)
     stages = {"single_shot": est.single_shot, "discrete": est.discrete}
-    errors = {name: error_summary(X, truth, l_obj) for name, X in stages.items()}
+    errors = {name: error_summary(X, truth, l_obj, symmetries=obj.symmetries) for name, X in stages.items()}
     summary = {
         "object": obj.name,
         "steps": steps,
@@ -58,7 +58,10 @@ def run_demo(out: Path, key: jax.Array, steps: int = 80) -> dict:
     world = {"truth": np.asarray(log.object_poses)}
     world.update({name: np.asarray(compose(g, X)) for name, X in stages.items()})
     plot_silhouettes(out / "silhouettes.png", obj, sensor, g, world, floor_y=float(floor.height))
-    series = {name: np.asarray(normalized_error(X, truth, l_obj)) + 1e-3 for name, X in stages.items()}
+    series = {
+        name: np.asarray(normalized_error(X, nearest_twin(X, truth, l_obj, obj.symmetries), l_obj)) + 1e-3
+        for name, X in stages.items()
+    }
     plot_error_series(out / "errors.png", series, title="Allen key: normalized error per step")
     animate_silhouettes(out / "silhouettes.gif", obj, sensor, g, world, floor_y=float(floor.height), every=2)
     write_json(out / "summary.json", summary)

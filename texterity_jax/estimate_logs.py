@@ -54,15 +54,19 @@ def estimate_files(paths, *, stage: str = "discrete", backend: str = "native", o
             if log.has_ground_truth:
                 truth = np.asarray(relative(log.gripper_poses, log.object_poses))
                 entry["errors"] = {
-                    name: error_summary(getattr(est, name), truth, float(obj.l_obj))
+                    name: error_summary(getattr(est, name), truth, float(obj.l_obj), symmetries=obj.symmetries)
                     for name in ("single_shot", "discrete")
                 }
             entries.append(entry)
     with_gt = [e for e in entries if "errors" in e]
-    summary = {
-        name: {k: float(np.mean([e["errors"][name][k] for e in with_gt])) for k in with_gt[0]["errors"][name]}
-        for name in ("single_shot", "discrete")
-    } if with_gt else {}
+    summary = (
+        {
+            name: {k: float(np.mean([e["errors"][name][k] for e in with_gt])) for k in with_gt[0]["errors"][name]}
+            for name in ("single_shot", "discrete")
+        }
+        if with_gt
+        else {}
+    )
     payload = {"stage": stage, "backend": backend, "logs": entries, "summary": summary}
     write_json(out, payload)
     print(f"\n{'log':40s} {'object':10s} {'steps':>5s} {'single-shot':>12s} {'discrete':>9s}")
@@ -72,7 +76,9 @@ def estimate_files(paths, *, stage: str = "discrete", backend: str = "native", o
         dd = f"{err['discrete']['normalized_error']:.3f}" if err else "-"
         print(f"{Path(e['path']).name:40s} {e['object']:10s} {e['steps']:5d} {ss:>12s} {dd:>9s}")
     if summary:
-        print(f"{'mean normalized error':57s} {summary['single_shot']['normalized_error']:12.3f} "
-              f"{summary['discrete']['normalized_error']:9.3f}")
+        print(
+            f"{'mean normalized error':57s} {summary['single_shot']['normalized_error']:12.3f} "
+            f"{summary['discrete']['normalized_error']:9.3f}"
+        )
     print(f"wrote {out}")
     return payload

@@ -188,13 +188,15 @@ class EstimatorController:
     discrete: DiscreteModel
 
     @staticmethod
-    def create(discrete: DiscreteModel, hull, floor: Floor, prior: FrictionParams,
-               config: EstimatorConfig | None = None) -> EstimatorController:
+    def create(
+        discrete: DiscreteModel, hull, floor: Floor, prior: FrictionParams, config: EstimatorConfig | None = None
+    ) -> EstimatorController:
         return EstimatorController(
             config=EstimatorConfig() if config is None else config,
             hull=jnp.asarray(hull, jnp.float32),
-            floor_params=jnp.stack([jnp.asarray(floor.height, jnp.float32),
-                                    jnp.asarray(floor.normal_angle, jnp.float32)]),
+            floor_params=jnp.stack(
+                [jnp.asarray(floor.height, jnp.float32), jnp.asarray(floor.normal_angle, jnp.float32)]
+            ),
             v_prior=FrictionParams(jnp.float32(prior.ratio), jnp.float32(prior.mu)).to_log(),
             discrete=discrete,
         )
@@ -221,38 +223,95 @@ class EstimatorController:
         first = jnp.maximum(s.first_slot, 0)[None]
         groups = (
             FactorGroup.create(factors.gripper_prior, [("g", past)], (s.g_measured,), cfg.sigma_gp, active=filled),
-            FactorGroup.create(factors.tactile, [("g", past), ("o", past)], (s.X_map,), tac_sigma, loss="cauchy",
-                               loss_scale=cfg.tac_loss_scale, active=filled * (s.map_weight > 0)),
-            FactorGroup.create(factors.contact_prior, [("c", first)], (self.floor_params[None],),
-                               jnp.atleast_1d(cfg.sigma_cp), active=(s.first_slot >= 0).astype(f32)[None]),
+            FactorGroup.create(
+                factors.tactile,
+                [("g", past), ("o", past)],
+                (s.X_map,),
+                tac_sigma,
+                loss="cauchy",
+                loss_scale=cfg.tac_loss_scale,
+                active=filled * (s.map_weight > 0),
+            ),
+            FactorGroup.create(
+                factors.contact_prior,
+                [("c", first)],
+                (self.floor_params[None],),
+                jnp.atleast_1d(cfg.sigma_cp),
+                active=(s.first_slot >= 0).astype(f32)[None],
+            ),
             FactorGroup.create(factors.physics_prior, [("v", jnp.array([0]))], (self.v_prior[None],), cfg.sigma_vp),
             FactorGroup.create(
                 factors.friction,
-                [("g", pairs - 1), ("o", pairs - 1), ("c", pairs - 1), ("g", pairs), ("o", pairs),
-                 ("v", jnp.zeros(N - 1, jnp.int32))],
-                (hull_p, floor_p), cfg.sigma_fric, active=filled_all[:-1] * filled_all[1:]),
-            FactorGroup.create(factors.contact_on_object, [("o", jnp.arange(N)), ("c", jnp.arange(N))],
-                               (jnp.broadcast_to(self.hull, (N, *self.hull.shape)),
-                                jnp.broadcast_to(self.floor_params, (N, 2))),
-                               jnp.full(2, cfg.sigma_oc), active=filled_all),
-            FactorGroup.create(factors.contact_continuity, [("c", pairs - 1), ("c", pairs)], (floor_p,),
-                               jnp.atleast_1d(cfg.sigma_cc), active=filled_all[:-1] * filled_all[1:]),
-            FactorGroup.create(tie, [("g", past[:-1]), ("o", past[:-1]), ("c", past[:-1]), ("g", past[1:]),
-                                     ("o", past[1:]), ("c", past[1:])], (), jnp.full(8, cfg.sigma_tie),
-                               active=1.0 - filled[:-1]),
-            FactorGroup.create(factors.motion, [("g", jnp.arange(P - 1, N - 1)), ("g", jnp.arange(P, N))], (),
-                               cfg.sigma_motion),
-            FactorGroup.create(factors.contact_maintenance,
-                               [("g", jnp.arange(P - 1, N - 1)), ("c", jnp.arange(P - 1, N - 1)),
-                                ("g", jnp.arange(P, N))],
-                               (jnp.full((F, 1), cfg.cm_epsilon, f32), jnp.broadcast_to(self.floor_params, (F, 2))),
-                               jnp.atleast_1d(cfg.sigma_cm)),
-            FactorGroup.create(factors.goal_relative, [("g", last), ("o", last)], (goal.relative[None],),
-                               goal_sigma, active=(goal.relative_mask.sum() > 0).astype(f32)[None]),
-            FactorGroup.create(factors.goal_orientation, [("o", last)], (goal.orientation[None, None],),
-                               jnp.atleast_1d(cfg.sigma_goal_orientation), active=goal.use_orientation[None]),
-            FactorGroup.create(factors.goal_contact, [("c", last)], (goal.contact[None], self.floor_params[None]),
-                               jnp.atleast_1d(cfg.sigma_goal_contact), active=goal.use_contact[None]),
+                [
+                    ("g", pairs - 1),
+                    ("o", pairs - 1),
+                    ("c", pairs - 1),
+                    ("g", pairs),
+                    ("o", pairs),
+                    ("v", jnp.zeros(N - 1, jnp.int32)),
+                ],
+                (hull_p, floor_p),
+                cfg.sigma_fric,
+                active=filled_all[:-1] * filled_all[1:],
+            ),
+            FactorGroup.create(
+                factors.contact_on_object,
+                [("o", jnp.arange(N)), ("c", jnp.arange(N))],
+                (jnp.broadcast_to(self.hull, (N, *self.hull.shape)), jnp.broadcast_to(self.floor_params, (N, 2))),
+                jnp.full(2, cfg.sigma_oc),
+                active=filled_all,
+            ),
+            FactorGroup.create(
+                factors.contact_continuity,
+                [("c", pairs - 1), ("c", pairs)],
+                (floor_p,),
+                jnp.atleast_1d(cfg.sigma_cc),
+                active=filled_all[:-1] * filled_all[1:],
+            ),
+            FactorGroup.create(
+                tie,
+                [
+                    ("g", past[:-1]),
+                    ("o", past[:-1]),
+                    ("c", past[:-1]),
+                    ("g", past[1:]),
+                    ("o", past[1:]),
+                    ("c", past[1:]),
+                ],
+                (),
+                jnp.full(8, cfg.sigma_tie),
+                active=1.0 - filled[:-1],
+            ),
+            FactorGroup.create(
+                factors.motion, [("g", jnp.arange(P - 1, N - 1)), ("g", jnp.arange(P, N))], (), cfg.sigma_motion
+            ),
+            FactorGroup.create(
+                factors.contact_maintenance,
+                [("g", jnp.arange(P - 1, N - 1)), ("c", jnp.arange(P - 1, N - 1)), ("g", jnp.arange(P, N))],
+                (jnp.full((F, 1), cfg.cm_epsilon, f32), jnp.broadcast_to(self.floor_params, (F, 2))),
+                jnp.atleast_1d(cfg.sigma_cm),
+            ),
+            FactorGroup.create(
+                factors.goal_relative,
+                [("g", last), ("o", last)],
+                (goal.relative[None],),
+                goal_sigma,
+                active=(goal.relative_mask.sum() > 0).astype(f32)[None],
+            ),
+            FactorGroup.create(
+                factors.goal_orientation,
+                [("o", last)],
+                (goal.orientation[None, None],),
+                jnp.atleast_1d(cfg.sigma_goal_orientation),
+                active=goal.use_orientation[None],
+            ),
+            FactorGroup.create(
+                factors.goal_contact,
+                [("c", last)],
+                (goal.contact[None], self.floor_params[None]),
+                jnp.atleast_1d(cfg.sigma_goal_contact),
+                active=goal.use_contact[None],
+            ),
             prior.factor(),
         )
         return Problem(groups)
@@ -271,14 +330,25 @@ class EstimatorController:
             se2={"g": jnp.zeros((N, 3)), "o": jnp.zeros((N, 3))},
             euclidean={"c": jnp.zeros((N, 2)), "v": self.v_prior[None]},
         )
-        zero_status = SolveStatus(status=jnp.int32(0), iterations=jnp.int32(0), initial_cost=jnp.float32(0),
-                                  final_cost=jnp.float32(0), lambda_final=jnp.float32(0),
-                                  gradient_norm=jnp.float32(0))
+        zero_status = SolveStatus(
+            status=jnp.int32(0),
+            iterations=jnp.int32(0),
+            initial_cost=jnp.float32(0),
+            final_cost=jnp.float32(0),
+            lambda_final=jnp.float32(0),
+            gradient_norm=jnp.float32(0),
+        )
         return EstimatorState(
-            values=values, g_measured=jnp.zeros((P, 3)), X_map=jnp.zeros((P, 3)), map_weight=jnp.zeros(P),
-            filled=jnp.zeros(P, bool), first_slot=jnp.int32(P), prior=DensePrior.create(values, _PRIOR_SLOTS),
+            values=values,
+            g_measured=jnp.zeros((P, 3)),
+            X_map=jnp.zeros((P, 3)),
+            map_weight=jnp.zeros(P),
+            filled=jnp.zeros(P, bool),
+            first_slot=jnp.int32(P),
+            prior=DensePrior.create(values, _PRIOR_SLOTS),
             discrete=discrete_init(self.discrete, jnp.zeros(self.discrete.num_cells), jnp.zeros(3)),
-            count=jnp.int32(0), status=zero_status,
+            count=jnp.int32(0),
+            status=zero_status,
         )
 
     def init(self, gripper_pose: jax.Array, evidence: jax.Array, goal: Goal) -> tuple[EstimatorState, Estimate]:
@@ -292,13 +362,20 @@ class EstimatorController:
         g, o = values["g"][P - 1], values["o"][P - 1]
         X_disc, _ = self._map(s.discrete)
         est = Estimate(
-            gripper=g, object=o, relative=relative(g, o), contact=values["c"][P - 1],
-            params=FrictionParams.from_log(values["v"][0]), plan=values["g"][P:], discrete=X_disc, status=status,
+            gripper=g,
+            object=o,
+            relative=relative(g, o),
+            contact=values["c"][P - 1],
+            params=FrictionParams.from_log(values["v"][0]),
+            plan=values["g"][P:],
+            discrete=X_disc,
+            status=status,
         )
         return s, est
 
-    def step(self, s: EstimatorState, gripper_pose: jax.Array, evidence: jax.Array,
-             goal: Goal) -> tuple[EstimatorState, Estimate]:
+    def step(
+        self, s: EstimatorState, gripper_pose: jax.Array, evidence: jax.Array, goal: Goal
+    ) -> tuple[EstimatorState, Estimate]:
         """Absorb one measurement (gripper pose ``(3,)`` in W, evidence ``(S,)``), slide, re-solve."""
         cfg = self.config
         P = cfg.past
@@ -306,7 +383,8 @@ class EstimatorController:
         prior = jax.lax.cond(
             full,
             lambda: marginalize(self._problem(s, goal, s.prior), s.values, _DROP_SLOTS, _KEEP_SLOTS).with_slots(
-                _PRIOR_SLOTS),
+                _PRIOR_SLOTS
+            ),
             lambda: s.prior,
         )
         roll = lambda a: jnp.concatenate([a[1:], a[-1:]])  # noqa: E731
@@ -321,8 +399,9 @@ class EstimatorController:
         o_new = compose(gripper_pose, X_map)
         c_new = lowest_point(o_new, self.hull, self.floor)[1]
         start = lambda a, x: jnp.where(fresh, jnp.broadcast_to(x, a.shape), roll(a))  # noqa: E731
-        values = v.set(g=start(v["g"], gripper_pose).at[P - 1].set(gripper_pose), o=start(v["o"], o_new),
-                       c=start(v["c"], c_new))
+        values = v.set(
+            g=start(v["g"], gripper_pose).at[P - 1].set(gripper_pose), o=start(v["o"], o_new), c=start(v["c"], c_new)
+        )
         use_map = (s.count % cfg.discrete_every) == 0
         s = EstimatorState(
             values=values,

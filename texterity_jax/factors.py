@@ -62,13 +62,20 @@ def physics_prior(v: jax.Array, v_prior: jax.Array) -> jax.Array:
 
 
 def friction(
-    g_prev: jax.Array, o_prev: jax.Array, c_prev: jax.Array, g: jax.Array, o: jax.Array, v: jax.Array,
-    hull: jax.Array, floor: jax.Array,
+    g_prev: jax.Array,
+    o_prev: jax.Array,
+    c_prev: jax.Array,
+    g: jax.Array,
+    o: jax.Array,
+    v: jax.Array,
+    hull: jax.Array,
+    floor: jax.Array,
 ) -> jax.Array:
     """F_fric (3,): the object pose against the friction model's prediction, ``log(o*^-1 o)`` with
     ``o* = f(g_{i-1}, o_{i-1}, c_{i-1}, g_i, V)`` (``texterity_jax.friction.step``)."""
-    pred = friction_step(g_prev, o_prev, c_prev, g, FrictionParams(ratio=jnp.exp(v[0]), mu=jnp.exp(v[1])),
-                         hull, _floor(floor))
+    pred = friction_step(
+        g_prev, o_prev, c_prev, g, FrictionParams(ratio=jnp.exp(v[0]), mu=jnp.exp(v[1])), hull, _floor(floor)
+    )
     return between(pred.o_next, o)
 
 
@@ -87,8 +94,9 @@ def motion(g_prev: jax.Array, g: jax.Array) -> jax.Array:
     return between(g_prev, g)
 
 
-def contact_maintenance(g_prev: jax.Array, c_prev: jax.Array, g: jax.Array, epsilon: jax.Array,
-                        floor: jax.Array) -> jax.Array:
+def contact_maintenance(
+    g_prev: jax.Array, c_prev: jax.Array, g: jax.Array, epsilon: jax.Array, floor: jax.Array
+) -> jax.Array:
     """F_cm (1,): hinge ``max(0, zeta + eps)``; ``zeta`` is the normal component of the virtual
     displacement of the contact point carried by the gripper motion, so the plan keeps pushing into the
     floor (``zeta <= -eps``)."""

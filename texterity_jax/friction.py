@@ -295,9 +295,13 @@ def step(
     kappa_pos, s_pos, pos_ok = edge(-1.0)
 
     mode = jnp.where(
-        un < 0, Mode.SEPARATE, jnp.where(
-            stick_ok, Mode.STICK, jnp.where(
-                neg_ok, Mode.SLIDE_NEG, jnp.where(pos_ok, Mode.SLIDE_POS, Mode.INCONSISTENT))),
+        un < 0,
+        Mode.SEPARATE,
+        jnp.where(
+            stick_ok,
+            Mode.STICK,
+            jnp.where(neg_ok, Mode.SLIDE_NEG, jnp.where(pos_ok, Mode.SLIDE_POS, Mode.INCONSISTENT)),
+        ),
     ).astype(jnp.int32)
     stick, neg, pos = mode == Mode.STICK, mode == Mode.SLIDE_NEG, mode == Mode.SLIDE_POS
     loaded = stick | neg | pos
@@ -327,7 +331,11 @@ def step(
     fn = pick(sn / norm_stick, 1.0 / norm_edge, 1.0 / norm_edge, 0.0)
     slip_twist = jnp.concatenate([slip_omega[None], grip.rotation().inverse() @ (pt * t + pn * n)])
     return StepResult(
-        o_next=o_next, c_next=c_next, mode=mode, force_dir=ft * t + fn * n, slip_twist=slip_twist,
+        o_next=o_next,
+        c_next=c_next,
+        mode=mode,
+        force_dir=ft * t + fn * n,
+        slip_twist=slip_twist,
         switched=switched,
     )
 
@@ -461,8 +469,12 @@ class FrictionData:
             return jnp.asarray(np.where(mask[..., None], arr, 0.0))
 
         return FrictionData(
-            gripper=pack(g), object=pack(o), contact=pack(c), valid=jnp.asarray(mask),
-            hull=jnp.asarray(h), floor=floor,
+            gripper=pack(g),
+            object=pack(o),
+            contact=pack(c),
+            valid=jnp.asarray(mask),
+            hull=jnp.asarray(h),
+            floor=floor,
         )
 
 
@@ -533,7 +545,10 @@ def _step_residuals(log_params, data: FrictionData, length_scale, counted) -> ja
         return (to_se2(pred).inverse() @ to_se2(o1)).log()
 
     res = jax.vmap(jax.vmap(one))(
-        data.gripper[:, :-1], data.object[:, :-1], data.contact[:, :-1], data.gripper[:, 1:],
+        data.gripper[:, :-1],
+        data.object[:, :-1],
+        data.contact[:, :-1],
+        data.gripper[:, 1:],
         data.object[:, 1:],
     )
     res = res * jnp.stack([1.0 / length_scale, 1.0 / length_scale, jnp.ones_like(length_scale)])
@@ -579,8 +594,20 @@ def _one_sided_std(hess: jax.Array, rise: jax.Array) -> jax.Array:
 
 
 @functools.partial(jax.jit, static_argnames=("adam_steps", "max_iters"))
-def _fit(theta_prior, data, counted, noise, prior_log_std, length_scale, adam_lr, xtol, rel_std, *,
-         adam_steps: int, max_iters: int):
+def _fit(
+    theta_prior,
+    data,
+    counted,
+    noise,
+    prior_log_std,
+    length_scale,
+    adam_lr,
+    xtol,
+    rel_std,
+    *,
+    adam_steps: int,
+    max_iters: int,
+):
     """Adam, then Levenberg-Marquardt, then four probes of the objective (for ``_one_sided_std``), all in
     one ``while_loop`` with a single evaluation per iteration (residuals and their forward-mode Jacobian
     at ``trial``), which keeps the compiled program small. Levenberg-Marquardt acceptance is deferred:
@@ -607,8 +634,11 @@ def _fit(theta_prior, data, counted, noise, prior_log_std, length_scale, adam_lr
         accept = adam | (lm & (objective < state.objective))
         keep = lambda new, old: jnp.where(accept, new, old)  # noqa: E731
         theta, best, hess, grad, rss = (
-            keep(state.trial, state.theta), keep(objective, state.objective), keep(hess, state.hess),
-            keep(grad, state.grad), keep(rss, state.rss),
+            keep(state.trial, state.theta),
+            keep(objective, state.objective),
+            keep(hess, state.hess),
+            keep(grad, state.grad),
+            keep(rss, state.rss),
         )
         rise = jnp.where(probing, state.rise.at[jnp.maximum(state.probe, 0)].set(objective - best), state.rise)
         lam = jnp.where(lm, jnp.clip(jnp.where(accept, 0.3, 10.0) * state.lam, 1e-9, 1e9), state.lam)
@@ -619,21 +649,33 @@ def _fit(theta_prior, data, counted, noise, prior_log_std, length_scale, adam_lr
         probe = jnp.where(probing, state.probe + 1, jnp.where(~adam & (converged | (lm_iters >= max_iters)), 0, -1))
         offsets = _probe_offsets(hess)
         trial = jnp.where(
-            adam, optax.apply_updates(theta, updates),
+            adam,
+            optax.apply_updates(theta, updates),
             jnp.where(probe >= 0, theta + offsets[jnp.clip(probe, 0, 3)], theta + delta),
         )
         history = state.history.at[state.it].set(best, mode="drop")  # probes land past the end or get reset
-        return _FitState(state.it + 1, lm_iters, trial, opt_state, theta, best, hess, grad, rss, lam, converged,
-                         probe, rise, history)
+        return _FitState(
+            state.it + 1, lm_iters, trial, opt_state, theta, best, hess, grad, rss, lam, converged, probe, rise, history
+        )
 
     def cond(state: _FitState) -> jax.Array:
         return state.probe < 4
 
     inf = jnp.asarray(jnp.inf, dtype)
     init = _FitState(
-        it=jnp.asarray(0), lm_iters=jnp.asarray(0), trial=theta_prior, opt_state=opt.init(theta_prior),
-        theta=theta_prior, objective=inf, hess=jnp.eye(2, dtype=dtype), grad=jnp.zeros(2, dtype), rss=inf,
-        lam=jnp.asarray(1e-3, dtype), converged=jnp.asarray(False), probe=jnp.asarray(-1), rise=jnp.zeros(4, dtype),
+        it=jnp.asarray(0),
+        lm_iters=jnp.asarray(0),
+        trial=theta_prior,
+        opt_state=opt.init(theta_prior),
+        theta=theta_prior,
+        objective=inf,
+        hess=jnp.eye(2, dtype=dtype),
+        grad=jnp.zeros(2, dtype),
+        rss=inf,
+        lam=jnp.asarray(1e-3, dtype),
+        converged=jnp.asarray(False),
+        probe=jnp.asarray(-1),
+        rise=jnp.zeros(4, dtype),
         history=jnp.zeros(adam_steps + max_iters, dtype),
     )
     final = lax.while_loop(cond, body, init)
@@ -722,13 +764,22 @@ def fit_friction(
         face = _on_face(data.object, data.hull, data.floor, face_tol, face_len)
         counted = counted & ~face[:, :-1] & ~face[:, 1:]
     if not bool(jnp.any(counted)):
-        raise ValueError("fit_friction: no valid step off a face is left to fit; check data.valid or pass "
-                         "face_tol=None")
+        raise ValueError(
+            "fit_friction: no valid step off a face is left to fit; check data.valid or pass face_tol=None"
+        )
     dtype = data.object.dtype
     return _fit(
-        prior.to_log().astype(dtype), data, counted, jnp.asarray(noise, dtype), jnp.asarray(prior_log_std, dtype),
-        jnp.asarray(length_scale, dtype), jnp.asarray(adam_lr, dtype), jnp.asarray(xtol, dtype),
-        jnp.asarray(identified_rel_std, dtype), adam_steps=adam_steps, max_iters=max_iters,
+        prior.to_log().astype(dtype),
+        data,
+        counted,
+        jnp.asarray(noise, dtype),
+        jnp.asarray(prior_log_std, dtype),
+        jnp.asarray(length_scale, dtype),
+        jnp.asarray(adam_lr, dtype),
+        jnp.asarray(xtol, dtype),
+        jnp.asarray(identified_rel_std, dtype),
+        adam_steps=adam_steps,
+        max_iters=max_iters,
     )
 
 
@@ -794,16 +845,17 @@ def synthetic_data(
     o0 = np.concatenate([offset[pick], theta_o[pick][:, None]], axis=-1)
     c0 = lowest[pick] + offset[pick]
 
-    inc = np.stack([rng.uniform(-1, 1, (n_logs, n_steps - 1)), rng.uniform(-1, lift, (n_logs, n_steps - 1))],
-                   axis=-1) * step_length
+    inc = (
+        np.stack([rng.uniform(-1, 1, (n_logs, n_steps - 1)), rng.uniform(-1, lift, (n_logs, n_steps - 1))], axis=-1)
+        * step_length
+    )
     xy = pad[pick][:, None] + np.concatenate(
         [np.zeros((n_logs, 1, 2)), np.cumsum(inc[..., :1] * t + inc[..., 1:] * n, axis=1)], axis=1
     )
     turn = np.cumsum(rng.uniform(-1, 1, (n_logs, n_steps - 1)) * step_angle, axis=1)
     theta = theta_g[:, None] + np.concatenate([np.zeros((n_logs, 1)), turn], axis=1)
     gripper = np.concatenate([xy, theta[..., None]], axis=-1)
-    truth = _rollout_batch(jnp.asarray(gripper), jnp.asarray(o0), jnp.asarray(c0), params,
-                           jnp.asarray(hull_np), floor)
+    truth = _rollout_batch(jnp.asarray(gripper), jnp.asarray(o0), jnp.asarray(c0), params, jnp.asarray(hull_np), floor)
 
     obj = np.asarray(truth.object) + np.array([noise_trn, noise_trn, noise_rot]) * rng.standard_normal(
         (n_logs, n_steps, 3)

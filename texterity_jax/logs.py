@@ -171,8 +171,9 @@ def save(log: Log, path: str | Path) -> Path:
     fd, tmp = tempfile.mkstemp(dir=path.parent, suffix=".npz.tmp")
     try:
         with os.fdopen(fd, "wb") as f:
-            np.savez_compressed(f, format=np.array(FORMAT), version=np.array(VERSION),
-                                meta=np.array(json.dumps(meta)), **arrays)
+            np.savez_compressed(
+                f, format=np.array(FORMAT), version=np.array(VERSION), meta=np.array(json.dumps(meta)), **arrays
+            )
         os.replace(tmp, path)
     except BaseException:
         Path(tmp).unlink(missing_ok=True)
@@ -189,9 +190,7 @@ def load(path: str | Path) -> Log:
         with np.load(path, allow_pickle=False) as data:
             entries = {k: data[k] for k in data.files}
     except (zipfile.BadZipFile, EOFError, OSError, ValueError) as exc:
-        raise LogError(
-            f"log file {str(path)!r} is not a readable .npz archive (truncated or corrupt?): {exc}"
-        ) from exc
+        raise LogError(f"log file {str(path)!r} is not a readable .npz archive (truncated or corrupt?): {exc}") from exc
     if "format" not in entries or str(entries["format"]) != FORMAT:
         raise LogError(f"log file {str(path)!r} is not a texterity log (missing or wrong 'format' entry)")
     version = int(entries.get("version", -1))
@@ -209,7 +208,10 @@ def load(path: str | Path) -> Log:
     if missing:
         raise LogError(f"log file {str(path)!r}: entry 'meta' lacks {', '.join(missing)}")
     log = Log(
-        object=meta["object"], sensor=meta["sensor"], floor=meta["floor"], info=meta.get("info", {}),
+        object=meta["object"],
+        sensor=meta["sensor"],
+        floor=meta["floor"],
+        info=meta.get("info", {}),
         **{k: entries.get(k) for k in _ARRAYS},
     )
     return log.validate(where=str(path))

@@ -52,6 +52,11 @@ class ObjectModel:
         z_extent: ``(2,)`` min and max z of the mesh (m); ``z_extent[1]`` is the contact plane.
         source: built-in name or the mesh path it came from (for re-loading, e.g. by the simulator).
         scale: the scale the mesh file was loaded with.
+        symmetries: ``(M, 3)`` object-frame SE(2) transforms ``S`` (``[x, y, theta]``, the identity first)
+            under which the object looks the same to the estimator: same silhouette and same contact
+            face, so the relative poses ``X`` and ``X S`` are indistinguishable by touch and by the
+            floor. ``(1, 3)`` zeros for an object without in-plane rotational symmetry. Errors are
+            measured against the nearest twin (``metrics``), as pose benchmarks do for symmetric parts.
     """
 
     name: jdc.Static[str]
@@ -64,6 +69,7 @@ class ObjectModel:
     z_extent: jax.Array
     source: jdc.Static[str]
     scale: jdc.Static[float]
+    symmetries: jax.Array
 
     def lowest_point(self, o: jax.Array, floor: Floor) -> tuple[jax.Array, jax.Array]:
         """``(3,)`` object pose in W -> (signed distance above the floor (m), ``(2,)`` point in W)."""
@@ -81,8 +87,7 @@ class ObjectModel:
         key = name.lower()
         if key not in BUILTIN_OBJECTS:
             raise KeyError(
-                f"unknown object name {name!r}: expected one of {', '.join(BUILTIN_OBJECTS)} "
-                "or a mesh file path"
+                f"unknown object name {name!r}: expected one of {', '.join(BUILTIN_OBJECTS)} or a mesh file path"
             )
         path = ASSETS_DIR / f"{key}.stl"
         model = cls.from_mesh(path, scale=1e-3, face_res=face_res, name=key)
@@ -128,6 +133,7 @@ class ObjectModel:
         covered = np.isfinite(z_top)
         depth = np.where(covered, verts[:, 2].max() - np.where(covered, z_top, 0.0), FAR_DEPTH)
         silhouette = _outline(covered, origin, res)
+        symmetries = _symmetries(covered, np.minimum(depth, FAR_DEPTH), origin, res)
         f32 = lambda a: jnp.asarray(a, dtype=jnp.float32)  # noqa: E731
         return cls(
             name=label,
@@ -140,7 +146,39 @@ class ObjectModel:
             z_extent=f32([verts[:, 2].min(), verts[:, 2].max()]),
             source=str(mesh) if isinstance(mesh, str | Path) else label,
             scale=float(scale),
+            symmetries=f32(symmetries),
         )
+
+
+SYMMETRY_ORDERS = (6, 4, 3, 2)
+"""In-plane rotational symmetry orders tried, largest first (the first that holds is kept)."""
+
+
+def _symmetries(covered: np.ndarray, depth: np.ndarray, origin: np.ndarray, res: float) -> np.ndarray:
+    """``(M, 3)`` rotations about the face's centroid that map the silhouette and the contact-face depth
+    onto themselves (IoU >= 0.98, mean depth change <= 0.05 mm where both are covered)."""
+    rows, cols = np.nonzero(covered)
+    centre = np.array([cols.mean(), rows.mean()])  # pixel (col, row)
+    shape = covered.shape[::-1]
+    for order in SYMMETRY_ORDERS:
+        if all(_maps_onto_itself(covered, depth, centre, shape, 360.0 * k / order) for k in range(1, order)):
+            c = origin + centre * res
+            angles = 2 * np.pi * np.arange(order) / order
+            rot = np.stack([[np.cos(angles), -np.sin(angles)], [np.sin(angles), np.cos(angles)]])  # (2, 2, M)
+            t = c[:, None] - np.einsum("ijm,j->im", rot, c)
+            return np.concatenate([t.T, angles[:, None]], axis=1)
+    return np.zeros((1, 3))
+
+
+def _maps_onto_itself(covered, depth, centre, shape, degrees) -> bool:
+    warp = cv2.getRotationMatrix2D((float(centre[0]), float(centre[1])), degrees, 1.0)
+    moved = cv2.warpAffine(covered.astype(np.float32), warp, shape, flags=cv2.INTER_NEAREST) > 0.5
+    union = (moved | covered).sum()
+    if (moved & covered).sum() < 0.98 * union:
+        return False
+    moved_depth = cv2.warpAffine(depth.astype(np.float32), warp, shape, flags=cv2.INTER_NEAREST)
+    both = moved & covered
+    return float(np.abs(moved_depth[both] - depth[both]).mean()) <= 5e-5
 
 
 def _load_mesh(mesh, name: str | None) -> tuple[trimesh.Trimesh, str]:
@@ -156,8 +194,7 @@ def _load_mesh(mesh, name: str | None) -> tuple[trimesh.Trimesh, str]:
         loaded = trimesh.load(path, force="mesh")
     except Exception as exc:  # noqa: BLE001 - trimesh raises many types for bad files
         raise MeshError(
-            f"mesh file {str(path)!r} could not be read ({type(exc).__name__}: {exc}); "
-            "export it as STL, OBJ or PLY"
+            f"mesh file {str(path)!r} could not be read ({type(exc).__name__}: {exc}); export it as STL, OBJ or PLY"
         ) from exc
     if not isinstance(loaded, trimesh.Trimesh):
         raise MeshError(f"mesh file {str(path)!r} holds no triangle mesh (got {type(loaded).__name__})")
@@ -190,8 +227,9 @@ def _check_mesh(tm: trimesh.Trimesh, label: str, scale: float, allow_open: bool)
                 "for its volume and inertia in simulation. Repair it (e.g. trimesh.repair.fill_holes, "
                 "MeshLab) or pass allow_open=True to use its contact face only"
             )
-        warnings.warn(f"mesh {label} is open ({open_edges} open edges): simulation will use its convex hull",
-                      stacklevel=3)
+        warnings.warn(
+            f"mesh {label} is open ({open_edges} open edges): simulation will use its convex hull", stacklevel=3
+        )
 
 
 def _convex_hull_2d(points: np.ndarray) -> np.ndarray:

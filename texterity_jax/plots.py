@@ -82,8 +82,9 @@ def plot_error_series(path, series: Mapping[str, np.ndarray], ylabel="normalized
     _save(fig, path)
 
 
-def animate_silhouettes(path, obj, sensor, gripper, poses: Mapping[str, np.ndarray], floor_y=0.0, goal=None,
-                        every=1, fps=10):
+def animate_silhouettes(
+    path, obj, sensor, gripper, poses: Mapping[str, np.ndarray], floor_y=0.0, goal=None, every=1, fps=10
+):
     """Animated GIF of the silhouettes over time (Pillow writer)."""
     from matplotlib.animation import FuncAnimation, PillowWriter
 

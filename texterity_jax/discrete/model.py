@@ -5,6 +5,10 @@ gripper pose ``g_t`` in W at step ``t`` every cell has a height ``d_t(X)``: the 
 floor of the object's lowest point when the object sits at ``o = g_t X``. The model is a chain:
 
 - initial environment prior (first step): ``log N(d_1(X); 0, prior_sigma)``;
+- floor contact at every step: ``log N(d_t(X); 0, contact_sigma)`` added to the step's evidence (the
+  object is pushed against the floor throughout; the paper uses the prior at the first step only, which
+  ``contact_sigma = inf`` reproduces). Without it a grasp whose sensed part is symmetric keeps a flipped
+  twin whose heights drift consistently a few mm off the floor, and the chain cannot tell them apart;
 - transition from cell ``i`` at ``t-1`` to cell ``j`` at ``t``: allowed only when ``j`` is among ``i``'s
   neighbours (3x3x3 on the grid, angle wraps), with weight ``log N(d_t(X_j) - d_{t-1}(X_i); 0,
   height_sigma)`` (the object keeps touching the flat floor, so the lowest point keeps its height);
@@ -37,8 +41,10 @@ __all__ = [
     "OFFSETS",
     "cell_heights",
     "height_terms",
+    "log_contact",
     "log_prior",
     "log_transition",
+    "with_contact",
     "path_log_prob",
 ]
 
@@ -73,10 +79,13 @@ class DiscreteConfig:
             distance to the floor.
         height_sigma: standard deviation (m) of the transition's Gaussian on the change of that distance
             between consecutive steps.
+        contact_sigma: standard deviation (m) of the per-step floor-contact term on that distance;
+            ``inf`` switches it off (the paper's model).
     """
 
     prior_sigma: jax.Array | float = 0.005
     height_sigma: jax.Array | float = 0.003
+    contact_sigma: jax.Array | float = 0.004
 
 
 OFFSETS: tuple[tuple[int, int, int], ...] = tuple(
@@ -353,6 +362,18 @@ def log_prior(model: DiscreteModel, heights: jax.Array) -> jax.Array:
     return _log_normal(heights, model.config.prior_sigma)
 
 
+def log_contact(model: DiscreteModel, heights: jax.Array) -> jax.Array:
+    """Per-step floor-contact term ``log N(d; 0, contact_sigma)`` (0 when ``contact_sigma`` is inf)."""
+    sigma = model.config.contact_sigma
+    safe = jnp.where(jnp.isfinite(sigma), sigma, 1.0)
+    return jnp.where(jnp.isfinite(sigma), _log_normal(heights, safe), 0.0)
+
+
+def with_contact(model: DiscreteModel, evidence: jax.Array, gripper_pose: jax.Array) -> jax.Array:
+    """One step's ``(S,)`` evidence plus the floor-contact term of every cell at ``(3,)`` gripper pose."""
+    return evidence + log_contact(model, cell_heights(model, gripper_pose)).astype(evidence.dtype)
+
+
 def log_transition(model: DiscreteModel, heights_prev: jax.Array, heights: jax.Array) -> jax.Array:
     """Height-consistency weight ``log N(d_t - d_{t-1}; 0, height_sigma)`` of a move between neighbours.
 
@@ -380,7 +401,8 @@ def path_log_prob(
     path: jax.Array,
     valid: jax.Array | None = None,
 ) -> jax.Array:
-    """Joint log-probability of a cell path: prior + transitions + evidence over the valid steps.
+    """Joint log-probability of a cell path: prior + transitions + evidence + floor contact over the
+    valid steps.
 
     Args:
         model: the discrete model.
@@ -403,7 +425,7 @@ def path_log_prob(
         d = cell_heights(model, g, cell)
         allowed = jnp.any(model.successors[prev] == cell)
         move = jnp.where(allowed, log_transition(model, d_prev, d), -jnp.inf)
-        term = e[cell] + jnp.where(started, move, log_prior(model, d))
+        term = e[cell] + log_contact(model, d) + jnp.where(started, move, log_prior(model, d))
         new = (cell, d, total + term, jnp.bool_(True))
         return jax.tree.map(lambda n, o: jnp.where(ok, n, o), new, carry), None
 

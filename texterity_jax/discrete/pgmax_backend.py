@@ -47,6 +47,7 @@ from texterity_jax.discrete.model import (  # noqa: E402
     DiscreteModel,
     _edges,
     cell_heights,
+    log_contact,
     log_prior,
     log_transition,
     path_log_prob,
@@ -121,9 +122,10 @@ def build_chain(model: DiscreteModel, num_steps: int) -> PGMaxChain:
 
 @jax.jit
 def _potentials(model: DiscreteModel, evidence: jax.Array, gripper_poses: jax.Array, edges: jax.Array):
-    """Unaries ``(T, S)`` (evidence, prior added at step 0) and pairwise log-potentials ``(T-1, E)``."""
+    """Unaries ``(T, S)`` (evidence plus floor contact, prior added at step 0) and pairwise
+    log-potentials ``(T-1, E)``."""
     heights = jax.vmap(lambda g: cell_heights(model, g))(gripper_poses)
-    unaries = evidence.at[0].add(log_prior(model, heights[0]))
+    unaries = (evidence + log_contact(model, heights)).at[0].add(log_prior(model, heights[0]))
     pairwise = log_transition(model, heights[:-1, edges[:, 0]], heights[1:, edges[:, 1]])
     return unaries, pairwise, heights
 

@@ -34,6 +34,7 @@ from texterity_jax.discrete.model import (
     height_terms,
     log_prior,
     log_transition,
+    with_contact,
 )
 
 __all__ = ["FilterState", "DecodeResult", "init", "filter_step", "decode", "decode_batch"]
@@ -129,7 +130,8 @@ def _neighbour_max(
 
 
 def _absorb(model: DiscreteModel, state: FilterState, evidence: jax.Array, g: jax.Array) -> FilterState:
-    """One valid step: prior (first step) or max-product transition, then evidence, then renormalise."""
+    """One valid step: prior (first step) or max-product transition, then evidence (the floor-contact
+    term already added, see :func:`with_contact`), then renormalise."""
     moved = jax.lax.cond(
         state.count == 0,
         lambda: log_prior(model, cell_heights(model, g)).astype(evidence.dtype),
@@ -159,6 +161,7 @@ def init(model: DiscreteModel, evidence0: jax.Array, gripper_pose0: jax.Array) -
     evidence0, gripper_pose0 = jnp.asarray(evidence0), jnp.asarray(gripper_pose0)
     _check("evidence0", evidence0, (model.num_cells,))
     _check("gripper_pose0", gripper_pose0, (3,))
+    evidence0 = with_contact(model, evidence0, gripper_pose0)
     return _absorb(model, _empty_state(model, evidence0.dtype), evidence0, gripper_pose0)
 
 
@@ -186,6 +189,7 @@ def filter_step(
     evidence, gripper_pose = jnp.asarray(evidence), jnp.asarray(gripper_pose)
     _check("evidence", evidence, (model.num_cells,))
     _check("gripper_pose", gripper_pose, (3,))
+    evidence = with_contact(model, evidence, gripper_pose)
     return _where(valid, _absorb(model, state, evidence, gripper_pose), state)
 
 
@@ -197,6 +201,7 @@ def _decode(model: DiscreteModel, evidence: jax.Array, gripper_poses: jax.Array,
     _check("gripper_poses", gripper_poses, (num_steps, 3))
     _check("valid", valid, (num_steps,))
     num_cells, dtype = model.num_cells, evidence.dtype
+    evidence = jax.vmap(lambda e, g: with_contact(model, e, g))(evidence, gripper_poses)
 
     def backward(carry, xs):
         # carry: (w, g_next, has_next) with w = e + beta of the next valid step, renormalised.

@@ -81,8 +81,9 @@ def _record(d: mjx.Data, hull: jax.Array, floor: Floor) -> tuple:
     return g, o, X, contact, touching, jnp.sum(force)
 
 
-def _simulate(model: mjx.Model, hull: jax.Array, floor_height: jax.Array, gripper: jax.Array,
-              relative0: jax.Array, substeps: int) -> tuple:
+def _simulate(
+    model: mjx.Model, hull: jax.Array, floor_height: jax.Array, gripper: jax.Array, relative0: jax.Array, substeps: int
+) -> tuple:
     """One rollout: ``(T, 3)`` gripper trajectory and ``(3,)`` initial relative pose -> record tuple."""
     floor = Floor(height=floor_height)
     d = mjx.make_data(model)
@@ -228,8 +229,10 @@ def _pivot_trajectory(hull, floor: Floor, relative0, steps: int, press_steps: in
     psi = slip * phi_total * s_move
 
     def gripper_at(phi_t, psi_t, press_t):
-        o = compose(jnp.concatenate([c0, jnp.zeros(1)]),
-                    compose(jnp.stack([0.0, 0.0, phi_t]), compose(jnp.concatenate([-c0, jnp.zeros(1)]), o0)))
+        o = compose(
+            jnp.concatenate([c0, jnp.zeros(1)]),
+            compose(jnp.stack([0.0, 0.0, phi_t]), compose(jnp.concatenate([-c0, jnp.zeros(1)]), o0)),
+        )
         X = compose(jnp.stack([0.0, 0.0, psi_t]), relative0)  # in-grasp rotation about the pad centre
         g = compose(o, relative(X, jnp.zeros(3)))  # g = o X^-1
         return g - press_t * jnp.concatenate([n, jnp.zeros(1)])
@@ -290,8 +293,16 @@ def validation_trajectories(
     k_press, k_pivot, k_slip = jax.random.split(key, 3)
     uniform = lambda k, rng: jax.random.uniform(k, (B,), minval=rng[0], maxval=rng[1])  # noqa: E731
     press_steps = max(1, int(round(press_fraction * (steps - 1))))
-    return _pivot_trajectories(obj.hull, floor, relative0, uniform(k_press, press), uniform(k_pivot, pivot),
-                               uniform(k_slip, slip), steps=steps, press_steps=press_steps)
+    return _pivot_trajectories(
+        obj.hull,
+        floor,
+        relative0,
+        uniform(k_press, press),
+        uniform(k_pivot, pivot),
+        uniform(k_slip, slip),
+        steps=steps,
+        press_steps=press_steps,
+    )
 
 
 @functools.partial(jax.jit, static_argnames=("steps", "press_steps"))

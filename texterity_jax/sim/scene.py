@@ -226,8 +226,9 @@ def _mass_properties(name: str, mesh: trimesh.Trimesh, mass: float) -> tuple[np.
     """Centre of mass ``(3,)`` and inertia ``(3, 3)`` about it (object frame) of ``mesh`` with total ``mass``;
     an open mesh uses its convex hull, with a warning."""
     if not mesh.is_watertight:
-        warnings.warn(f"object {name!r}: its mesh is open, so its mass properties are those of its convex hull",
-                      stacklevel=3)
+        warnings.warn(
+            f"object {name!r}: its mesh is open, so its mass properties are those of its convex hull", stacklevel=3
+        )
         mesh = mesh.convex_hull
     mesh = mesh.copy()
     mesh.density = mass / mesh.volume
@@ -266,10 +267,13 @@ def _fmt(values) -> str:
     return " ".join(f"{float(v):.9g}" for v in np.ravel(values))
 
 
-def _mjcf(obj: ObjectModel, parts: list[np.ndarray], com: np.ndarray, inertia: np.ndarray, z_mid: float,
-          p: SceneParams) -> str:
-    contact = (f'contype="1" conaffinity="0" condim="3" friction="{p.mu:.9g} 0 0" '
-               f'solref="{p.contact_timeconst:.9g} 1" solimp="0.99 0.999 0.0001"')
+def _mjcf(
+    obj: ObjectModel, parts: list[np.ndarray], com: np.ndarray, inertia: np.ndarray, z_mid: float, p: SceneParams
+) -> str:
+    contact = (
+        f'contype="1" conaffinity="0" condim="3" friction="{p.mu:.9g} 0 0" '
+        f'solref="{p.contact_timeconst:.9g} 1" solimp="0.99 0.999 0.0001"'
+    )
     spheres = "\n".join(
         f'        <geom name="contact_{k}" type="sphere" size="{CONTACT_RADIUS:g}" pos="{_fmt([x, y, z_mid])}" '
         f'{contact} rgba="0.9 0.2 0.2 1"/>'
