@@ -4,6 +4,7 @@ texterity demo [--out DIR]
 texterity tactile --object NAME|MESH --pose X Y THETA --out DIR
 texterity simulate --kinematic --object NAME|MESH --episodes N --steps T --out DIR
 texterity estimate LOG... --stage discrete --backend native|pgmax --out FILE.json
+texterity fit-friction LOG... --out FILE.json [--prior-ratio R --prior-mu MU] [--noise SIGMA]
 """
 
 from __future__ import annotations
@@ -117,6 +118,25 @@ def _cmd_estimate(args) -> int:
     return 0
 
 
+def _cmd_fit_friction(args) -> int:
+    from texterity_jax.fit_logs import DEFAULT_PRIOR, fit_files
+    from texterity_jax.friction import FrictionParams
+
+    prior = FrictionParams(
+        ratio=DEFAULT_PRIOR.ratio if args.prior_ratio is None else args.prior_ratio,
+        mu=DEFAULT_PRIOR.mu if args.prior_mu is None else args.prior_mu,
+    )
+    for flag, value in (("--prior-ratio", prior.ratio), ("--prior-mu", prior.mu), ("--noise", args.noise)):
+        if value is not None and not (np.isfinite(value) and value > 0):
+            raise SystemExit(f"fit-friction: {flag} must be a positive number, got {value}")
+    options = {} if args.noise is None else {"noise": args.noise}
+    try:
+        fit_files(args.logs, prior, out=Path(args.out), **options)
+    except ValueError as exc:  # LogError included: a bad log or nothing to fit, named in the message
+        raise SystemExit(f"fit-friction: {exc}") from exc
+    return 0
+
+
 def _cmd_demo(args) -> int:
     import jax
 
@@ -170,6 +190,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--backend", choices=("native", "pgmax"), default="native")
     p.add_argument("--out", required=True, help="output JSON file")
     p.set_defaults(func=_cmd_estimate)
+
+    p = sub.add_parser("fit-friction", help="fit the friction parameters (F_max/M_max, mu) to log files")
+    p.add_argument("logs", nargs="+", help="log files (.npz) with object_poses and contacts; one fit per object+floor")
+    p.add_argument("--prior-ratio", type=float, default=None, help="prior F_max/M_max in 1/m (default 100)")
+    p.add_argument("--prior-mu", type=float, default=None, help="prior floor friction coefficient (default 0.5)")
+    p.add_argument("--noise", type=float, default=None, help="std of one scaled pose residual (default 0.02)")
+    p.add_argument("--out", required=True, help="output JSON file")
+    p.set_defaults(func=_cmd_fit_friction)
     return parser
 
 

@@ -107,16 +107,25 @@ class Log:
             raise LogError(f"{where}: field 'sensor' must be a dict of SensorModel parameters")
         return self
 
+    def object_ref(self, log_dir: str | Path | None = None) -> dict[str, Any]:
+        """The ``object`` entry with a relative mesh path resolved against ``log_dir`` (absolute then):
+        ``{"name": builtin}`` (lower case) or ``{"mesh": path, "scale": s}``. Equal refs are the same object,
+        also for logs in different folders."""
+        if "name" in self.object:
+            return {"name": str(self.object["name"]).lower()}
+        path = Path(self.object["mesh"])
+        if not path.is_absolute() and log_dir is not None:
+            path = (Path(log_dir) / path).resolve()
+        return {"mesh": str(path), "scale": float(self.object.get("scale", 1.0))}
+
     def object_model(self, log_dir: str | Path | None = None):
         """The ``ObjectModel`` this log refers to (mesh paths resolved relative to ``log_dir``)."""
         from texterity_jax.objects import ObjectModel
 
-        if "name" in self.object:
-            return ObjectModel.builtin(self.object["name"])
-        path = Path(self.object["mesh"])
-        if not path.is_absolute() and log_dir is not None:
-            path = Path(log_dir) / path
-        return ObjectModel.from_mesh(path, scale=float(self.object.get("scale", 1.0)))
+        ref = self.object_ref(log_dir)
+        if "name" in ref:
+            return ObjectModel.builtin(ref["name"])
+        return ObjectModel.from_mesh(ref["mesh"], scale=ref["scale"])
 
     def sensor_model(self):
         """The ``SensorModel`` this log was recorded with."""
