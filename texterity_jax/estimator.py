@@ -37,7 +37,18 @@ from texterity_jax.discrete.viterbi import filter_step as discrete_step
 from texterity_jax.discrete.viterbi import init as discrete_init
 from texterity_jax.friction import FrictionParams
 from texterity_jax.geometry import Floor, between, compose, lowest_point, relative
-from texterity_jax.solver import DensePrior, FactorGroup, LMConfig, Problem, SolveStatus, Values, marginalize, solve
+from texterity_jax.solver import (
+    DensePrior,
+    FactorGroup,
+    Linearization,
+    LMConfig,
+    Problem,
+    SolveStatus,
+    Values,
+    marginalize_linearized,
+    solve_and_linearize,
+    touching,
+)
 
 __all__ = [
     "EstimatorConfig",
@@ -139,6 +150,9 @@ class EstimatorState(NamedTuple):
     """int32 steps absorbed."""
     status: SolveStatus
     """the last solve's status."""
+    marginal: Linearization
+    """normal equations ``(D,)``, ``(D, D)`` of the factors touching slot 0 at ``values``, from the last
+    solve's final linearisation: the next slide marginalises slot 0 from them without linearising again."""
 
 
 class Estimate(NamedTuple):
@@ -338,6 +352,7 @@ class EstimatorController:
             lambda_final=jnp.float32(0),
             gradient_norm=jnp.float32(0),
         )
+        D = values.tangent_dim
         return EstimatorState(
             values=values,
             g_measured=jnp.zeros((P, 3)),
@@ -349,6 +364,7 @@ class EstimatorController:
             discrete=discrete_init(self.discrete, jnp.zeros(self.discrete.num_cells), jnp.zeros(3)),
             count=jnp.int32(0),
             status=zero_status,
+            marginal=Linearization(jnp.float32(0), jnp.zeros(D), jnp.zeros((D, D))),
         )
 
     def init(self, gripper_pose: jax.Array, evidence: jax.Array, goal: Goal) -> tuple[EstimatorState, Estimate]:
@@ -356,8 +372,11 @@ class EstimatorController:
         return self.step(self.empty_state(), gripper_pose, evidence, goal)
 
     def _solve(self, s: EstimatorState, goal: Goal) -> tuple[EstimatorState, Estimate]:
-        values, status = solve(self._problem(s, goal, s.prior), s.values, self.config.lm)
-        s = s._replace(values=values, status=status)
+        problem = self._problem(s, goal, s.prior)
+        values, status, marginal = solve_and_linearize(
+            problem, s.values, self.config.lm, touching(problem, _DROP_SLOTS)
+        )
+        s = s._replace(values=values, status=status, marginal=marginal)
         P = self.config.past
         g, o = values["g"][P - 1], values["o"][P - 1]
         X_disc, _ = self._map(s.discrete)
@@ -382,9 +401,7 @@ class EstimatorController:
         full = s.filled[0]
         prior = jax.lax.cond(
             full,
-            lambda: marginalize(self._problem(s, goal, s.prior), s.values, _DROP_SLOTS, _KEEP_SLOTS).with_slots(
-                _PRIOR_SLOTS
-            ),
+            lambda: marginalize_linearized(s.marginal, s.values, _DROP_SLOTS, _KEEP_SLOTS).with_slots(_PRIOR_SLOTS),
             lambda: s.prior,
         )
         roll = lambda a: jnp.concatenate([a[1:], a[-1:]])  # noqa: E731
@@ -414,5 +431,6 @@ class EstimatorController:
             discrete=fstate,
             count=s.count + 1,
             status=s.status,
+            marginal=s.marginal,
         )
         return self._solve(s, goal)

@@ -19,6 +19,8 @@ The pieces:
 - :func:`marginalize` and :class:`DensePrior`: when a window slides, the factors on the dropped states
   are linearised and the dropped states eliminated by a Schur complement; what remains is a Gaussian
   prior on a fixed list of variable slots, itself a one-instance :class:`FactorGroup` of the next window.
+  :func:`solve_and_linearize` hands back the solver's last linearisation (of the factors :func:`touching`
+  the slots to drop) so that :func:`marginalize_linearized` need not trace the factors again.
 
 Everything is fixed-shape: a problem whose data, values, sigmas, active masks or tolerances change
 reuses the same compiled :func:`solve`, and a batch of problems of the same structure can be solved with
@@ -65,9 +67,13 @@ __all__ = [
     "LMConfig",
     "SolveStatus",
     "DensePrior",
+    "Linearization",
     "linearize",
     "solve",
+    "solve_and_linearize",
+    "touching",
     "marginalize",
+    "marginalize_linearized",
     "covariance",
 ]
 
@@ -358,11 +364,12 @@ def _robust(loss: str | None, k: jax.Array, s: jax.Array) -> tuple[jax.Array, ja
     return 0.5 * k2 * jnp.log1p(s / k2), 1.0 / (1.0 + s / k2)
 
 
-def _group_terms(fg: FactorGroup, values: Values) -> tuple[jax.Array, jax.Array, jax.Array, jax.Array]:
+def _group_terms(fg: FactorGroup, values: Values) -> tuple[jax.Array, ...]:
     """Linearise one factor group at ``values``.
 
     Returns:
-        ``(cost, cols, blocks, grads)``: the group's cost ``()``, ``(M, Dk)`` tangent indices of the
+        ``(cost, cost_m, cols, blocks, grads)``: the group's cost ``()`` and ``(M,)`` per instance,
+        ``(M, Dk)`` tangent indices of the
         instance's variables, ``(M, Dk, Dk)`` weighted ``J^T W J`` and ``(M, Dk)`` ``J^T W r`` blocks
         (``Dk`` = sum of the argument tangent dims, whitened residuals, IRLS weights and ``active``).
     """
@@ -388,7 +395,7 @@ def _group_terms(fg: FactorGroup, values: Values) -> tuple[jax.Array, jax.Array,
     rw = jnp.where(on[:, None], r / fg.sigma, 0.0)
     jw = jnp.where(on[:, None, None], jac / fg.sigma[..., None], 0.0)
     rho, w = _robust(fg.loss, fg.loss_scale, jnp.sum(rw * rw, axis=-1))
-    cost = jnp.sum(jnp.where(on, fg.active * rho, 0.0))
+    cost_m = jnp.where(on, fg.active * rho, 0.0)
     w = jnp.where(on, fg.active * w, 0.0)
     jw_weighted = jw * w[:, None, None]
     blocks = jnp.einsum("mri,mrj->mij", jw_weighted, jw)
@@ -400,7 +407,44 @@ def _group_terms(fg: FactorGroup, values: Values) -> tuple[jax.Array, jax.Array,
         ],
         axis=1,
     )
-    return cost, cols, blocks, grads
+    return jnp.sum(cost_m), cost_m, cols, blocks, grads
+
+
+class Linearization(NamedTuple):
+    """Gauss-Newton normal equations of (a selection of) a problem's factors at some values."""
+
+    cost: jax.Array
+    """``()`` cost of the selected factors."""
+    g: jax.Array
+    """``(D,)`` gradient ``J^T W r``."""
+    h: jax.Array
+    """``(D, D)`` ``J^T W J``."""
+
+
+@jax.jit
+def _normal_equations(
+    problem: Problem, values: Values, select: tuple[jax.Array, ...] | None = None
+) -> tuple[Linearization, Linearization | None]:
+    """The whole problem's normal equations and, when ``select`` is given (one ``(M,)`` weight per group,
+    multiplying ``active``), those of the selected instances, from one linearisation of every group.
+    Jitted, so the solver's loop and :func:`marginalize` share one trace."""
+    dim = values.tangent_dim
+    dtype = jnp.result_type(float)
+    empty = lambda: Linearization(jnp.zeros((), dtype), jnp.zeros(dim, dtype), jnp.zeros((dim, dim), dtype))  # noqa: E731
+    full, part = empty(), None if select is None else empty()
+
+    def add(lin, c, cols, blocks, grads):
+        return Linearization(
+            lin.cost + c, lin.g.at[cols].add(grads), lin.h.at[cols[:, :, None], cols[:, None, :]].add(blocks)
+        )
+
+    for k, fg in enumerate(problem.factors):
+        c, cost_m, cols, blocks, grads = _group_terms(fg, values)
+        full = add(full, c, cols, blocks, grads)
+        if part is not None:
+            w = jnp.asarray(select[k], dtype)
+            part = add(part, jnp.sum(w * cost_m), cols, blocks * w[:, None, None], grads * w[:, None])
+    return full, part
 
 
 @jax.jit
@@ -411,17 +455,7 @@ def linearize(problem: Problem, values: Values) -> tuple[jax.Array, jax.Array, j
         ``(cost, g, H)``: the cost ``()``, gradient ``g = J^T W r`` ``(D,)`` and ``H = J^T W J`` ``(D, D)``
         (tangent coordinates of :meth:`Values.layout`; ``W`` = whitening, IRLS weights and ``active``).
     """
-    dim = values.tangent_dim
-    dtype = jnp.result_type(float)
-    cost = jnp.zeros((), dtype)
-    g = jnp.zeros(dim, dtype)
-    h = jnp.zeros((dim, dim), dtype)
-    for fg in problem.factors:
-        c, cols, blocks, grads = _group_terms(fg, values)
-        cost = cost + c
-        g = g.at[cols].add(grads)
-        h = h.at[cols[:, :, None], cols[:, None, :]].add(blocks)
-    return cost, g, h
+    return tuple(_normal_equations(problem, values)[0])
 
 
 def _max_abs(values: Values) -> jax.Array:
@@ -441,6 +475,7 @@ class _LMState(NamedTuple):
     nu: jax.Array
     evaluations: jax.Array  # body calls so far; iterations = evaluations - 1
     status: jax.Array
+    selected: Linearization | None  # the selected factors' normal equations at ``values``
 
 
 @jax.jit
@@ -466,6 +501,31 @@ def solve(problem: Problem, init: Values, config: LMConfig | None = None) -> tup
         iterations with the values of ``init``. Under ``vmap`` every problem of the batch keeps its own
         status and stops changing once it has stopped.
     """
+    values, status, _ = _solve(problem, init, config, None)
+    return values, status
+
+
+@jax.jit
+def solve_and_linearize(
+    problem: Problem, init: Values, config: LMConfig | None = None, select: tuple[jax.Array, ...] | None = None
+) -> tuple[Values, SolveStatus, Linearization]:
+    """:func:`solve`, also returning the normal equations at the returned values (no extra linearisation:
+    the solver's own last accepted one).
+
+    Args:
+        problem, init, config: as for :func:`solve`.
+        select: optional ``(M,)`` weight per factor group (e.g. :func:`touching`); the returned
+            :class:`Linearization` then holds only the selected instances (their ``active`` times the
+            weight), as :func:`marginalize_linearized` needs. ``None``: every factor.
+
+    Returns:
+        ``(values, status, linearization)``; the linearisation of a solve that failed at its initial
+        values is that of ``init`` (possibly non-finite).
+    """
+    return _solve(problem, init, config, select)
+
+
+def _solve(problem: Problem, init: Values, config: LMConfig | None, select: tuple[jax.Array, ...] | None):
     config = LMConfig() if config is None else config
     dtype = jnp.result_type(float)
     dim = init.tangent_dim
@@ -478,7 +538,8 @@ def solve(problem: Problem, init: Values, config: LMConfig | None = None) -> tup
 
     def body(s: _LMState) -> _LMState:
         first = s.evaluations == 0
-        cost_c, g_c, h_c = linearize(problem, s.candidate)
+        lin_c, selected_c = _normal_equations(problem, s.candidate, select)
+        cost_c, g_c, h_c = lin_c
         finite = jnp.isfinite(cost_c) & jnp.all(jnp.isfinite(g_c))  # a non-finite J in an active row reaches g
         scale = jnp.maximum(jnp.diagonal(s.h), config.min_diagonal)
         predicted = 0.5 * jnp.dot(s.delta, s.lam * scale * s.delta - s.g)
@@ -500,6 +561,7 @@ def solve(problem: Problem, init: Values, config: LMConfig | None = None) -> tup
         cost = jnp.where(take, cost_c, s.cost)
         g = jnp.where(take, g_c, s.g)
         h = jnp.where(take, h_c, s.h)
+        selected = jax.tree.map(lambda a, b: jnp.where(take, a, b), selected_c, s.selected)
 
         small_decrease = accept & ((gain <= config.cost_rtol * s.cost) | (cost_c <= config.cost_atol))
         step_bound = config.step_tol * (_max_abs(s.values) + config.step_tol)
@@ -532,6 +594,7 @@ def solve(problem: Problem, init: Values, config: LMConfig | None = None) -> tup
             nu=nu,
             evaluations=s.evaluations + 1,
             status=status.astype(jnp.int32),
+            selected=selected,
         )
 
     state = _LMState(
@@ -547,11 +610,14 @@ def solve(problem: Problem, init: Values, config: LMConfig | None = None) -> tup
         nu=jnp.asarray(2.0, dtype),
         evaluations=jnp.zeros((), jnp.int32),
         status=jnp.asarray(_RUNNING, jnp.int32),
+        selected=None
+        if select is None
+        else Linearization(jnp.zeros((), dtype), jnp.zeros(dim, dtype), jnp.zeros((dim, dim), dtype)),
     )
     state = jax.lax.while_loop(cond, body, state)
     status = jnp.where(state.status == _RUNNING, Status.MAX_ITERATIONS, state.status).astype(jnp.int32)
     iterations = jnp.maximum(state.evaluations - 1, 0)
-    return state.values, SolveStatus(
+    solve_status = SolveStatus(
         status=status,
         iterations=iterations,
         initial_cost=state.initial_cost,
@@ -559,6 +625,8 @@ def solve(problem: Problem, init: Values, config: LMConfig | None = None) -> tup
         lambda_final=state.lam,
         gradient_norm=jnp.max(jnp.abs(state.g)),
     )
+    lin = Linearization(state.cost, state.g, state.h) if select is None else state.selected
+    return state.values, solve_status, lin
 
 
 @dataclasses.dataclass(frozen=True)
@@ -648,19 +716,29 @@ def _psd_eigen(a: jax.Array) -> tuple[jax.Array, jax.Array, jax.Array, jax.Array
     return evals, evecs, s, evals > tol
 
 
+def touching(problem: Problem, drop: Sequence[Slot]) -> tuple[jax.Array, ...]:
+    """Per factor group, the ``(M,)`` bool mask of the instances that touch a ``drop`` slot (the
+    ``select`` of :func:`solve_and_linearize` for a later :func:`marginalize_linearized`)."""
+    dropped_by_group: dict[str, list[int]] = {}
+    for name, i in drop:
+        dropped_by_group.setdefault(name, []).append(i)
+    masks = []
+    for fg in problem.factors:
+        hit = jnp.zeros(fg.num_factors, bool)
+        for name, idx in zip(fg.variables, fg.indices, strict=True):
+            if name in dropped_by_group:
+                hit = hit | jnp.isin(idx, jnp.asarray(dropped_by_group[name]))
+        masks.append(hit)
+    return tuple(masks)
+
+
 @functools.partial(jax.jit, static_argnames=("drop", "keep"))
 def marginalize(problem: Problem, values: Values, drop: tuple[Slot, ...], keep: tuple[Slot, ...]) -> DensePrior:
     """Eliminate the ``drop`` slots into a :class:`DensePrior` on the ``keep`` slots.
 
-    The factors of ``problem`` that touch a dropped slot (found per instance; the others are masked out)
-    are linearised at ``values`` into ``H``, ``g``, and the dropped block is eliminated by the Schur
-    complement ``H' = H_kk - H_kd H_dd^+ H_dk``, ``g' = g_k - H_kd H_dd^+ g_d`` (``+``: pseudo-inverse, so
-    an unconstrained dropped direction does not produce NaN). The prior's square root comes from the
-    equilibrated eigen-decomposition ``H' = S^-1 U diag(l) U^T S^-1`` (``S`` scales the diagonal to one):
-    ``R = diag(sqrt(l)) U^T S^-1``, ``b = diag(1/sqrt(l)) U^T S g'`` (zero rows where ``l`` is numerically
-    zero), so ``R^T R = H'`` and ``R^T b = g'`` even when a kept slot received no information and while
-    kept slots differ in information by many orders of magnitude. Exact for linear-Gaussian factors;
-    otherwise a linearisation at ``values``.
+    The factors of ``problem`` that touch a dropped slot (:func:`touching`) are linearised at ``values``
+    and eliminated by :func:`marginalize_linearized`. Exact for linear-Gaussian factors; otherwise a
+    linearisation at ``values``.
 
     Args:
         problem: the current window's factors.
@@ -673,17 +751,31 @@ def marginalize(problem: Problem, values: Values, drop: tuple[Slot, ...], keep: 
         The prior about ``values`` at ``keep``; move it with :meth:`DensePrior.with_slots` to the slots of
         the next window and add :meth:`DensePrior.factor` to its problem.
     """
-    dropped_by_group: dict[str, list[int]] = {}
-    for name, i in drop:
-        dropped_by_group.setdefault(name, []).append(i)
-    touching = []
-    for fg in problem.factors:
-        hit = jnp.zeros(fg.num_factors, bool)
-        for name, idx in zip(fg.variables, fg.indices, strict=True):
-            if name in dropped_by_group:
-                hit = hit | jnp.isin(idx, jnp.asarray(dropped_by_group[name]))
-        touching.append(dataclasses.replace(fg, active=jnp.where(hit, fg.active, 0.0)))
-    _, g, h = linearize(Problem(tuple(touching)), values)
+    # The masked problem has the structure of ``problem``, so this reuses the solver's traced linearisation.
+    masked = tuple(
+        dataclasses.replace(fg, active=jnp.where(hit, fg.active, 0.0))
+        for fg, hit in zip(problem.factors, touching(problem, drop), strict=True)
+    )
+    lin, _ = _normal_equations(Problem(masked), values, None)
+    return marginalize_linearized(lin, values, drop, keep)
+
+
+def marginalize_linearized(
+    lin: Linearization, values: Values, drop: Sequence[Slot], keep: Sequence[Slot]
+) -> DensePrior:
+    """The Schur step of :func:`marginalize` on given normal equations: ``lin`` must hold exactly the
+    factors that touch ``drop``, linearised at ``values`` (e.g. from :func:`solve_and_linearize` with
+    ``select=touching(problem, drop)``, which saves tracing the factors a second time).
+
+    The dropped block is eliminated by the Schur complement ``H' = H_kk - H_kd H_dd^+ H_dk``,
+    ``g' = g_k - H_kd H_dd^+ g_d`` (``+``: pseudo-inverse, so an unconstrained dropped direction does
+    not produce NaN). The prior's square root comes from the equilibrated eigen-decomposition
+    ``H' = S^-1 U diag(l) U^T S^-1`` (``S`` scales the diagonal to one): ``R = diag(sqrt(l)) U^T S^-1``,
+    ``b = diag(1/sqrt(l)) U^T S g'`` (zero rows where ``l`` is numerically zero), so ``R^T R = H'`` and
+    ``R^T b = g'`` even when a kept slot received no information and while kept slots differ in
+    information by many orders of magnitude.
+    """
+    g, h = lin.g, lin.h
     di, ki = values.slot_indices(drop), values.slot_indices(keep)
     h_dd, h_dk, h_kk = h[np.ix_(di, di)], h[np.ix_(di, ki)], h[np.ix_(ki, ki)]
     evals, evecs, s, ok = _psd_eigen(h_dd)
