@@ -1,4 +1,7 @@
+import itertools
+
 import jax
+import jax_dataclasses as jdc
 import numpy as np
 import pytest
 
@@ -87,8 +90,6 @@ def test_temperature_calibration_gives_honest_probabilities(stud):
     def nll(m):
         return -np.mean(np.asarray(log_posterior(m, masks[80:]))[np.arange(80), cells[80:]])
 
-    import jax_dataclasses as jdc
-
     for factor in (3.0, 1 / 3):
         assert nll(calibrated) < nll(jdc.replace(calibrated, temperature=calibrated.temperature * factor))
 
@@ -99,3 +100,42 @@ def test_bad_mask_shape_is_named(stud):
         log_likelihood(model, np.zeros((10, 10), bool))
     with pytest.raises(ValueError, match="eps"):
         SingleShotModel.build(stud[2], stud[0], stud[1], eps=0.7)
+
+
+def test_mixture_and_occupancy_match_float64_brute_force(stud):
+    obj, sensor, grid, mixture = stud
+    occupancy = SingleShotModel.build(grid, obj, sensor, subcells="occupancy")
+    assert mixture.weights.shape == (grid.num_cells, 9, 1728) and occupancy.weights.shape == (grid.num_cells, 1, 1728)
+    cells = np.array([0, grid.num_cells // 3, grid.num_cells - 1])
+    # Independent truth: re-render the 9 sub-cell masks of a few cells and evaluate in float64.
+    quarter = np.array([grid.trans_res, grid.trans_res, grid.rot_res]) / 4
+    offsets = np.concatenate([np.zeros((1, 3)), np.array(list(itertools.product((-1, 1), repeat=3))) * quarter])
+    mask = np.asarray(render_mask(sensor, obj, np.asarray(grid.poses)[cells[1]] + [1e-3, -1e-3, 0.05]))
+    m = mask.reshape(-1).astype(np.float64)
+    beta, eps = 0.05, float(mixture.eps)
+    for cell in cells:
+        sub = np.stack([np.asarray(render_mask(sensor, obj, np.asarray(grid.poses)[cell] + off)) for off in offsets])
+        sub = sub.reshape(9, -1).astype(np.float64)
+
+        def bernoulli(q):
+            p = eps + (1 - 2 * eps) * q
+            return np.sum(m * np.log(p) + (1 - m) * np.log1p(-p), axis=-1)
+
+        want_mix = np.log(np.mean(np.exp(beta * bernoulli(sub))))
+        want_occ = beta * bernoulli(sub.mean(axis=0))
+        got_mix = np.asarray(log_likelihood(jdc.replace(mixture, temperature=np.float32(beta)), mask))[cell]
+        got_occ = np.asarray(log_likelihood(jdc.replace(occupancy, temperature=np.float32(beta)), mask))[cell]
+        np.testing.assert_allclose(got_mix, want_mix, rtol=2e-4, atol=2e-2)
+        np.testing.assert_allclose(got_occ, want_occ, rtol=2e-4, atol=2e-2)
+
+
+def test_mixture_is_better_calibrated_than_occupancy(stud):
+    obj, sensor, grid, mixture = stud
+    occupancy = SingleShotModel.build(grid, obj, sensor, subcells="occupancy")
+    _, cells, masks = simulate_observations(grid, obj, sensor, jax.random.PRNGKey(5), 160)
+    held_out = {}
+    for name, model in (("mixture", mixture), ("occupancy", occupancy)):
+        calibrated, _ = calibrate_temperature(model, masks[:80], cells[:80])
+        held_out[name] = -np.mean(np.asarray(log_posterior(calibrated, masks[80:]))[np.arange(80), cells[80:]])
+    # Measured on the stud: ~2.9 vs ~4.0 nats (the mixture explains off-centre poses by their sub-cell).
+    assert held_out["mixture"] < held_out["occupancy"] - 0.3

@@ -48,11 +48,16 @@ def prepare(
     rot_res: float = np.deg2rad(10.0),
     calibration_frames: int = 200,
     config: DiscreteConfig | None = None,
+    subcells: Literal["mixture", "occupancy"] = "mixture",
 ) -> Prepared:
-    """Build the grid, the calibrated single-shot model and the discrete model (host-side, seconds)."""
+    """Build the grid, the calibrated single-shot model and the discrete model (host-side, seconds).
+
+    ``subcells`` picks the single-shot model (``single_shot`` module docstring): the sub-cell mixture
+    (default, more accurate) or the 9x cheaper occupancy template (for tight online budgets on a CPU).
+    """
     key = jax.random.PRNGKey(0) if key is None else key
     grid = PoseGrid.build(obj, sensor, trans_res=trans_res, rot_res=rot_res)
-    single_shot = SingleShotModel.build(grid, obj, sensor)
+    single_shot = SingleShotModel.build(grid, obj, sensor, subcells=subcells)
     _, cells, masks = simulate_observations(grid, obj, sensor, key, calibration_frames)
     single_shot, report = calibrate_temperature(single_shot, masks, cells)
     discrete = DiscreteModel.from_grid(grid, obj, floor, config)

@@ -1,22 +1,28 @@
 """Single-shot (Tac2Pose-style) log-likelihood of a contact mask over every valid cell of a PoseGrid.
 
-Model. Each cell stands for the poses inside it, so its rendered mask is an *occupancy* ``q`` in [0, 1]
-per pixel: the mean of the masks rendered at the cell centre and at 8 stratified poses inside the cell
-(+-res/4 in x, y and angle). Pixels are treated as independent Bernoulli observations with
-``p = eps + (1 - 2 eps) q`` (``eps`` covers reconstruction errors), so the log-likelihood of an observed
-binary mask ``m`` is linear in ``m``:
+Model. Each cell stands for the poses inside it: the masks rendered at the cell centre and at 8
+stratified poses inside the cell (+-res/4 in x, y and angle). Pixels are independent Bernoulli
+observations with ``p = eps + (1 - 2 eps) q`` (``eps`` covers reconstruction errors), so the
+log-likelihood of an observed binary mask ``m`` under a template ``q`` is linear in ``m``:
+``l(q) = m . log(p / (1 - p)) + sum log(1 - p)``. Two ways to let the 9 sub-cell masks stand for a cell:
 
-    log L(X) = beta * ( m . log(p / (1 - p)) + sum log(1 - p) ),
+- ``subcells="mixture"`` (default): the cell's likelihood is the mean over its 9 sharp sub-cell
+  templates, ``log L(X) = logsumexp_k beta l(q_k) - log 9`` -- the likelihood of the cell with the pose
+  uniform inside it. A pose off the cell centre is then explained by the sub-cell near it, so the cell
+  holding the truth and the cell holding its near-symmetric twin score alike, and the floor decides
+  between them in the discrete filter.
+- ``subcells="occupancy"``: one blurred template, the mean of the 9 masks,
+  ``log L(X) = beta l(mean_k q_k)``: 9x cheaper per frame, but it favours whichever cell centre is nearer
+  the observed pose, twin or not.
 
-one matrix-vector product against the precomputed ``(S, P)`` weights. Pixels of a mask are not
-independent (contact comes in blobs), so the raw Bernoulli likelihood is far too confident; the
-temperature ``beta`` corrects that.
+Pixels of a mask are not independent (contact comes in blobs), so the raw Bernoulli likelihood is far
+too confident; the temperature ``beta`` corrects that.
 
 Calibration (``calibrate_temperature``): on simulated frames (random poses of the object on the grid's
 support, rendered to RGB with sensor noise and reconstructed to masks by the same code a user's log goes
-through), ``beta`` maximises the mean log posterior probability of the true pose's cell. That objective
-is concave in ``beta`` and is the proper scoring rule for the cell posterior, so the calibrated
-probabilities are honest in the likelihood sense; ``calibration_report`` gives the reliability numbers.
+through), ``beta`` minimises the mean negative log posterior of the true pose's cell (the proper scoring
+rule for the cell posterior; convex in ``beta`` for the occupancy model), by a log-spaced grid search
+refined by golden-section search; ``calibration_report`` gives the reliability numbers.
 
 References: Bauza et al., Tac2Pose (2022); TEXterity Sec. III-B.
 """
@@ -24,6 +30,8 @@ References: Bauza et al., Tac2Pose (2022); TEXterity Sec. III-B.
 from __future__ import annotations
 
 import itertools
+import math
+from typing import Literal
 
 import jax
 import jax.numpy as jnp
@@ -50,8 +58,9 @@ class SingleShotModel:
     """Precomputed per-cell pixel weights of the single-shot likelihood.
 
     Attributes:
-        weights: ``(S, P)`` ``log(p / (1 - p))`` per cell and pad pixel (P = rows * cols).
-        bias: ``(S,)`` ``sum_pixels log(1 - p)``.
+        weights: ``(S, K, P)`` ``log(p / (1 - p))`` per cell, template and pad pixel (P = rows * cols;
+            K = 9 sub-cell templates for the mixture, 1 for the occupancy model).
+        bias: ``(S, K)`` ``sum_pixels log(1 - p)``.
         temperature: ``beta`` (dimensionless), calibrated by ``calibrate_temperature``.
         eps: pixel flip probability floor used in ``p``.
     """
@@ -70,22 +79,30 @@ class SingleShotModel:
         eps: float = 0.02,
         temperature: float = 1.0,
         chunk: int = 256,
+        subcells: Literal["mixture", "occupancy"] = "mixture",
     ) -> SingleShotModel:
-        """Render the cell occupancies (centre + 8 stratified sub-cell poses) and fold them into weights."""
+        """Render each cell's centre + 8 stratified sub-cell masks and fold them into weights.
+
+        ``subcells``: ``"mixture"`` keeps the 9 templates (``(S, 9, P)`` weights, 9x the memory and
+        matmul work), ``"occupancy"`` averages them into one (see the module docstring).
+        """
         if not 0.0 < eps < 0.5:
             raise ValueError(f"SingleShotModel eps: expected a flip probability in (0, 0.5), got {eps!r}")
+        if subcells not in ("mixture", "occupancy"):
+            raise ValueError(f"SingleShotModel subcells: expected 'mixture' or 'occupancy', got {subcells!r}")
         quarter = jnp.array([grid.trans_res, grid.trans_res, grid.rot_res]) / 4
         offsets = jnp.concatenate([jnp.zeros((1, 3)), jnp.array(list(itertools.product((-1, 1), repeat=3))) * quarter])
 
-        def occupancy_of(X):
+        def templates_of(X):
             masks = jax.vmap(lambda off: render_mask(sensor, obj, X + off))(offsets)
-            return masks.reshape(len(offsets), -1).mean(axis=0)
+            masks = masks.reshape(len(offsets), -1).astype(jnp.float32)
+            return masks if subcells == "mixture" else masks.mean(axis=0, keepdims=True)
 
-        occupancy = render_in_chunks(occupancy_of, np.asarray(grid.poses), chunk)
-        p = eps + (1 - 2 * eps) * occupancy
+        templates = render_in_chunks(templates_of, np.asarray(grid.poses), chunk)
+        p = eps + (1 - 2 * eps) * templates
         return cls(
             weights=jnp.asarray(np.log(p / (1 - p)), dtype=jnp.float32),
-            bias=jnp.asarray(np.log1p(-p).sum(axis=1), dtype=jnp.float32),
+            bias=jnp.asarray(np.log1p(-p).sum(axis=2), dtype=jnp.float32),
             temperature=jnp.asarray(temperature, dtype=jnp.float32),
             eps=jnp.asarray(eps, dtype=jnp.float32),
         )
@@ -96,7 +113,7 @@ class SingleShotModel:
 
 
 def _check_mask(model: SingleShotModel, mask: jax.Array) -> None:
-    n_pix = model.weights.shape[1]
+    n_pix = model.weights.shape[2]
     if mask.ndim < 2 or mask.shape[-2] * mask.shape[-1] != n_pix:
         raise ValueError(
             f"single_shot mask: expected (..., rows, cols) with rows * cols = {n_pix} (the sensor's "
@@ -104,11 +121,23 @@ def _check_mask(model: SingleShotModel, mask: jax.Array) -> None:
         )
 
 
-@jax.jit
-def _log_likelihood(model: SingleShotModel, mask: jax.Array) -> jax.Array:
+def _template_log_likelihood(model: SingleShotModel, mask: jax.Array) -> jax.Array:
+    """``(..., S, K)`` untempered Bernoulli log-likelihood of the masks under every template."""
     m = mask.reshape(*mask.shape[:-2], -1).astype(jnp.float32)
     # einsum, not ``m @ W.T + b``: XLA:CPU fuses that bias add into a slow matrix-vector path (30x).
-    return model.temperature * (jnp.einsum("...p,sp->...s", m, model.weights) + model.bias)
+    return jnp.einsum("...p,skp->...sk", m, model.weights) + model.bias
+
+
+def _tempered(raw: jax.Array, beta: jax.Array | float) -> jax.Array:
+    """``(..., S, K)`` template log-likelihoods -> ``(..., S)`` cell log-likelihood at temperature beta."""
+    if raw.shape[-1] == 1:
+        return beta * raw[..., 0]
+    return jax.nn.logsumexp(beta * raw, axis=-1) - math.log(raw.shape[-1])
+
+
+@jax.jit
+def _log_likelihood(model: SingleShotModel, mask: jax.Array) -> jax.Array:
+    return _tempered(_template_log_likelihood(model, mask), model.temperature)
 
 
 def log_likelihood(model: SingleShotModel, mask: jax.Array) -> jax.Array:
@@ -166,7 +195,8 @@ def calibrate_temperature(
     true_cells: np.ndarray,
     betas: np.ndarray | None = None,
 ) -> tuple[SingleShotModel, dict]:
-    """Fit ``beta`` by maximising the mean log posterior of the true cells (concave in beta).
+    """Fit ``beta`` by maximising the mean log posterior of the true cells (concave in beta for the
+    occupancy model; the log-spaced grid search guards the mixture against local optima).
 
     Args:
         model: the single-shot model (its current temperature is ignored).
@@ -180,8 +210,7 @@ def calibrate_temperature(
         log posterior of the true cell), ``top1`` (share of frames whose MAP is the true cell),
         ``mean_p_map`` (mean posterior of the MAP cell: matches ``top1`` when calibrated).
     """
-    raw = np.asarray(_log_likelihood(jdc.replace(model, temperature=jnp.float32(1.0)), jnp.asarray(masks)))
-    raw = raw.astype(np.float64)
+    raw = np.asarray(jax.jit(_template_log_likelihood)(model, jnp.asarray(masks)), np.float64)  # (N, S, K)
     true_cells = np.asarray(true_cells)
     if raw.shape[0] != true_cells.shape[0] or raw.shape[0] == 0:
         raise ValueError(
@@ -190,8 +219,13 @@ def calibrate_temperature(
         )
     rows = np.arange(len(true_cells))
 
-    def nll(beta: float) -> float:
+    def cell_scores(beta: float) -> np.ndarray:
         z = beta * raw
+        zmax = z.max(axis=2, keepdims=True)
+        return zmax[..., 0] + np.log(np.exp(z - zmax).mean(axis=2))
+
+    def nll(beta: float) -> float:
+        z = cell_scores(beta)
         zmax = z.max(axis=1, keepdims=True)
         lse = zmax[:, 0] + np.log(np.exp(z - zmax).sum(axis=1))
         return float(np.mean(lse - z[rows, true_cells]))
@@ -205,7 +239,7 @@ def calibrate_temperature(
         a, b = hi - golden * (hi - lo), lo + golden * (hi - lo)
         lo, hi = (lo, b) if nll(a) < nll(b) else (a, hi)
     beta = 0.5 * (lo + hi)
-    post = beta * raw
+    post = cell_scores(beta)
     post = np.exp(post - post.max(axis=1, keepdims=True))
     post /= post.sum(axis=1, keepdims=True)
     report = {
