@@ -21,3 +21,27 @@ def test_tactile_command_writes_images_and_summary(tmp_path):
 def test_unknown_object_is_named(tmp_path):
     with pytest.raises(SystemExit, match="--object 'hammer'"):
         main(["tactile", "--object", "hammer", "--pose", "0", "0", "0", "--out", str(tmp_path)])
+
+
+def test_simulate_then_estimate_with_both_backends(tmp_path):
+    logs = tmp_path / "logs"
+    args = ["simulate", "--kinematic", "--object", "aux", "--episodes", "2", "--steps", "8", "--out", str(logs)]
+    assert main(args) == 0
+    files = sorted(str(p) for p in logs.glob("*.npz"))
+    assert len(files) == 2
+    results = {}
+    for backend in ("native", "pgmax"):
+        out = tmp_path / f"{backend}.json"
+        assert main(["estimate", *files, "--stage", "discrete", "--backend", backend, "--out", str(out)]) == 0
+        results[backend] = json.loads(out.read_text())
+    native, pgmax = results["native"], results["pgmax"]
+    assert [e["path"] for e in native["logs"]] == files
+    for a, b in zip(native["logs"], pgmax["logs"], strict=True):
+        assert a["steps"] == 8 and len(a["discrete"]) == 8
+        # The two backends decode the same MAP path (same model, exact max-product on a chain).
+        assert a["discrete"] == b["discrete"]
+        assert set(a["errors"]) == {"single_shot", "discrete"}
+    # The simulated logs carry ground truth: per-log errors and their mean are reported and finite.
+    summary = native["summary"]
+    assert 0.0 <= summary["discrete"]["normalized_error"] < 5.0
+    assert summary["discrete"]["translation_error_mm"] >= 0.0

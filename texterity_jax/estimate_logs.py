@@ -17,8 +17,8 @@ from texterity_jax.pipeline import estimate_discrete, log_masks, prepare
 __all__ = ["estimate_files"]
 
 
-def _group_key(log) -> str:
-    return json.dumps([log.object, log.sensor, log.floor], sort_keys=True)
+def _group_key(path: Path, log) -> str:
+    return json.dumps([log.object_ref(path.parent), log.sensor, log.floor], sort_keys=True)
 
 
 def estimate_files(paths, *, stage: str = "discrete", backend: str = "native", out: Path) -> dict:
@@ -32,7 +32,7 @@ def estimate_files(paths, *, stage: str = "discrete", backend: str = "native", o
     logs = [(Path(p), load(p)) for p in tqdm(paths, desc="load logs", unit="log")]
     groups: dict[str, list] = {}
     for path, log in logs:
-        groups.setdefault(_group_key(log), []).append((path, log))
+        groups.setdefault(_group_key(path, log), []).append((path, log))
     entries = []
     for members in tqdm(list(groups.values()), desc="estimate", unit="group"):
         first_path, first = members[0]
