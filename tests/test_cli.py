@@ -45,3 +45,24 @@ def test_simulate_then_estimate_with_both_backends(tmp_path):
     summary = native["summary"]
     assert 0.0 <= summary["discrete"]["normalized_error"] < 5.0
     assert summary["discrete"]["translation_error_mm"] >= 0.0
+
+
+def test_estimate_continuous_stage(tmp_path):
+    logs = tmp_path / "logs"
+    args = ["simulate", "--kinematic", "--object", "stud", "--episodes", "2", "--steps", "30", "--seed", "3"]
+    assert main([*args, "--out", str(logs)]) == 0
+    files = sorted(str(p) for p in logs.glob("*.npz"))
+    out = tmp_path / "continuous.json"
+    assert main(["estimate", *files, "--stage", "continuous", "--out", str(out)]) == 0
+    payload = json.loads(out.read_text())
+    for entry in payload["logs"]:
+        assert len(entry["continuous"]) == 30
+        assert set(entry["errors"]) == {"single_shot", "discrete", "continuous"}
+        assert entry["friction"]["ratio"] > 0 and entry["friction"]["mu"] > 0
+        assert 1.0 <= entry["solver"]["mean_iterations"] <= 15.0
+    summary = payload["summary"]
+    # Kinematic logs slide at random, against the friction model the estimator's F_fric assumes, so no
+    # refinement over the grid is claimed here (that is measured on physics logs): the estimate must stay
+    # near the truth and near the discrete one (measured 0.20 vs 0.16; single shot 0.89).
+    assert summary["continuous"]["normalized_error"] < 0.3
+    assert summary["continuous"]["normalized_error"] < 0.5 * summary["single_shot"]["normalized_error"]

@@ -3,7 +3,7 @@
 texterity demo [--out DIR]
 texterity tactile --object NAME|MESH --pose X Y THETA --out DIR
 texterity simulate --kinematic --object NAME|MESH --episodes N --steps T --out DIR
-texterity estimate LOG... --stage discrete --backend native|pgmax --out FILE.json
+texterity estimate LOG... --stage discrete|continuous --backend native|pgmax --out FILE.json
 texterity fit-friction LOG... --out FILE.json [--prior-ratio R --prior-mu MU] [--noise SIGMA]
 """
 
@@ -119,8 +119,8 @@ def _cmd_estimate(args) -> int:
 
 
 def _cmd_fit_friction(args) -> int:
-    from texterity_jax.fit_logs import DEFAULT_PRIOR, fit_files
-    from texterity_jax.friction import FrictionParams
+    from texterity_jax.fit_logs import fit_files
+    from texterity_jax.friction import DEFAULT_PRIOR, FrictionParams
 
     prior = FrictionParams(
         ratio=DEFAULT_PRIOR.ratio if args.prior_ratio is None else args.prior_ratio,
@@ -186,7 +186,12 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("estimate", help="batched offline estimation on log files")
     p.add_argument("logs", nargs="+", help="log files (.npz)")
-    p.add_argument("--stage", choices=("discrete",), default="discrete")
+    p.add_argument(
+        "--stage",
+        choices=("discrete", "continuous"),
+        default="discrete",
+        help="discrete: masks -> single shot -> Viterbi; continuous: + the LM estimator (default discrete)",
+    )
     p.add_argument("--backend", choices=("native", "pgmax"), default="native")
     p.add_argument("--out", required=True, help="output JSON file")
     p.set_defaults(func=_cmd_estimate)

@@ -12,23 +12,30 @@ from texterity_jax.geometry import relative
 from texterity_jax.logs import load
 from texterity_jax.metrics import error_summary
 from texterity_jax.outputs import write_json
-from texterity_jax.pipeline import estimate_discrete, log_masks, prepare
+from texterity_jax.pipeline import estimate_continuous, estimate_discrete, log_masks, prepare
 
-__all__ = ["estimate_files"]
+__all__ = ["STAGES", "estimate_files"]
 
 
 def _group_key(path: Path, log) -> str:
     return json.dumps([log.object_ref(path.parent), log.sensor, log.floor], sort_keys=True)
 
 
+STAGES = ("discrete", "continuous")
+"""``--stage`` choices: ``discrete`` runs masks -> single shot -> discrete; ``continuous`` adds the
+estimator-controller (estimation only) on top."""
+
+
 def estimate_files(paths, *, stage: str = "discrete", backend: str = "native", out: Path) -> dict:
     """Load, group by (object, sensor, floor), estimate, and write per-log results to ``out`` (JSON).
 
     Returns the written payload: ``logs`` (one entry per file: path, steps, per-stage relative-pose
-    estimates and, with ground truth, errors) and ``summary`` (mean errors per stage).
+    estimates (gripper frame) and, with ground truth, errors; for ``continuous`` also the estimated
+    friction parameters and the solver status) and ``summary`` (mean errors per stage).
     """
-    if stage != "discrete":
-        raise ValueError(f"stage: expected 'discrete', got {stage!r}")
+    if stage not in STAGES:
+        raise ValueError(f"stage: expected one of {STAGES}, got {stage!r}")
+    names = ("single_shot", "discrete") + (("continuous",) if stage == "continuous" else ())
     logs = [(Path(p), load(p)) for p in tqdm(paths, desc="load logs", unit="log")]
     groups: dict[str, list] = {}
     for path, log in logs:
@@ -39,8 +46,11 @@ def estimate_files(paths, *, stage: str = "discrete", backend: str = "native", o
         obj = first.object_model(first_path.parent)
         prep = prepare(obj, first.sensor_model(), first.floor_model())
         masks = [log_masks(log) for _, log in members]
-        estimates = estimate_discrete(prep, [log for _, log in members], backend=backend, masks=masks)
-        for (path, log), est in zip(members, estimates, strict=True):
+        member_logs = [log for _, log in members]
+        estimates = estimate_discrete(prep, member_logs, backend=backend, masks=masks)
+        continuous = estimate_continuous(prep, member_logs, masks=masks) if stage == "continuous" else None
+        for k, ((path, log), est) in enumerate(zip(members, estimates, strict=True)):
+            stages = {"single_shot": est.single_shot, "discrete": est.discrete}
             entry = {
                 "path": str(path),
                 "object": obj.name,
@@ -51,34 +61,41 @@ def estimate_files(paths, *, stage: str = "discrete", backend: str = "native", o
                 "discrete": est.discrete.tolist(),
                 "confidence": est.confidence.tolist(),
             }
+            if continuous is not None:
+                cont = continuous[k]
+                stages["continuous"] = cont.relative
+                entry["continuous"] = cont.relative.tolist()
+                entry["friction"] = {"ratio": float(cont.params[-1, 0]), "mu": float(cont.params[-1, 1])}
+                entry["solver"] = {
+                    "converged_share": float(cont.converged.mean()),
+                    "mean_iterations": float(cont.iterations.mean()),
+                    "final_cost_last": float(cont.final_cost[-1]),
+                    "seconds": cont.seconds,
+                }
             if log.has_ground_truth:
                 truth = np.asarray(relative(log.gripper_poses, log.object_poses))
                 entry["errors"] = {
-                    name: error_summary(getattr(est, name), truth, float(obj.l_obj), symmetries=obj.symmetries)
-                    for name in ("single_shot", "discrete")
+                    name: error_summary(X, truth, float(obj.l_obj), symmetries=obj.symmetries)
+                    for name, X in stages.items()
                 }
             entries.append(entry)
     with_gt = [e for e in entries if "errors" in e]
     summary = (
         {
             name: {k: float(np.mean([e["errors"][name][k] for e in with_gt])) for k in with_gt[0]["errors"][name]}
-            for name in ("single_shot", "discrete")
+            for name in names
         }
         if with_gt
         else {}
     )
     payload = {"stage": stage, "backend": backend, "logs": entries, "summary": summary}
     write_json(out, payload)
-    print(f"\n{'log':40s} {'object':10s} {'steps':>5s} {'single-shot':>12s} {'discrete':>9s}")
+    print(f"\n{'log':40s} {'object':10s} {'steps':>5s}" + "".join(f" {n:>12s}" for n in names))
     for e in entries:
         err = e.get("errors")
-        ss = f"{err['single_shot']['normalized_error']:.3f}" if err else "-"
-        dd = f"{err['discrete']['normalized_error']:.3f}" if err else "-"
-        print(f"{Path(e['path']).name:40s} {e['object']:10s} {e['steps']:5d} {ss:>12s} {dd:>9s}")
+        cols = "".join(f" {err[n]['normalized_error']:12.3f}" if err else f" {'-':>12s}" for n in names)
+        print(f"{Path(e['path']).name:40s} {e['object']:10s} {e['steps']:5d}{cols}")
     if summary:
-        print(
-            f"{'mean normalized error':57s} {summary['single_shot']['normalized_error']:12.3f} "
-            f"{summary['discrete']['normalized_error']:9.3f}"
-        )
+        print(f"{'mean normalized error':57s}" + "".join(f" {summary[n]['normalized_error']:12.3f}" for n in names))
     print(f"wrote {out}")
     return payload

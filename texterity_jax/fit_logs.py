@@ -19,16 +19,11 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
-from texterity_jax.friction import FitStatus, FrictionData, FrictionParams, fit_friction
+from texterity_jax.friction import DEFAULT_PRIOR, FitStatus, FrictionData, FrictionParams, fit_friction
 from texterity_jax.logs import LogError, load
 from texterity_jax.outputs import write_json
 
-__all__ = ["DEFAULT_PRIOR", "fit_files"]
-
-DEFAULT_PRIOR = FrictionParams(ratio=100.0, mu=0.5)
-"""Prior (and start point) when none is given: ``F_max/M_max = 100`` 1/m (mid-range for grasped objects
-of a few centimetres, see ``FrictionParams.ratio``), ``mu = 0.5``; with ``fit_friction``'s default
-``prior_log_std = 1`` it is weak (a factor e at one std)."""
+__all__ = ["fit_files"]
 
 
 def _load_for_fit(path: Path):

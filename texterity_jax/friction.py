@@ -85,6 +85,7 @@ from texterity_jax.geometry import Floor, to_se2, to_xyt, transform_points
 __all__ = [
     "Mode",
     "FrictionParams",
+    "DEFAULT_PRIOR",
     "StepResult",
     "Rollout",
     "FrictionData",
@@ -143,6 +144,12 @@ class FrictionParams:
     def to_log(self) -> jax.Array:
         """``(2,)`` ``[log ratio, log mu]``."""
         return jnp.log(jnp.stack([jnp.asarray(self.ratio), jnp.asarray(self.mu)]))
+
+
+DEFAULT_PRIOR = FrictionParams(ratio=100.0, mu=0.5)
+"""Prior (and start point) on ``V`` when none is given, for the estimator and for fitting:
+``F_max/M_max = 100`` 1/m (mid-range for grasped objects of a few centimetres, see
+``FrictionParams.ratio``), ``mu = 0.5``; priors need not be accurate (paper Sec. III)."""
 
 
 class StepResult(NamedTuple):

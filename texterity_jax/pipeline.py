@@ -1,4 +1,4 @@
-"""Offline estimation on logs: masks -> single shot -> discrete MAP (-> continuous, see ``estimator``).
+"""Offline estimation on logs: masks -> single shot -> discrete MAP -> continuous (``estimator``).
 
 ``prepare`` builds, once per (object, sensor, floor), everything the stages share: the PoseGrid, the
 single-shot model with its temperature calibrated on simulated frames, and the discrete model. The
@@ -15,15 +15,27 @@ import jax.numpy as jnp
 import numpy as np
 
 from texterity_jax.discrete import DiscreteConfig, DiscreteModel, decode_batch
+from texterity_jax.estimator import EstimatorController, Goal
+from texterity_jax.friction import DEFAULT_PRIOR, FrictionParams
 from texterity_jax.geometry import Floor
 from texterity_jax.grid import PoseGrid
 from texterity_jax.logs import Log
 from texterity_jax.objects import ObjectModel
 from texterity_jax.single_shot import SingleShotModel, calibrate_temperature, log_likelihood, simulate_observations
+from texterity_jax.solver import Status
 from texterity_jax.tactile.reconstruct import reconstruct_mask
 from texterity_jax.tactile.sensor import SensorModel
 
-__all__ = ["Prepared", "prepare", "log_masks", "DiscreteEstimate", "estimate_discrete", "pad_logs"]
+__all__ = [
+    "Prepared",
+    "prepare",
+    "log_masks",
+    "DiscreteEstimate",
+    "estimate_discrete",
+    "ContinuousEstimate",
+    "estimate_continuous",
+    "pad_logs",
+]
 
 
 class Prepared(NamedTuple):
@@ -141,3 +153,86 @@ def estimate_discrete(
         DiscreteEstimate(poses[np.argmax(e, axis=1)], poses[path], path, conf, score, sec)
         for e, (path, conf, score, sec) in zip(evidence, results, strict=True)
     ]
+
+
+class ContinuousEstimate(NamedTuple):
+    """Per-log result of the continuous stage (relative poses ``X = g^-1 o`` in the gripper frame).
+
+    relative: ``(T, 3)`` the estimator's current relative pose after each step (filtered, as online).
+    object: ``(T, 3)`` estimated object pose in W. contact: ``(T, 2)`` estimated contact point in W.
+    params: ``(T, 2)`` estimated ``[F_max/M_max, mu]``. iterations / converged: ``(T,)`` per solve.
+    final_cost: ``(T,)`` the solves' final costs. seconds: wall time of this log's share of the batch.
+    """
+
+    relative: np.ndarray
+    object: np.ndarray
+    contact: np.ndarray
+    params: np.ndarray
+    iterations: np.ndarray
+    converged: np.ndarray
+    final_cost: np.ndarray
+    seconds: float
+
+
+def estimate_continuous(
+    prep: Prepared, logs: list[Log], prior: FrictionParams | None = None, masks=None, config=None
+) -> list[ContinuousEstimate]:
+    """The full pipeline's last stage on several logs at once: the estimator-controller run online over
+    each log with every goal off (estimation only), the discrete filter inside it, one ``lax.scan`` per
+    log, ``vmap`` over logs (padded steps leave the state unchanged).
+
+    Args:
+        prep: the shared models (same object, sensor and floor as the logs).
+        logs: the logs.
+        prior: prior on the friction parameters (default ``friction.DEFAULT_PRIOR``).
+        masks: optional precomputed ``log_masks`` per log.
+        config: optional ``EstimatorConfig``.
+    """
+    if not logs:
+        raise ValueError("estimate_continuous: no logs given")
+    masks = [log_masks(log) for log in logs] if masks is None else masks
+    evidence = [np.asarray(log_likelihood(prep.single_shot, jnp.asarray(m))) for m in masks]
+    ctrl = EstimatorController.create(
+        prep.discrete, prep.obj.hull, prep.floor, DEFAULT_PRIOR if prior is None else prior, config
+    )
+    ev, valid = pad_logs(evidence)
+    gp, _ = pad_logs([np.asarray(log.gripper_poses, np.float32) for log in logs])
+    t0 = time.perf_counter()
+    out = _run_estimator(ctrl, Goal.create(), jnp.asarray(gp), jnp.asarray(ev), jnp.asarray(valid))
+    out = jax.block_until_ready(out)
+    per = (time.perf_counter() - t0) / len(logs)
+    relative, obj, contact, params, status = jax.tree.map(np.asarray, out)
+    results = []
+    for b, e in enumerate(evidence):
+        n = len(e)
+        results.append(
+            ContinuousEstimate(
+                relative=relative[b, :n],
+                object=obj[b, :n],
+                contact=contact[b, :n],
+                params=params[b, :n],
+                iterations=status.iterations[b, :n],
+                converged=status.status[b, :n] == Status.CONVERGED,
+                final_cost=status.final_cost[b, :n],
+                seconds=per,
+            )
+        )
+    return results
+
+
+@jax.jit
+def _run_estimator(ctrl, goal, gripper_poses, evidence, valid):
+    """``(B, T, 3)``, ``(B, T, S)``, ``(B, T)`` -> per-step estimates of every log (see above)."""
+
+    def one(g_log, e_log, ok_log):
+        def body(state, xs):
+            g, e, ok = xs
+            new, est = ctrl.step(state, g, e, goal)
+            state = jax.tree.map(lambda n, o: jnp.where(ok, n, o), new, state)
+            params = jnp.stack([est.params.ratio, est.params.mu])
+            return state, (est.relative, est.object, est.contact, params, est.status)
+
+        _, out = jax.lax.scan(body, ctrl.empty_state(), (g_log, e_log, ok_log))
+        return out
+
+    return jax.vmap(one)(gripper_poses, evidence, valid)
