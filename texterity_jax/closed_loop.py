@@ -9,6 +9,7 @@ the evidence. The whole episode is one ``lax.scan``: jit it, vmap it over episod
 
 from __future__ import annotations
 
+import functools
 from typing import NamedTuple
 
 import jax
@@ -19,12 +20,22 @@ from texterity_jax.estimator import EstimatorController, Goal
 from texterity_jax.friction import FrictionParams
 from texterity_jax.friction import step as plant_step
 from texterity_jax.geometry import Floor, between, compose, lowest_point, relative, to_se2, to_xyt, wrap_angle
+from texterity_jax.metrics import error_summary
 from texterity_jax.objects import ObjectModel
 from texterity_jax.single_shot import SingleShotModel, log_likelihood
 from texterity_jax.solver import SolveStatus
 from texterity_jax.tactile.sensor import SensorModel, render_mask
 
-__all__ = ["PlantNoise", "Episode", "resting_start", "run_episode", "goal_reached"]
+__all__ = [
+    "PlantNoise",
+    "Episode",
+    "resting_start",
+    "run_episode",
+    "run_batch",
+    "perturbed_params",
+    "goal_reached",
+    "episode_summary",
+]
 
 
 class PlantNoise(NamedTuple):
@@ -40,7 +51,8 @@ class Episode(NamedTuple):
     gripper / object / contact: true states ``(T, 3) / (T, 3) / (T, 2)``; estimate: ``(T, 3)`` continuous
     relative-pose estimate; discrete: ``(T, 3)`` discrete-filter MAP; single_shot: ``(T, 3)`` single-shot
     MAP; estimate_object: ``(T, 3)`` estimated object pose in W; params: ``(T, 2)`` estimated
-    ``[F_max/M_max, mu]``; status: the solves' statuses (``(T,)`` leaves).
+    ``[F_max/M_max, mu]``; status / plan_status: the estimation and planning solves' statuses (``(T,)``
+    leaves).
     """
 
     gripper: jax.Array
@@ -52,6 +64,7 @@ class Episode(NamedTuple):
     estimate_object: jax.Array
     params: jax.Array
     status: SolveStatus
+    plan_status: SolveStatus
 
 
 def resting_start(obj: ObjectModel, floor: Floor, gripper_pose: jax.Array, X: jax.Array):
@@ -117,6 +130,7 @@ def run_episode(
             est.object,
             jnp.stack([est.params.ratio, est.params.mu]),
             est.status,
+            est.plan_status,
         )
         g_cmd = _limit(g, est.plan[0], max_trn, max_rot)
         res = plant_step(g, o, c, g_cmd, plant, obj.hull, floor)
@@ -130,12 +144,74 @@ def goal_reached(
     ep: Episode, goal: Goal, floor: Floor, tol_trn: float = 2e-3, tol_rot: float = float(np.deg2rad(3.0))
 ) -> dict:
     """Success test on the final true state: relative pose within 2 mm / 3 deg of the goal (on the goal's
-    active components), world angle within 3 deg and contact within 2 mm where the goal has them."""
+    active components: position offset ``[dx, dy]`` in the goal pose's frame, angle offset), world angle
+    within 3 deg and contact within 2 mm along the floor where the goal has them. Returns the flag and
+    the errors (m, rad; 0 for components the goal does not have)."""
     X = relative(ep.gripper[-1], ep.object[-1])
-    d = between(goal.relative, X)
+    d = relative(goal.relative, X)  # the final relative pose in the goal's frame
     trn = jnp.linalg.norm(d[:2] * goal.relative_mask[:2])
     rot = jnp.abs(d[2]) * goal.relative_mask[2]
     ori = jnp.abs(wrap_angle(ep.object[-1, 2] - goal.orientation)) * goal.use_orientation
     con = jnp.abs(floor.tangent() @ (ep.contact[-1] - goal.contact)) * goal.use_contact
     ok = (trn <= tol_trn) & (rot <= tol_rot) & (ori <= tol_rot) & (con <= tol_trn)
     return {"success": ok, "relative_trn": trn, "relative_rot": rot, "orientation": ori, "contact": con}
+
+
+def episode_summary(ep: Episode, goal: Goal, obj: ObjectModel, floor: Floor) -> dict:
+    """Host-side record of one (unbatched) episode: success and final errors of :func:`goal_reached`
+    (mm, deg), the mean normalized error of the continuous, discrete and single-shot relative-pose
+    estimates against the truth (nearest symmetric twin, ``metrics.error_summary``), the final
+    continuous-estimate error, and the solver's statuses (counts per ``solver.Status`` code)."""
+    truth = relative(ep.gripper, ep.object)
+    reached = goal_reached(ep, goal, floor)
+    l_obj = float(obj.l_obj)
+    errors = {
+        name: error_summary(est, truth, l_obj, symmetries=obj.symmetries)
+        for name, est in (("continuous", ep.estimate), ("discrete", ep.discrete), ("single_shot", ep.single_shot))
+    }
+    final = error_summary(ep.estimate[-1:], truth[-1:], l_obj, symmetries=obj.symmetries)
+    codes = np.asarray(ep.status.status)
+    return {
+        "success": bool(reached["success"]),
+        "final_relative_trn_mm": 1e3 * float(reached["relative_trn"]),
+        "final_relative_rot_deg": float(np.rad2deg(reached["relative_rot"])),
+        "final_orientation_deg": float(np.rad2deg(reached["orientation"])),
+        "final_contact_mm": 1e3 * float(reached["contact"]),
+        "errors": errors,
+        "final_estimate_error": final,
+        "steps": int(codes.shape[0]),
+        "solver_status_counts": {str(c): int((codes == c).sum()) for c in range(3)},
+        "finite": bool(np.all(np.isfinite(np.asarray(ep.estimate)))),
+    }
+
+
+@functools.partial(jax.jit, static_argnames=("steps",))
+def run_batch(
+    ctrl: EstimatorController,
+    single_shot: SingleShotModel,
+    sensor: SensorModel,
+    obj: ObjectModel,
+    plants: FrictionParams,
+    goals: Goal,
+    g0s: jax.Array,
+    X0s: jax.Array,
+    steps: int,
+    keys: jax.Array,
+    noise: PlantNoise = PlantNoise(),  # noqa: B008 - immutable
+    max_trn: float = 1e-3,
+    max_rot: float = 0.035,
+) -> Episode:
+    """:func:`run_episode` vmapped over ``B`` episodes of one object: ``plants`` and ``goals`` with
+    ``(B, ...)`` leaves, ``g0s`` / ``X0s`` ``(B, 3)``, ``keys`` ``(B, 2)``; returns ``(B, T, ...)`` leaves.
+    One compilation per (object, sensor, grid, ``B``, ``steps``)."""
+    one = lambda p, goal, g0, X0, k: run_episode(  # noqa: E731
+        ctrl, single_shot, sensor, obj, p, goal, g0, X0, steps, k, noise, max_trn, max_rot
+    )
+    return jax.vmap(one)(plants, goals, g0s, X0s, keys)
+
+
+def perturbed_params(prior: FrictionParams, key: jax.Array, spread: float = 0.3) -> FrictionParams:
+    """Plant parameters off the prior: each of ``ratio`` and ``mu`` times an independent factor drawn
+    uniformly in ``[1 - spread, 1 + spread]`` (scalar leaves; vmap the key for a batch)."""
+    f = jax.random.uniform(key, (2,), minval=1.0 - spread, maxval=1.0 + spread)
+    return FrictionParams(ratio=prior.ratio * f[0], mu=prior.mu * f[1])

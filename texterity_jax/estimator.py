@@ -17,6 +17,11 @@ marginalised and stays one factor of every window);
 every consecutive pair carries F_fric, F_cc and every slot F_oc; future pairs carry F_motion and the
 F_cm hinge; the last slot carries the switchable goals F_goal,go / F_goal,o / F_goal,c.
 
+Each step solves the window in two phases of one LM loop (``solver.solve_two_phase``): first with the goal
+factors off, which gives the estimate (the past slots and ``v``, unbiased by the goal), then with them on and
+only the future slots free, which gives the plan conditioned on that estimate. (One joint solve lets a
+goal that the plan cannot reach within the horizon pull the estimate toward the goal.)
+
 References: TEXterity Sec. III-C; Kim et al., "Simultaneous tactile estimation and control of extrinsic
 contact" (2023) for F_cc, F_oc, F_gp, F_motion.
 """
@@ -36,7 +41,7 @@ from texterity_jax.discrete.viterbi import FilterState
 from texterity_jax.discrete.viterbi import filter_step as discrete_step
 from texterity_jax.discrete.viterbi import init as discrete_init
 from texterity_jax.friction import FrictionParams
-from texterity_jax.geometry import Floor, between, compose, lowest_point, relative
+from texterity_jax.geometry import Floor, between, compose, lowest_point, relative, wrap_angle
 from texterity_jax.solver import (
     DensePrior,
     FactorGroup,
@@ -47,6 +52,7 @@ from texterity_jax.solver import (
     Values,
     marginalize_linearized,
     solve_and_linearize,
+    solve_two_phase,
     touching,
 )
 
@@ -71,22 +77,26 @@ class EstimatorConfig:
         past: measured steps in the window (the current one included).
         future: planned steps.
         discrete_every: the discrete MAP enters the tactile factor every this many steps.
+        refine_map: the tactile factor takes the MAP refined below the cell size (the message-weighted mean
+            of its neighbourhood, :meth:`EstimatorController._refined_map`) instead of the cell centre.
         lm: solver settings.
     """
 
     past: jdc.Static[int] = 20
     future: jdc.Static[int] = 10
     discrete_every: jdc.Static[int] = 1
+    refine_map: jdc.Static[bool] = True
     sigma_gp: jax.Array = jdc.field(default_factory=lambda: jnp.array([2e-4, 2e-4, 2e-3]))
     sigma_tac: jax.Array = jdc.field(default_factory=lambda: jnp.array([2.5e-3, 2.5e-3, 0.08]))
     tac_loss_scale: jax.Array | float = 2.0
     sigma_fric: jax.Array = jdc.field(default_factory=lambda: jnp.array([3e-4, 3e-4, 6e-3]))
+    sigma_fric_plan: jax.Array = jdc.field(default_factory=lambda: jnp.array([3e-4, 3e-4, 6e-3]))
     sigma_oc: jax.Array | float = 2e-4
     sigma_cc: jax.Array | float = 2e-4
     sigma_cp: jax.Array | float = 1e-3
     sigma_vp: jax.Array = jdc.field(default_factory=lambda: jnp.array([0.5, 0.5]))
     sigma_motion: jax.Array = jdc.field(default_factory=lambda: jnp.array([2e-3, 2e-3, 0.03]))
-    cm_epsilon: jax.Array | float = 2e-4
+    cm_epsilon: jax.Array | float = 3e-5
     sigma_cm: jax.Array | float = 2e-4
     sigma_goal_relative: jax.Array = jdc.field(default_factory=lambda: jnp.array([5e-4, 5e-4, 5e-3]))
     sigma_goal_orientation: jax.Array | float = 5e-3
@@ -149,7 +159,7 @@ class EstimatorState(NamedTuple):
     count: jax.Array
     """int32 steps absorbed."""
     status: SolveStatus
-    """the last solve's status."""
+    """the last estimation solve's status."""
     marginal: Linearization
     """normal equations ``(D,)``, ``(D, D)`` of the factors touching slot 0 at ``values``, from the last
     solve's final linearisation: the next slide marginalises slot 0 from them without linearising again."""
@@ -160,7 +170,8 @@ class Estimate(NamedTuple):
 
     gripper, object: ``(3,)``; relative: ``(3,)`` ``X = g^-1 o``; contact: ``(2,)``; params: the estimated
     friction parameters; plan: ``(future, 3)`` planned gripper poses ``t+1 ..``; discrete: ``(3,)`` the
-    discrete filter's current MAP relative pose; status: the solve.
+    discrete filter's current MAP relative pose; status: the estimation solve; plan_status: the planning
+    solve (future slots only, conditioned on the estimate).
     """
 
     gripper: jax.Array
@@ -171,6 +182,7 @@ class Estimate(NamedTuple):
     plan: jax.Array
     discrete: jax.Array
     status: SolveStatus
+    plan_status: SolveStatus
 
 
 def tie(g: jax.Array, o: jax.Array, c: jax.Array, g_next: jax.Array, o_next: jax.Array, c_next: jax.Array):
@@ -265,7 +277,7 @@ class EstimatorController:
                     ("v", jnp.zeros(N - 1, jnp.int32)),
                 ],
                 (hull_p, floor_p),
-                cfg.sigma_fric,
+                jnp.where((pairs < P)[:, None], cfg.sigma_fric, cfg.sigma_fric_plan),
                 active=filled_all[:-1] * filled_all[1:],
             ),
             FactorGroup.create(
@@ -332,9 +344,27 @@ class EstimatorController:
 
     # ------------------------------------------------------------------ online
     def _map(self, fstate: FilterState) -> tuple[jax.Array, jax.Array]:
+        """The filter's MAP cell pose ``(3,)`` and its confidence (the MAP's share of the message)."""
         best = jnp.argmax(fstate.log_msg)
         confidence = 1.0 / jnp.sum(jnp.exp(fstate.log_msg - fstate.log_msg[best]))
         return self.discrete.poses[best], confidence
+
+    def _refined_map(self, fstate: FilterState) -> jax.Array:
+        """``(3,)`` sub-cell tactile measurement: the MAP cell moved to the mean of its one-step neighbourhood
+        (``DiscreteModel.successors``, the MAP included, duplicates of the padding counted once) weighted
+        by ``softmax(log_msg)``; angles are averaged as offsets from the MAP's. With
+        ``EstimatorConfig.refine_map`` off: the MAP cell itself."""
+        best = jnp.argmax(fstate.log_msg)
+        X_best = self.discrete.poses[best]
+        if not self.config.refine_map:
+            return X_best
+        nbrs = self.discrete.successors[best]
+        first = ~jnp.any(jnp.tril(nbrs[:, None] == nbrs[None, :], k=-1), axis=1)
+        logits = jnp.where(first, fstate.log_msg[nbrs], -jnp.inf)
+        w = jax.nn.softmax(logits)
+        X = self.discrete.poses[nbrs]
+        offset = jnp.concatenate([X[:, :2] - X_best[:2], wrap_angle(X[:, 2:] - X_best[2])], axis=1)
+        return X_best + w @ offset
 
     def empty_state(self) -> EstimatorState:
         """The state before the first measurement (``count == 0``): :meth:`step` then starts the episode."""
@@ -367,17 +397,34 @@ class EstimatorController:
             marginal=Linearization(jnp.float32(0), jnp.zeros(D), jnp.zeros((D, D))),
         )
 
-    def init(self, gripper_pose: jax.Array, evidence: jax.Array, goal: Goal) -> tuple[EstimatorState, Estimate]:
+    def init(
+        self, gripper_pose: jax.Array, evidence: jax.Array, goal: Goal, plan: bool = True
+    ) -> tuple[EstimatorState, Estimate]:
         """Start an episode from the first measurement: gripper pose ``(3,)`` and evidence ``(S,)``."""
-        return self.step(self.empty_state(), gripper_pose, evidence, goal)
+        return self.step(self.empty_state(), gripper_pose, evidence, goal, plan)
 
-    def _solve(self, s: EstimatorState, goal: Goal) -> tuple[EstimatorState, Estimate]:
-        problem = self._problem(s, goal, s.prior)
-        values, status, marginal = solve_and_linearize(
-            problem, s.values, self.config.lm, touching(problem, _DROP_SLOTS)
-        )
+    def _solve(self, s: EstimatorState, goal: Goal, plan: bool) -> tuple[EstimatorState, Estimate]:
+        """Estimate, then plan (``solver.solve_two_phase``, one loop): the window is solved with the goal
+        factors off (the estimate, its status and the linearisation for the next marginalisation), then
+        again with them on and only the future slots free (the plan, conditioned on the estimate).
+        Solving both at once would let a goal the plan cannot reach pull the estimate toward it.
+        ``plan=False`` skips the second phase (pure estimation: the plan is then the goal-free future and
+        ``plan_status`` the estimation's)."""
+        cfg = self.config
+        P, N = cfg.past, cfg.past + cfg.future
+        no_goal = jax.tree.map(jnp.zeros_like, goal)
+        problem = self._problem(s, no_goal, s.prior)
+        select = touching(problem, _DROP_SLOTS)
+        if plan:
+            free = np.zeros(s.values.tangent_dim, bool)
+            free[s.values.slot_indices([(name, i) for name in ("g", "o", "c") for i in range(P, N)])] = True
+            values, status, plan_status, marginal = solve_two_phase(
+                problem, self._problem(s, goal, s.prior), s.values, jnp.asarray(free), cfg.lm, select
+            )
+        else:
+            values, status, marginal = solve_and_linearize(problem, s.values, cfg.lm, select)
+            plan_status = status
         s = s._replace(values=values, status=status, marginal=marginal)
-        P = self.config.past
         g, o = values["g"][P - 1], values["o"][P - 1]
         X_disc, _ = self._map(s.discrete)
         est = Estimate(
@@ -389,13 +436,17 @@ class EstimatorController:
             plan=values["g"][P:],
             discrete=X_disc,
             status=status,
+            plan_status=plan_status,
         )
         return s, est
 
     def step(
-        self, s: EstimatorState, gripper_pose: jax.Array, evidence: jax.Array, goal: Goal
+        self, s: EstimatorState, gripper_pose: jax.Array, evidence: jax.Array, goal: Goal, plan: bool = True
     ) -> tuple[EstimatorState, Estimate]:
-        """Absorb one measurement (gripper pose ``(3,)`` in W, evidence ``(S,)``), slide, re-solve."""
+        """Absorb one measurement (gripper pose ``(3,)`` in W, evidence ``(S,)``), slide, re-solve.
+
+        ``plan`` (static): also solve for the plan toward ``goal``; ``False`` for pure estimation (half the
+        solver work, e.g. offline smoothing of logs with the goal off)."""
         cfg = self.config
         P = cfg.past
         full = s.filled[0]
@@ -411,7 +462,8 @@ class EstimatorController:
             discrete_init(self.discrete, evidence, gripper_pose),
             discrete_step(self.discrete, s.discrete, evidence, gripper_pose),
         )
-        X_map, conf = self._map(fstate)
+        _, conf = self._map(fstate)
+        X_map = self._refined_map(fstate)
         v = s.values
         o_new = compose(gripper_pose, X_map)
         c_new = lowest_point(o_new, self.hull, self.floor)[1]
@@ -433,4 +485,4 @@ class EstimatorController:
             status=s.status,
             marginal=s.marginal,
         )
-        return self._solve(s, goal)
+        return self._solve(s, goal, plan)

@@ -1,0 +1,138 @@
+"""Closed loop on the friction-model plant: the 18 goal configurations of ``texterity_jax.goals`` x seeds.
+
+Per seed the plant's friction parameters are off the estimator's prior by up to 30 % (each of
+``F_max/M_max`` and ``mu`` times a factor drawn in [0.7, 1.3]) and the measurement noise differs. The
+episodes of one object run as one vmapped, jitted batch (one compilation per object). Success: the final
+true relative pose within 2 mm / 3 deg of the goal (and world angle within 3 deg, contact within 2 mm
+where the goal has them). Estimation: mean normalized error of the continuous, discrete and single-shot
+estimates over each episode (paper: 0.10 / 0.20 / 1.52).
+
+    python -m benchmarks.closed_loop [--quick] [--seeds N] [--steps T] [--objects NAME ...] [--jobs J]
+"""
+
+from __future__ import annotations
+
+import argparse
+import multiprocessing
+import time
+from concurrent.futures import ProcessPoolExecutor
+
+import jax
+import numpy as np
+from tqdm import tqdm
+
+from benchmarks.common import write_result
+from texterity_jax.closed_loop import episode_summary
+from texterity_jax.geometry import Floor
+from texterity_jax.goals import GOALS, PRIOR, GoalConfig, run_goals
+from texterity_jax.objects import BUILTIN_OBJECTS, ObjectModel
+from texterity_jax.pipeline import prepare
+from texterity_jax.tactile.sensor import SensorModel
+
+PAPER = {"continuous": 0.10, "discrete": 0.20, "single_shot": 1.52}
+
+
+def evaluate_object(
+    name: str, configs: list[tuple[int, GoalConfig]], seeds: int, steps: int, key: jax.Array
+) -> tuple[list[dict], dict]:
+    """Run every (goal, seed) episode of one object as one batch; returns per-episode rows and timings."""
+    obj, sensor, floor = ObjectModel.builtin(name), SensorModel.create(), Floor()
+    t0 = time.perf_counter()
+    k_prep, k_run = jax.random.split(key)
+    prep = prepare(obj, sensor, floor, key=k_prep)
+    prepare_s = time.perf_counter() - t0
+    run = run_goals(prep, PRIOR, [gc for _, gc in configs], seeds, steps, k_run, timed=True)
+    index = {gc: i for i, gc in configs}
+    rows = []
+    for b, (gc, seed) in enumerate(run.cases):
+        ep = jax.tree.map(lambda a, b=b: a[b], run.episodes)
+        row = {"goal_index": index[gc], "goal": gc.name, "object": name, "category": gc.category.value, "seed": seed}
+        row["plant"] = {"ratio": float(run.plants.ratio[b]), "mu": float(run.plants.mu[b])}
+        row.update(episode_summary(ep, run.goals[b], obj, floor))
+        row["time_s"] = run.run_s / len(run.cases)
+        rows.append(row)
+    timing = {"prepare_s": prepare_s, "compile_s": run.compile_s, "run_s": run.run_s, "episodes": len(run.cases)}
+    return rows, timing
+
+
+def _object_job(job: tuple[str, int, int, int]) -> tuple[list[dict], dict]:
+    name, seeds, steps, seed = job
+    configs = [(i, gc) for i, gc in enumerate(GOALS) if gc.object == name]
+    key = jax.random.fold_in(jax.random.PRNGKey(seed), BUILTIN_OBJECTS.index(name))
+    return evaluate_object(name, configs, seeds, steps, key)
+
+
+def _overall(rows: list[dict]) -> dict:
+    mean = lambda key, stage: float(np.mean([r["errors"][stage][key] for r in rows]))  # noqa: E731
+    return {
+        "episodes": len(rows),
+        "success_rate": float(np.mean([r["success"] for r in rows])),
+        "normalized_error": {s: mean("normalized_error", s) for s in PAPER},
+        "translation_error_mm": {s: mean("translation_error_mm", s) for s in PAPER},
+        "rotation_error_deg": {s: mean("rotation_error_deg", s) for s in PAPER},
+        "final_relative_trn_mm": float(np.mean([r["final_relative_trn_mm"] for r in rows])),
+        "final_relative_rot_deg": float(np.mean([r["final_relative_rot_deg"] for r in rows])),
+        "non_finite_episodes": int(sum(not r["finite"] for r in rows)),
+    }
+
+
+def print_table(rows: list[dict]) -> None:
+    """One line per goal (seeds aggregated), then per category and overall."""
+    head = f"{'#':>2s} {'goal':46s} {'succ':>5s} {'trn mm':>7s} {'rot deg':>7s} {'cont':>6s} {'disc':>6s} {'ss':>6s}"
+    print("\n" + head)
+    for i in sorted({r["goal_index"] for r in rows}):
+        rs = [r for r in rows if r["goal_index"] == i]
+        err = lambda s, rs=rs: np.mean([r["errors"][s]["normalized_error"] for r in rs])  # noqa: E731
+        print(
+            f"{i:2d} {rs[0]['goal']:46s} {sum(r['success'] for r in rs):2d}/{len(rs):<2d} "
+            f"{np.mean([r['final_relative_trn_mm'] for r in rs]):7.2f} "
+            f"{np.mean([r['final_relative_rot_deg'] for r in rs]):7.2f} "
+            f"{err('continuous'):6.3f} {err('discrete'):6.3f} {err('single_shot'):6.3f}"
+        )
+    for cat in sorted({r["category"] for r in rows}):
+        o = _overall([r for r in rows if r["category"] == cat])
+        print(f"   {cat:46s} {o['success_rate']:5.0%} {'':15s} {o['normalized_error']['continuous']:6.3f}")
+    o = _overall(rows)
+    ne = o["normalized_error"]
+    print(
+        f"   {'overall':46s} {o['success_rate']:5.0%} {'':15s} {ne['continuous']:6.3f} {ne['discrete']:6.3f} "
+        f"{ne['single_shot']:6.3f}   (paper {PAPER['continuous']} / {PAPER['discrete']} / {PAPER['single_shot']})"
+    )
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__)
+    parser.add_argument("--quick", action="store_true", help="1 seed, 40 steps")
+    parser.add_argument("--seeds", type=int, default=None)
+    parser.add_argument("--steps", type=int, default=None)
+    parser.add_argument("--objects", nargs="*", default=list(BUILTIN_OBJECTS))
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--jobs", type=int, default=1, help="objects run in parallel processes (default 1)")
+    args = parser.parse_args()
+    seeds = args.seeds or (1 if args.quick else 3)
+    steps = args.steps or (40 if args.quick else 80)
+    jobs = [(name, seeds, steps, args.seed) for name in args.objects]
+    if args.jobs > 1:
+        with ProcessPoolExecutor(args.jobs, mp_context=multiprocessing.get_context("spawn")) as pool:
+            results = list(tqdm(pool.map(_object_job, jobs), total=len(jobs), desc="objects"))
+    else:
+        results = [_object_job(job) for job in tqdm(jobs, desc="objects")]
+    rows = [row for obj_rows, _ in results for row in obj_rows]
+    timings = {name: timing for (name, *_), (_, timing) in zip(jobs, results, strict=True)}
+    print_table(rows)
+    write_result(
+        "closed_loop",
+        {
+            "seeds": seeds,
+            "steps": steps,
+            "prior": {"ratio": float(PRIOR.ratio), "mu": float(PRIOR.mu)},
+            "plant_spread": 0.3,
+            "overall": _overall(rows),
+            "timings": timings,
+            "episodes": rows,
+        },
+    )
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,130 @@
+"""Closed loop on the friction-model plant: the success test, one noise-free episode, the CLI.
+
+The episode tests share one compiled batch (aux, one episode, 30 steps, default estimator config); the
+CLI test reuses that compilation (same object, batch size and step count).
+"""
+
+import json
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from texterity_jax.cli import main
+from texterity_jax.closed_loop import Episode, PlantNoise, goal_reached
+from texterity_jax.estimator import Goal
+from texterity_jax.geometry import Floor, compose, relative
+from texterity_jax.goals import GOALS, PRIOR, Category, GoalConfig, run_goals, select
+from texterity_jax.objects import ObjectModel
+from texterity_jax.pipeline import prepare
+from texterity_jax.solver import SolveStatus, Status
+from texterity_jax.tactile.sensor import SensorModel, render_mask
+
+STEPS = 30
+SIMPLE = GoalConfig("aux", Category.RELATIVE_ORIENTATION, (0.0, -0.006, np.pi / 2 + 0.3), turn=np.deg2rad(-8))
+
+
+def _episode(g_last, o_last, c_last) -> Episode:
+    """A two-step episode whose last true state is given (the estimates do not matter here)."""
+    z3, z2 = jnp.zeros((2, 3)), jnp.zeros((2, 2))
+    zs = SolveStatus(*(jnp.zeros(2, t) for t in (jnp.int32, jnp.int32, float, float, float, float)))
+    g = z3.at[1].set(jnp.asarray(g_last, jnp.float32))
+    o = z3.at[1].set(jnp.asarray(o_last, jnp.float32))
+    c = z2.at[1].set(jnp.asarray(c_last, jnp.float32))
+    return Episode(g, o, c, z3, z3, z3, z3, z2, zs, zs)
+
+
+def test_goal_reached_matches_a_hand_computation():
+    floor = Floor()
+    X_goal = np.array([0.002, -0.005, 1.6])
+    goal = Goal.create(relative=X_goal, relative_mask=(1.0, 1.0, 1.0), orientation=1.75, contact=[0.003, 0.0])
+    g = np.array([0.01, 0.02, 0.1])
+    # the final object 1.2 / 1.1 mm (in the goal pose's frame) and 2 deg off the goal grasp
+    off = np.array([0.0012, 0.0011, np.deg2rad(2.0)])
+    c, s = np.cos(X_goal[2]), np.sin(X_goal[2])
+    X = np.array([X_goal[0] + c * off[0] - s * off[1], X_goal[1] + s * off[0] + c * off[1], X_goal[2] + off[2]])
+    o = np.asarray(compose(jnp.asarray(g, jnp.float32), jnp.asarray(X, jnp.float32)))
+    contact = np.array([0.0045, 0.0])
+    res = goal_reached(_episode(g, o, contact), goal, floor)
+    np.testing.assert_allclose(float(res["relative_trn"]), np.hypot(0.0012, 0.0011), rtol=1e-3)
+    np.testing.assert_allclose(float(res["relative_rot"]), np.deg2rad(2.0), rtol=1e-3)
+    np.testing.assert_allclose(float(res["orientation"]), abs(g[2] + X[2] - 1.75), atol=1e-5)
+    np.testing.assert_allclose(float(res["contact"]), 0.0015, atol=1e-6)
+    assert bool(res["success"])  # 1.63 mm, 2 deg, 2.9 deg in W, 1.5 mm along the floor
+    # 2.5 mm off along the floor: the contact test alone fails it
+    assert not bool(goal_reached(_episode(g, o, [0.0055, 0.0]), goal, floor)["success"])
+    # a relative goal on the angle only ignores the 1.6 mm offset, and 4 deg fails it
+    angle_only = Goal.create(relative=X_goal, relative_mask=(0.0, 0.0, 1.0))
+    res = goal_reached(_episode(g, o, contact), angle_only, floor)
+    assert float(res["relative_trn"]) == 0.0 and bool(res["success"])
+    o4 = np.asarray(compose(jnp.asarray(g, jnp.float32), jnp.asarray(X + [0, 0, np.deg2rad(2.0)], jnp.float32)))
+    assert not bool(goal_reached(_episode(g, o4, contact), angle_only, floor)["success"])
+
+
+def test_goal_set_covers_the_four_categories_and_every_object():
+    assert len(GOALS) == 18
+    assert {g.category for g in GOALS} == set(Category)
+    assert {g.object for g in GOALS} == {"aux", "pin", "stud", "usb", "allen_key"}
+    sensor, floor = SensorModel.create(), Floor()
+    for gc in GOALS:  # every start grasp touches the pad and its goal is a different grasp
+        obj = ObjectModel.builtin(gc.object)
+        assert bool(render_mask(sensor, obj, jnp.asarray(gc.start, jnp.float32)).any()), gc.name
+        goal = gc.goal(obj, floor)
+        assert abs(float(goal.relative[2]) - gc.start[2]) > np.deg2rad(5), gc.name
+    assert select("3") == (GOALS[3],)
+    assert len(select("sliding_contact")) == 4
+    with pytest.raises(ValueError, match="expected an index"):
+        select("juggling")
+
+
+@pytest.fixture(scope="module")
+def exact_run():
+    """Noise-free measurements and the plant's parameters equal to the estimator's prior."""
+    obj, sensor, floor = ObjectModel.builtin("aux"), SensorModel.create(), Floor()
+    prep = prepare(obj, sensor, floor, key=jax.random.PRNGKey(0))
+    noise = PlantNoise(gripper=jnp.zeros(3), flip=0.0)
+    run = run_goals(prep, PRIOR, [SIMPLE], 1, STEPS, jax.random.PRNGKey(1), noise=noise, spread=0.0)
+    return obj, floor, run, jax.tree.map(lambda a: a[0], run.episodes)
+
+
+def test_exact_episode_reaches_its_goal_and_tracks_the_truth_below_the_cell_size(exact_run):
+    obj, floor, run, ep = exact_run
+    assert float(run.plants.ratio[0]) == pytest.approx(float(PRIOR.ratio))
+    assert bool(goal_reached(ep, run.goals[0], floor)["success"])
+    truth = np.asarray(relative(ep.gripper, ep.object))
+    est = np.asarray(ep.estimate)
+    trn = np.linalg.norm(est[:, :2] - truth[:, :2], axis=1)
+    rot = np.abs(np.angle(np.exp(1j * (est[:, 2] - truth[:, 2]))))
+    # after 10 steps well inside a 5 mm / 10 deg grid cell
+    assert trn[10:].max() < 1.5e-3 and np.rad2deg(rot[10:]).max() < 2.0, (trn.max(), np.rad2deg(rot).max())
+
+
+def test_exact_episode_is_finite_and_reports_its_solves(exact_run):
+    _, _, _, ep = exact_run
+    for leaf in jax.tree.leaves(ep):
+        assert np.all(np.isfinite(np.asarray(leaf)))
+    for status in (ep.status, ep.plan_status):
+        codes = np.asarray(status.status)
+        assert codes.shape == (STEPS,) and set(codes.tolist()) <= {int(s) for s in Status}
+        assert not np.any(codes == Status.FAILED)
+        assert np.all(np.asarray(status.iterations) >= 1)
+        assert np.all(np.asarray(status.final_cost) <= np.asarray(status.initial_cost) * (1 + 1e-4))
+
+
+def test_control_command_writes_figures_and_summary(tmp_path, exact_run):
+    # after exact_run: the same object, batch size and step count reuse its compilation
+    out = tmp_path / "ctl"
+    assert main(["control", "--object", "aux", "--goal", "0", "--steps", str(STEPS), "--out", str(out)]) == 0
+    for name in ("silhouettes.png", "errors.png"):
+        assert (out / name).stat().st_size > 1000
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["object"] == "aux" and summary["category"] == "relative_orientation"
+    assert summary["steps"] == STEPS and summary["finite"]
+    for key in ("ratio", "mu"):  # the plant within 30 % of the prior
+        assert 0.7 - 1e-6 <= summary["plant"][key] / summary["prior"][key] <= 1.3 + 1e-6
+    cont = summary["errors"]["continuous"]["normalized_error"]
+    assert 0.0 < cont < summary["errors"]["single_shot"]["normalized_error"]
+    assert 0.0 <= summary["final_relative_rot_deg"] < 30.0
+    with pytest.raises(SystemExit, match="--goal"):
+        main(["control", "--object", "aux", "--goal", "juggling", "--out", str(out)])

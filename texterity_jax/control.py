@@ -1,0 +1,91 @@
+"""``texterity control``: one closed-loop episode on the friction-model plant, with figures and a summary.
+
+The goal comes from ``goals.GOALS`` (by index, or the first configuration of a category, preferring one
+made for the object); its start grasp and objective are applied to the given object. The plant's friction
+parameters are drawn off the estimator's prior (``goals.PRIOR``) by up to ``spread``.
+"""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+import jax
+import numpy as np
+
+from texterity_jax.closed_loop import episode_summary
+from texterity_jax.geometry import Floor, compose, relative
+from texterity_jax.goals import PRIOR, run_goals, select
+from texterity_jax.metrics import nearest_twin, normalized_error
+from texterity_jax.objects import ObjectModel
+from texterity_jax.outputs import write_json
+from texterity_jax.pipeline import prepare
+from texterity_jax.plots import plot_error_series, plot_silhouettes
+from texterity_jax.tactile.sensor import SensorModel, render_mask
+
+__all__ = ["run_control"]
+
+
+def run_control(obj: ObjectModel, goal: str, out: Path, steps: int = 80, seed: int = 0, spread: float = 0.3) -> dict:
+    """Run one episode of goal ``goal`` (category name or index) on ``obj``; write ``silhouettes.png``
+    (gripper pad, true and estimated object, goal, in W), ``errors.png`` (normalized error per step of the
+    continuous, discrete and single-shot estimates) and ``summary.json`` under ``out``; print a table and
+    return the summary."""
+    if steps < 2:
+        raise SystemExit(f"control: --steps must be >= 2, got {steps}")
+    try:
+        configs = select(goal)
+    except ValueError as e:
+        raise SystemExit(f"--goal: {e}") from None
+    own = [gc for gc in configs if gc.object == obj.name]
+    gc = (own or configs)[0]._replace(object=obj.name)
+    sensor, floor = SensorModel.create(), Floor()
+    if not bool(render_mask(sensor, obj, np.asarray(gc.start, np.float32)).any()):
+        raise SystemExit(f"control: {obj.name!r} at the start grasp {gc.start} of goal {goal!r} does not touch the pad")
+    key = jax.random.PRNGKey(seed)
+    t0 = time.perf_counter()
+    prep = prepare(obj, sensor, floor, key=jax.random.fold_in(key, 0))
+    prepare_s = time.perf_counter() - t0
+    run = run_goals(prep, PRIOR, [gc], 1, steps, jax.random.fold_in(key, 1), spread=spread)
+    ep = jax.tree.map(lambda a: a[0], run.episodes)
+    target = run.goals[0]
+    summary = {
+        "object": obj.name,
+        "goal": gc.name,
+        "category": gc.category.value,
+        "plant": {"ratio": float(run.plants.ratio[0]), "mu": float(run.plants.mu[0])},
+        "prior": {"ratio": float(PRIOR.ratio), "mu": float(PRIOR.mu)},
+        **episode_summary(ep, target, obj, floor),
+        "final_params": {"ratio": float(ep.params[-1, 0]), "mu": float(ep.params[-1, 1])},
+        "timings": {"prepare_s": prepare_s, "episode_s": run.run_s},
+    }
+    out.mkdir(parents=True, exist_ok=True)
+    g = np.asarray(ep.gripper)
+    world = {"truth": np.asarray(ep.object), "estimate": np.asarray(ep.estimate_object)}
+    goal_pose = None
+    if float(np.sum(target.relative_mask)) > 0:
+        goal_pose = lambda t: np.asarray(compose(g[t], target.relative))  # noqa: E731
+    plot_silhouettes(out / "silhouettes.png", obj, sensor, g, world, floor_y=float(floor.height), goal=goal_pose)
+    truth = relative(ep.gripper, ep.object)
+    l_obj = float(obj.l_obj)
+    series = {
+        name: np.asarray(normalized_error(X, nearest_twin(X, truth, l_obj, obj.symmetries), l_obj)) + 1e-3
+        for name, X in (("continuous", ep.estimate), ("discrete", ep.discrete), ("single_shot", ep.single_shot))
+    }
+    plot_error_series(out / "errors.png", series, title=f"{gc.name}: normalized error per step")
+    write_json(out / "summary.json", summary)
+
+    e = summary["errors"]
+    print(f"\n{gc.name}, {steps} steps, plant F/M {summary['plant']['ratio']:.0f} mu {summary['plant']['mu']:.2f}")
+    print(
+        f"{'success':>8s} {'trn mm':>7s} {'rot deg':>7s} {'W deg':>6s} {'c mm':>5s}   normalized: cont / disc / single"
+    )
+    print(
+        f"{str(summary['success']):>8s} {summary['final_relative_trn_mm']:7.2f} "
+        f"{summary['final_relative_rot_deg']:7.2f} "
+        f"{summary['final_orientation_deg']:6.2f} {summary['final_contact_mm']:5.2f}   "
+        f"{e['continuous']['normalized_error']:.3f} / {e['discrete']['normalized_error']:.3f} / "
+        f"{e['single_shot']['normalized_error']:.3f}"
+    )
+    print(f"time: prepare {prepare_s:.1f} s, episode {run.run_s:.1f} s (compilation included); outputs in {out}/")
+    return summary
