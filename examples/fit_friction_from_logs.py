@@ -25,8 +25,8 @@ def main(fast: bool = False) -> dict:
         0,
         truth,
         hull,
-        n_logs=8 if fast else 100,
-        n_steps=40 if fast else 100,
+        n_logs=40 if fast else 100,
+        n_steps=80 if fast else 100,
         noise_trn=1e-3,
         noise_rot=np.deg2rad(1.0),
     )

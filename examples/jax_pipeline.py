@@ -23,8 +23,8 @@ def main(fast: bool = True) -> dict:
     """Return the analytic and finite-difference gradients of the user's loss (they must agree)."""
     hull = ObjectModel.builtin("allen_key").hull
     floor = Floor()
-    _, truth = synthetic_data(1, FrictionParams(ratio=80.0, mu=0.5), hull, n_logs=4, n_steps=30)
-    g, o0, c0 = truth.gripper, truth.object[:, 0], truth.contact[:, 0]
+    data, truth = synthetic_data(1, FrictionParams(ratio=80.0, mu=0.5), hull, n_logs=4, n_steps=30)
+    g, o0, c0 = data.gripper, truth.object[:, 0], truth.contact[:, 0]
     target = truth.object[:, -1, 2] + 0.05  # the user wants each object turned a little further
 
     @jax.jit

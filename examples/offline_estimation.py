@@ -42,7 +42,7 @@ def main(fast: bool = False, out: Path | None = None) -> dict:
     """Estimate every log of a folder; return the mean normalized error per stage."""
     with tempfile.TemporaryDirectory() as tmp:
         folder = Path(out or tmp)
-        paths = write_logs(folder, episodes=2 if fast else 8, steps=20 if fast else 80)
+        paths = write_logs(folder, episodes=3 if fast else 8, steps=40 if fast else 80)
         logs = [load(p) for p in sorted(paths)]
         obj = logs[0].object_model(folder)
         prep = prepare(obj, logs[0].sensor_model(), logs[0].floor_model())

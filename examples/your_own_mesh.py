@@ -27,9 +27,9 @@ from texterity_jax.tactile.sensor import SensorModel, render_mask
 
 def bracket_stl(path: Path) -> Path:
     """Write an L-shaped bracket (36 x 6 mm bar with a 6 x 14 mm foot, 5 mm thick) as an STL in mm."""
-    bar = trimesh.creation.box(extents=(36.0, 6.0, 5.0))
-    foot = trimesh.creation.box(extents=(6.0, 14.0, 5.0)).apply_translation([15.0, -10.0, 0.0])
-    trimesh.util.concatenate([bar, foot]).export(path)
+    outline = np.array([[-18, -3], [12, -3], [12, -17], [18, -17], [18, -3], [18, 3], [-18, 3]], float)
+    triangles = np.array([[0, 1, 4], [0, 4, 5], [0, 5, 6], [1, 2, 3], [1, 3, 4]])
+    trimesh.creation.extrude_triangulation(outline, triangles, height=5.0).export(path)
     return path
 
 
