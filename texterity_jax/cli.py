@@ -5,6 +5,7 @@ texterity tactile --object NAME|MESH --pose X Y THETA --out DIR
 texterity simulate --kinematic --object NAME|MESH --episodes N --steps T --out DIR
 texterity estimate LOG... --stage discrete|continuous --backend native|pgmax --out FILE.json
 texterity fit-friction LOG... --out FILE.json [--prior-ratio R --prior-mu MU] [--noise SIGMA]
+texterity control --object NAME|MESH --goal CATEGORY|INDEX --out DIR [--steps T] [--seed S]
 """
 
 from __future__ import annotations
@@ -137,6 +138,13 @@ def _cmd_fit_friction(args) -> int:
     return 0
 
 
+def _cmd_control(args) -> int:
+    from texterity_jax.control import run_control
+
+    run_control(resolve_object(args.object, args.scale), args.goal, Path(args.out), args.steps, args.seed, args.spread)
+    return 0
+
+
 def _cmd_demo(args) -> int:
     import jax
 
@@ -203,6 +211,16 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--noise", type=float, default=None, help="std of one scaled pose residual (default 0.02)")
     p.add_argument("--out", required=True, help="output JSON file")
     p.set_defaults(func=_cmd_fit_friction)
+
+    p = sub.add_parser("control", help="closed-loop estimation and control on the friction-model plant")
+    p.add_argument("--object", required=True, help="built-in object name or mesh file")
+    p.add_argument("--scale", type=float, default=None, help="mesh scale to metres (1e-3 for mm files)")
+    p.add_argument("--goal", required=True, help="goal category (e.g. relative_orientation) or index into goals.GOALS")
+    p.add_argument("--steps", type=int, default=80, help="closed-loop steps (default 80)")
+    p.add_argument("--spread", type=float, default=0.3, help="plant parameters off the prior by up to this fraction")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--out", required=True, help="output folder")
+    p.set_defaults(func=_cmd_control)
     return parser
 
 
