@@ -26,11 +26,21 @@ from mujoco import mjx
 from texterity_jax.geometry import Floor, compose, lowest_point, relative, transform_points, wrap_angle
 from texterity_jax.logs import Log, sensor_to_dict
 from texterity_jax.objects import ObjectModel
-from texterity_jax.sim.kinematic import observe
+from texterity_jax.sim.kinematic import _start_candidates, observe
 from texterity_jax.sim.scene import CONTACT_RADIUS, GRIPPER_DOFS, Scene, qpos_from_poses, relative_from_qpos
-from texterity_jax.tactile.sensor import SensorModel
+from texterity_jax.tactile.sensor import SensorModel, render_masks
 
-__all__ = ["CONTACT_TOLERANCE", "Rollout", "rollout", "rollout_mujoco", "rollout_log", "validation_trajectories"]
+__all__ = [
+    "CONTACT_TOLERANCE",
+    "Rollout",
+    "control_step",
+    "rollout",
+    "rollout_mujoco",
+    "rollout_log",
+    "validation_trajectories",
+    "validation_starts",
+    "validation_logs",
+]
 
 CONTACT_TOLERANCE = 2e-5
 """Gap (m) between a contact sphere and the floor below which it counts as touching: above the
@@ -81,6 +91,23 @@ def _record(d: mjx.Data, hull: jax.Array, floor: Floor) -> tuple:
     return g, o, X, contact, touching, jnp.sum(force)
 
 
+def control_step(model: mjx.Model, d: mjx.Data, g_prev: jax.Array, g_next: jax.Array, substeps: int) -> mjx.Data:
+    """Advance MJX state ``d`` by one control step that moves the gripper from ``(3,)`` pose ``g_prev`` to
+    ``g_next`` (in W): ``substeps`` physics steps, the gripper's ``qpos`` linearly interpolated (angle
+    wrapped) and its ``qvel`` set to the constant command velocity before each (jittable, vmappable)."""
+    dt = model.opt.timestep
+    delta = (g_next - g_prev).at[2].set(wrap_angle(g_next[2] - g_prev[2]))
+    vel = delta / (substeps * dt)
+
+    def physics(d, k):
+        qpos = d.qpos.at[GRIPPER_DOFS].set(g_prev + delta * (k / substeps))
+        qvel = d.qvel.at[GRIPPER_DOFS].set(vel)
+        return mjx.step(model, d.replace(qpos=qpos, qvel=qvel)), None
+
+    d, _ = lax.scan(physics, d, jnp.arange(substeps, dtype=dt.dtype))
+    return d
+
+
 def _simulate(
     model: mjx.Model, hull: jax.Array, floor_height: jax.Array, gripper: jax.Array, relative0: jax.Array, substeps: int
 ) -> tuple:
@@ -88,19 +115,9 @@ def _simulate(
     floor = Floor(height=floor_height)
     d = mjx.make_data(model)
     d = d.replace(qpos=qpos_from_poses(gripper[0], relative0))
-    dt = model.opt.timestep
 
     def control(d, pair):
-        g_prev, g_next = pair
-        delta = (g_next - g_prev).at[2].set(wrap_angle(g_next[2] - g_prev[2]))
-        vel = delta / (substeps * dt)
-
-        def physics(d, k):
-            qpos = d.qpos.at[GRIPPER_DOFS].set(g_prev + delta * (k / substeps))
-            qvel = d.qvel.at[GRIPPER_DOFS].set(vel)
-            return mjx.step(model, d.replace(qpos=qpos, qvel=qvel)), None
-
-        d, _ = lax.scan(physics, d, jnp.arange(substeps, dtype=dt.dtype))
+        d = control_step(model, d, *pair, substeps)
         return d, _record(d, hull, floor)
 
     # Control step 0 holds the gripper at g_0 (the object settles); step t moves it from g_{t-1} to g_t.
@@ -348,3 +365,86 @@ def rollout_log(
             "in_contact": np.asarray(result.in_contact).tolist(),
         },
     ).validate()
+
+
+def validation_starts(
+    obj: ObjectModel,
+    sensor: SensorModel,
+    key: jax.Array,
+    n: int | None,
+    grid_poses: np.ndarray,
+    *,
+    margin: float = 2e-3,
+    jitter: tuple[float, float] = (2.5e-3, float(np.deg2rad(5.0))),
+    centre: tuple[tuple[float, float], tuple[float, float]] | None = None,
+) -> jax.Array:
+    """``(n, 3)`` initial relative poses ``X_0 = g^-1 o`` (gripper frame) for :func:`validation_trajectories`.
+
+    Candidates are ``grid_poses`` (e.g. ``PoseGrid.poses``, the cells whose mask is non-empty) moved by a
+    uniform jitter of up to ``jitter = (translation m, rotation rad)`` per axis (half a 5 mm / 10 deg cell
+    by default, so that starts do not sit on cell centres); kept are those whose rendered mask is still
+    non-empty and whose object sticks out below the sensor pad by ``margin`` (m), so it can be pressed on
+    the floor, and, with ``centre = ((x_lo, x_hi), (y_lo, y_hi))``, whose silhouette centroid lies in that
+    gripper-frame box (m). ``n`` of them are drawn at random (without replacement when there are enough); ``n=None``
+    returns every candidate, shuffled.
+
+    Raises:
+        ValueError: no candidate is left.
+    """
+    k_jitter, k_pick = jax.random.split(key)
+    cands = np.asarray(grid_poses, np.float32)
+    scale = np.array([jitter[0], jitter[0], jitter[1]], np.float32)
+    cands = cands + np.asarray(jax.random.uniform(k_jitter, cands.shape, minval=-1.0, maxval=1.0)) * scale
+    cands = _start_candidates(obj, sensor, cands, margin)
+    if centre is not None and len(cands):
+        mid = np.asarray(transform_points(jnp.asarray(cands), jnp.mean(obj.silhouette, axis=0)))
+        (x_lo, x_hi), (y_lo, y_hi) = centre
+        cands = cands[(mid[:, 0] >= x_lo) & (mid[:, 0] <= x_hi) & (mid[:, 1] >= y_lo) & (mid[:, 1] <= y_hi)]
+    if len(cands):
+        cands = cands[np.asarray(render_masks(sensor, obj, jnp.asarray(cands))).any(axis=(1, 2))]
+    if not len(cands):
+        raise ValueError(f"validation_starts: no relative pose of {obj.name!r} touches the pad and sticks out below it")
+    if n is None:
+        pick = jax.random.permutation(k_pick, len(cands))
+    else:
+        pick = jax.random.choice(k_pick, len(cands), (n,), replace=len(cands) < n)
+    return jnp.asarray(cands[np.asarray(pick)], jnp.float32)
+
+
+def validation_logs(
+    scene: Scene,
+    obj: ObjectModel,
+    sensor: SensorModel,
+    relative0: jax.Array,
+    steps: int,
+    key: jax.Array,
+    object_ref: dict | None = None,
+    progress: bool = True,
+) -> tuple[list[Log], Rollout]:
+    """Simulate ``B`` validation episodes in ONE batched :func:`rollout` call and turn each into a ``Log``.
+
+    Args:
+        scene: the compiled scene.
+        obj: the object (the scene's).
+        sensor: the tactile sensor rendering the logs' RGB frames and masks.
+        relative0: ``(B, 3)`` initial relative poses (e.g. :func:`validation_starts`).
+        steps: control steps T per episode.
+        key: PRNG key (trajectory parameters and image noise).
+        object_ref: the logs' object entry (default ``scene.object_ref``).
+        progress: show a progress bar over the rendered logs.
+
+    Returns:
+        ``(logs, rollout)``: ``B`` validated logs of ``T`` steps (:func:`rollout_log`) and the batched
+        :class:`Rollout` (``(B, T, ...)`` arrays).
+    """
+    from tqdm import tqdm
+
+    k_traj, k_obs = jax.random.split(key)
+    relative0 = jnp.asarray(relative0, jnp.float32)
+    gripper = validation_trajectories(obj, relative0, steps, k_traj, scene.params.floor)
+    result = rollout(scene, gripper, relative0)
+    logs = []
+    for b in tqdm(range(relative0.shape[0]), desc=f"render {obj.name} logs", unit="log", disable=not progress):
+        one = jax.tree.map(lambda a, b=b: a[b], result)
+        logs.append(rollout_log(scene, one, obj, sensor, jax.random.fold_in(k_obs, b), object_ref))
+    return logs, result

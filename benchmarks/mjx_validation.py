@@ -1,0 +1,195 @@
+"""Validation on MuJoCo MJX data: the paper's Table I (estimation) and Table II (insertion) analogues, and
+the friction model fitted to MJX logs.
+
+Per object (the built-in objects and a user mesh the library has never seen: an L-bracket made with
+trimesh, saved as a millimetre STL in a temporary folder and loaded with ``scale=1e-3``):
+
+* Table I: open-loop MJX episodes (``sim.rollout.validation_trajectories``: press, pivot, slide; RGB
+  frames rendered and reconstructed) through the full pipeline (single shot -> discrete -> continuous),
+  mean normalized error with mm / deg (paper overall: 1.52 / 0.20 / 0.10);
+* friction: ``friction.fit_friction`` on the ground truth of half the open-loop logs, one-step prediction
+  error of the fitted and of the prior parameters on the other half;
+* Table II: closed-loop regrasp episodes (the paper's first goal category, ``sim.episode``) with the
+  estimator-controller in the loop, MJX as the plant and domain randomisation (floor friction, grasp
+  limits, floor height error, sensor noise), then an insertion planned from the final estimate into a
+  hole 10 mm deep with 1 mm and 0.5 mm total clearance (the same episodes scored at both clearances).
+
+Overall = mean over objects (as the paper's), also over the paper's four objects alone.
+
+    python benchmarks/mjx_validation.py            # 8 open-loop x 60 steps, 10 closed-loop x 60 steps
+    python benchmarks/mjx_validation.py --quick    # 3 x 30 and 2 x 30, two objects
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import jax
+import numpy as np
+import trimesh
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from common import write_result  # noqa: E402
+
+from texterity_jax.objects import BUILTIN_OBJECTS, ObjectModel  # noqa: E402
+from texterity_jax.pipeline import prepare  # noqa: E402
+from texterity_jax.sim.scene import build_scene  # noqa: E402
+from texterity_jax.tactile.sensor import SensorModel  # noqa: E402
+from texterity_jax.validate import (  # noqa: E402
+    STAGES,
+    closed_loop_report,
+    estimation_report,
+    friction_report,
+    simulate_mjx,
+)
+
+PAPER_TABLE_I = {
+    "aux": {"single_shot": 1.02, "discrete": 0.17, "continuous": 0.09},
+    "pin": {"single_shot": 2.47, "discrete": 0.22, "continuous": 0.10},
+    "stud": {"single_shot": 1.45, "discrete": 0.20, "continuous": 0.08},
+    "usb": {"single_shot": 1.14, "discrete": 0.20, "continuous": 0.11},
+    "overall": {"single_shot": 1.52, "discrete": 0.20, "continuous": 0.10},
+}
+PAPER_TABLE_II = {"aux": (10, 9), "pin": (6, 3), "stud": (7, 5), "usb": (7, 6)}
+"""Successes out of 10 at 1 mm / 0.5 mm clearance."""
+
+
+def l_bracket(folder: Path) -> Path:
+    """An L-bracket (32 x 6 mm arm, 6 x 18 mm leg, 5 mm thick) as a millimetre STL in ``folder``."""
+    arm = trimesh.creation.box(extents=(32.0, 6.0, 5.0))
+    arm.apply_translation((0.0, -6.0, 0.0))
+    leg = trimesh.creation.box(extents=(6.0, 18.0, 5.0))
+    leg.apply_translation((-13.0, 0.0, 0.0))
+    mesh = trimesh.boolean.union([arm, leg])
+    path = folder / "l_bracket.stl"
+    mesh.export(path)
+    return path
+
+
+def evaluate(obj: ObjectModel, args, key: jax.Array) -> dict:
+    """Table I row, friction fit and Table II row of one object."""
+    sensor = SensorModel.create()
+    k_prep, k_sim, k_loop = jax.random.split(key, 3)
+    t0 = time.perf_counter()
+    scene = build_scene(obj)
+    prep = prepare(obj, sensor, scene.params.floor, key=k_prep)
+    timings = {"prepare_s": time.perf_counter() - t0}
+    t0 = time.perf_counter()
+    _, logs = simulate_mjx(
+        obj, sensor, args.episodes, args.steps, k_sim, scene=scene, grid_poses=np.asarray(prep.grid.poses)
+    )
+    timings["simulate_s"] = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    estimation, _ = estimation_report(prep, logs)
+    timings["estimate_s"] = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    half = max(1, len(logs) // 2)
+    friction = friction_report(logs[:half], logs[half:] or logs[:half], obj)
+    timings["friction_s"] = time.perf_counter() - t0
+    row = {"object": obj.name, "table_i": estimation, "friction": friction, "timings": timings}
+    if args.closed_loop_episodes > 0:
+        t0 = time.perf_counter()
+        closed, _, _ = closed_loop_report(scene, prep, args.closed_loop_episodes, args.closed_loop_steps, k_loop)
+        timings["closed_loop_s"] = time.perf_counter() - t0
+        row["table_ii"] = closed
+    return row
+
+
+def _overall(rows: list[dict], names) -> dict:
+    rows = [r for r in rows if r["object"] in names]
+    if not rows:
+        return {}
+    out = {
+        m: {s: float(np.mean([r["table_i"][m][s] for r in rows])) for s in STAGES}
+        for m in ("normalized_error", "translation_error_mm", "rotation_error_deg")
+    }
+    closed = [r["table_ii"] for r in rows if "table_ii" in r]
+    if closed:
+        out["goal_success_rate"] = float(np.mean([c["goal_success_rate"] for c in closed]))
+        out["insertion_success"] = {
+            k: float(np.mean([c["insertion_success"][k] for c in closed])) for k in closed[0]["insertion_success"]
+        }
+    out["objects"] = [r["object"] for r in rows]
+    return out
+
+
+def print_tables(rows: list[dict], overall: dict) -> None:
+    print("\nTable I analogue (MJX): normalized error (mm / deg); paper in brackets")
+    print(f"{'object':12s}" + "".join(f" {s:>26s}" for s in STAGES))
+    for r in rows + [{"object": "overall", "table_i": overall["all"]}]:
+        t = r["table_i"]
+        paper = PAPER_TABLE_I.get(r["object"], {})
+        cells = []
+        for s in STAGES:
+            ref = f" [{paper[s]:.2f}]" if s in paper else ""
+            cells.append(
+                f" {t['normalized_error'][s]:6.3f} ({t['translation_error_mm'][s]:4.1f} / "
+                f"{t['rotation_error_deg'][s]:5.1f}){ref:>7s}"
+            )
+        print(f"{r['object']:12s}" + "".join(cells))
+    print("\nFriction fit on MJX logs: held-out one-step prediction error (mm / deg / normalized)")
+    for r in rows:
+        f = r["friction"]
+        p, q = f["heldout_one_step"]["prior"], f["heldout_one_step"]["fitted"]
+        print(
+            f"{r['object']:12s} prior (ratio {f['prior']['ratio']:.0f}, mu {f['prior']['mu']:.2f}): "
+            f"{p['translation_error_mm']:.3f} / {p['rotation_error_deg']:.3f} / {p['normalized_error']:.4f}   "
+            f"fitted (ratio {f['fitted']['ratio']:.0f}, mu {f['fitted']['mu']:.2f}): "
+            f"{q['translation_error_mm']:.3f} / {q['rotation_error_deg']:.3f} / {q['normalized_error']:.4f}"
+        )
+    closed = [r for r in rows if "table_ii" in r]
+    if closed:
+        print("\nTable II analogue (MJX closed loop): insertion successes / attempts; paper in brackets")
+        print(f"{'object':12s} {'goal':>8s} {'1 mm':>12s} {'0.5 mm':>12s}")
+        for r in closed:
+            c = r["table_ii"]
+            n = c["episodes"]
+            ref = PAPER_TABLE_II.get(r["object"])
+            cells = [
+                f"{round(c['insertion_success'][k] * n):2d}/{n}" + (f" [{ref[i]}]" if ref else "")
+                for i, k in enumerate(("1mm", "0.5mm"))
+            ]
+            print(f"{r['object']:12s} {round(c['goal_success_rate'] * n):4d}/{n:<3d} {cells[0]:>12s} {cells[1]:>12s}")
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--quick", action="store_true", help="3 x 30 open-loop, 2 x 30 closed-loop, aux + user mesh")
+    parser.add_argument("--episodes", type=int, default=None, help="open-loop episodes per object (default 8)")
+    parser.add_argument("--steps", type=int, default=None, help="open-loop steps (default 60)")
+    parser.add_argument("--closed-loop-episodes", type=int, default=None, help="per object (default 10)")
+    parser.add_argument("--closed-loop-steps", type=int, default=None, help="default 60")
+    parser.add_argument("--objects", nargs="*", default=None, help="built-in names and/or 'user' (default all)")
+    parser.add_argument("--seed", type=int, default=0)
+    args = parser.parse_args()
+    defaults = (3, 30, 2, 30) if args.quick else (8, 60, 10, 60)
+    for name, value in zip(("episodes", "steps", "closed_loop_episodes", "closed_loop_steps"), defaults, strict=True):
+        if getattr(args, name) is None:
+            setattr(args, name, value)
+    names = args.objects or (["aux", "user"] if args.quick else [*BUILTIN_OBJECTS, "user"])
+    key = jax.random.PRNGKey(args.seed)
+    rows = []
+    payload = {
+        "sizes": {k: getattr(args, k) for k in ("episodes", "steps", "closed_loop_episodes", "closed_loop_steps")},
+        "insertion_depth_mm": 10.0,
+        "paper": {"table_i": PAPER_TABLE_I, "table_ii": PAPER_TABLE_II},
+    }
+    with tempfile.TemporaryDirectory() as tmp:
+        for i, name in enumerate(names):
+            if name == "user":
+                obj = ObjectModel.from_mesh(l_bracket(Path(tmp)), scale=1e-3, name="l_bracket_user_mesh")
+            else:
+                obj = ObjectModel.builtin(name)
+            print(f"\n=== {obj.name} ===", flush=True)
+            rows.append(evaluate(obj, args, jax.random.fold_in(key, i)))
+            overall = {"all": _overall(rows, names), "paper_objects": _overall(rows, PAPER_TABLE_II)}
+            write_result("mjx_validation", {**payload, "objects": rows, "overall": overall})
+    print_tables(rows, overall)
+
+
+if __name__ == "__main__":
+    main()
