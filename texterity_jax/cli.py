@@ -2,7 +2,8 @@
 
 texterity demo [--out DIR]
 texterity tactile --object NAME|MESH --pose X Y THETA --out DIR
-texterity simulate --kinematic --object NAME|MESH --episodes N --steps T --out DIR
+texterity simulate [--kinematic] --object NAME|MESH --episodes N --steps T --out DIR
+texterity validate --object NAME|MESH --episodes N --out DIR [--steps T] [--closed-loop-steps T]
 texterity estimate LOG... --stage discrete|continuous --backend native|pgmax --out FILE.json
 texterity fit-friction LOG... --out FILE.json [--prior-ratio R --prior-mu MU] [--noise SIGMA]
 texterity control --object NAME|MESH --goal CATEGORY|INDEX --out DIR [--steps T] [--seed S]
@@ -95,7 +96,7 @@ def _cmd_simulate(args) -> int:
     from texterity_jax.tactile.sensor import SensorModel
 
     if not args.kinematic:
-        raise SystemExit("simulate: only --kinematic episodes are available in this version")
+        return _simulate_mjx(args)
     if args.episodes < 1 or args.steps < 2:
         raise SystemExit(f"simulate: --episodes must be >= 1 and --steps >= 2, got {args.episodes}, {args.steps}")
     obj = resolve_object(args.object, args.scale)
@@ -109,6 +110,48 @@ def _cmd_simulate(args) -> int:
         log = episode_log(episode, obj, sensor, floor, k_obs, object_ref=_object_ref(args.object, args.scale))
         save(log, out / f"episode_{i:04d}.npz")
     print(f"wrote {args.episodes} logs of {args.steps} steps to {out}/")
+    return 0
+
+
+def _simulate_mjx(args) -> int:
+    """``texterity simulate`` without ``--kinematic``: MJX validation episodes in one batched rollout."""
+    import jax
+
+    from texterity_jax.tactile.sensor import SensorModel
+    from texterity_jax.validate import simulate_mjx
+
+    if args.episodes < 1 or args.steps < 3:
+        raise SystemExit(f"simulate: --episodes must be >= 1 and --steps >= 3, got {args.episodes}, {args.steps}")
+    obj = resolve_object(args.object, args.scale)
+    sensor = SensorModel.create(noise_std=args.noise)
+    key = jax.random.PRNGKey(args.seed)
+    ref = _object_ref(args.object, args.scale)
+    simulate_mjx(obj, sensor, args.episodes, args.steps, key, object_ref=ref, out=Path(args.out))
+    print(f"wrote {args.episodes} MJX logs of {args.steps} steps to {args.out}/")
+    return 0
+
+
+def _cmd_validate(args) -> int:
+    import jax
+
+    from texterity_jax.validate import print_summary, validate
+
+    if args.episodes < 1 or args.steps < 3 or args.closed_loop_steps < 1:
+        raise SystemExit(
+            f"validate: --episodes must be >= 1, --steps >= 3, --closed-loop-steps >= 1, got {args.episodes}, "
+            f"{args.steps}, {args.closed_loop_steps}"
+        )
+    summary = validate(
+        resolve_object(args.object, args.scale),
+        Path(args.out),
+        episodes=args.episodes,
+        steps=args.steps,
+        closed_loop_steps=args.closed_loop_steps,
+        key=jax.random.PRNGKey(args.seed),
+        object_ref=_object_ref(args.object, args.scale),
+    )
+    print_summary(summary)
+    print(f"wrote {args.out}/summary.json")
     return 0
 
 
@@ -181,8 +224,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", required=True, help="output folder")
     p.set_defaults(func=_cmd_tactile)
 
-    p = sub.add_parser("simulate", help="write synthetic episodes in the log format")
-    p.add_argument("--kinematic", action="store_true", help="kinematic sliding (no physics)")
+    p = sub.add_parser("simulate", help="write synthetic episodes in the log format (MuJoCo MJX by default)")
+    p.add_argument("--kinematic", action="store_true", help="kinematic sliding (no physics) instead of MJX")
     p.add_argument("--object", required=True, help="built-in object name or mesh file")
     p.add_argument("--scale", type=float, default=None, help="mesh scale to metres (1e-3 for mm files)")
     p.add_argument("--episodes", type=int, default=4)
@@ -191,6 +234,16 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", required=True, help="output folder")
     p.set_defaults(func=_cmd_simulate)
+
+    p = sub.add_parser("validate", help="MJX episodes -> full pipeline errors, closed-loop goal and insertion success")
+    p.add_argument("--object", required=True, help="built-in object name or mesh file")
+    p.add_argument("--scale", type=float, default=None, help="mesh scale to metres (1e-3 for mm files)")
+    p.add_argument("--episodes", type=int, default=4, help="open-loop and closed-loop episodes each (default 4)")
+    p.add_argument("--steps", type=int, default=60, help="control steps per open-loop episode (default 60)")
+    p.add_argument("--closed-loop-steps", type=int, default=80, help="steps per closed-loop episode (default 80)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--out", required=True, help="output folder")
+    p.set_defaults(func=_cmd_validate)
 
     p = sub.add_parser("estimate", help="batched offline estimation on log files")
     p.add_argument("logs", nargs="+", help="log files (.npz)")
