@@ -79,7 +79,12 @@ class EstimatorConfig:
         discrete_every: the discrete MAP enters the tactile factor every this many steps.
         refine_map: the tactile factor takes the MAP refined below the cell size (the message-weighted mean
             of its neighbourhood, :meth:`EstimatorController._refined_map`) instead of the cell centre.
-        lm: solver settings.
+        sigma_fric / sigma_fric_plan: F_fric noise ``[x, y, theta]`` on measured steps (model mismatch) and
+            on planned steps (how far a plan may depart from the model).
+        cm_epsilon: the F_cm margin: the plan pushes the contact at least this far into the floor per step.
+            Every step of push slides the object along the grasp, so it is small (0.03 mm; 0.2 mm shoved
+            the object 12 mm up the grasp in 60 steps).
+        lm: solver settings (each of the two phases of a step gets ``max_iterations``).
     """
 
     past: jdc.Static[int] = 20
@@ -205,6 +210,9 @@ class EstimatorController:
         floor_params: ``(2,)`` ``[height, normal_angle]`` of the floor prior.
         v_prior: ``(2,)`` prior ``[log F_max/M_max, log mu]``.
         discrete: the discrete model (its ``poses`` are the grid cells).
+        symmetries: ``(M, 3)`` object-frame transforms ``S`` under which the object looks the same
+            (``ObjectModel.symmetries``, identity first): the tactile factor takes the twin ``X_map S`` nearest
+            the window's prediction, so a filter that hops between twins does not tear the estimate apart.
     """
 
     config: EstimatorConfig
@@ -212,19 +220,28 @@ class EstimatorController:
     floor_params: jax.Array
     v_prior: jax.Array
     discrete: DiscreteModel
+    symmetries: jax.Array
 
     @staticmethod
     def create(
-        discrete: DiscreteModel, hull, floor: Floor, prior: FrictionParams, config: EstimatorConfig | None = None
+        discrete: DiscreteModel,
+        hull,
+        floor: Floor,
+        prior: FrictionParams,
+        config: EstimatorConfig | None = None,
+        symmetries=None,
     ) -> EstimatorController:
+        """``symmetries``: the object's ``(M, 3)`` ``ObjectModel.symmetries`` (default: none)."""
+        hull = jnp.asarray(hull, jnp.float32)
         return EstimatorController(
             config=EstimatorConfig() if config is None else config,
-            hull=jnp.asarray(hull, jnp.float32),
+            hull=hull,
             floor_params=jnp.stack(
                 [jnp.asarray(floor.height, jnp.float32), jnp.asarray(floor.normal_angle, jnp.float32)]
             ),
             v_prior=FrictionParams(jnp.float32(prior.ratio), jnp.float32(prior.mu)).to_log(),
             discrete=discrete,
+            symmetries=jnp.zeros((1, 3), jnp.float32) if symmetries is None else jnp.asarray(symmetries, jnp.float32),
         )
 
     @property
@@ -463,8 +480,13 @@ class EstimatorController:
             discrete_step(self.discrete, s.discrete, evidence, gripper_pose),
         )
         _, conf = self._map(fstate)
-        X_map = self._refined_map(fstate)
         v = s.values
+        X_pred = relative(v["g"][P], v["o"][P])  # the last solve's prediction of this step
+        X_ref = self._refined_map(fstate)
+        twins = jax.vmap(lambda S: compose(X_ref, S))(self.symmetries)
+        # nearest twin: 1 rad counts like 1 cm
+        dist = jnp.abs(wrap_angle(twins[:, 2] - X_pred[2])) + jnp.linalg.norm(twins[:, :2] - X_pred[:2], axis=1) / 0.01
+        X_map = twins[jnp.where(fresh, 0, jnp.argmin(dist))]
         o_new = compose(gripper_pose, X_map)
         c_new = lowest_point(o_new, self.hull, self.floor)[1]
         start = lambda a, x: jnp.where(fresh, jnp.broadcast_to(x, a.shape), roll(a))  # noqa: E731

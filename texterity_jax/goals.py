@@ -106,9 +106,10 @@ class GoalConfig(NamedTuple):
 _DOWN = np.pi / 2
 """Relative angle with the object's +x axis along the gripper's +y (the -x end points down)."""
 _KEY_DOWN = -np.pi / 2
-"""The Allen key hangs the other way: its plain long-arm end on the floor, the short arm above the pad."""
-_KEY_X = 0.0113
-"""Relative x that centres the Allen key's long arm (object y in [-13.7, -9] mm) on the pad."""
+"""The Allen key hangs the other way: held at its bend, the long arm down to the floor."""
+_KEY_X, _KEY_Y = 0.008, -0.028
+"""Relative position that puts the Allen key's bend (object point (-28, -8) mm) at the pad centre, so the
+pad sees an L-shaped imprint (a plain stretch of the arm would leave the position along it ambiguous)."""
 _deg = np.deg2rad
 
 GOALS: tuple[GoalConfig, ...] = (
@@ -116,12 +117,12 @@ GOALS: tuple[GoalConfig, ...] = (
     GoalConfig("pin", Category.RELATIVE_ORIENTATION, (0.0, -0.006, _DOWN - 0.3), turn=_deg(12)),
     GoalConfig("stud", Category.RELATIVE_ORIENTATION, (0.0, -0.006, _DOWN + 0.25), turn=_deg(-12)),
     GoalConfig("usb", Category.RELATIVE_ORIENTATION, (0.0, -0.005, _DOWN - 0.25), turn=_deg(10)),
-    GoalConfig("allen_key", Category.RELATIVE_ORIENTATION, (_KEY_X, 0.0, _KEY_DOWN + 0.3), turn=_deg(-12)),
+    GoalConfig("allen_key", Category.RELATIVE_ORIENTATION, (_KEY_X, _KEY_Y, _KEY_DOWN + 0.3), turn=_deg(-12)),
     GoalConfig("aux", Category.RELATIVE_POSE, (0.0, -0.006, _DOWN - 0.3), turn=_deg(10), slide=0.003),
     GoalConfig("pin", Category.RELATIVE_POSE, (0.0, -0.006, _DOWN + 0.3), turn=_deg(-12), slide=0.003),
     GoalConfig("stud", Category.RELATIVE_POSE, (0.0, -0.006, _DOWN - 0.25), turn=_deg(10), slide=0.002),
     GoalConfig("usb", Category.RELATIVE_POSE, (0.0, -0.005, _DOWN + 0.25), turn=_deg(-10), slide=0.002),
-    GoalConfig("allen_key", Category.RELATIVE_POSE, (_KEY_X, 0.0, _KEY_DOWN - 0.3), turn=_deg(10), slide=0.003),
+    GoalConfig("allen_key", Category.RELATIVE_POSE, (_KEY_X, _KEY_Y, _KEY_DOWN - 0.3), turn=_deg(10), slide=0.003),
     GoalConfig("aux", Category.WORLD_ORIENTATION, (0.0, -0.006, _DOWN + 0.3), turn=_deg(-12), pivot=_deg(-5)),
     GoalConfig("pin", Category.WORLD_ORIENTATION, (0.0, -0.006, _DOWN - 0.3), turn=_deg(10), pivot=_deg(5)),
     GoalConfig("stud", Category.WORLD_ORIENTATION, (0.0, -0.006, _DOWN + 0.25), turn=_deg(-10), pivot=_deg(-8)),
@@ -129,7 +130,7 @@ GOALS: tuple[GoalConfig, ...] = (
     GoalConfig("aux", Category.SLIDING_CONTACT, (0.0, -0.006, _DOWN - 0.3), turn=_deg(10), shift=0.005),
     GoalConfig("pin", Category.SLIDING_CONTACT, (0.0, -0.006, _DOWN + 0.3), turn=_deg(-10), shift=-0.005),
     GoalConfig("stud", Category.SLIDING_CONTACT, (0.0, -0.006, _DOWN - 0.25), turn=_deg(8), shift=0.004),
-    GoalConfig("allen_key", Category.SLIDING_CONTACT, (_KEY_X, 0.0, _KEY_DOWN + 0.3), turn=_deg(-10), shift=-0.005),
+    GoalConfig("allen_key", Category.SLIDING_CONTACT, (_KEY_X, _KEY_Y, _KEY_DOWN + 0.3), turn=_deg(-10), shift=-0.005),
 )
 """The 18 goal configurations: 5 + 5 + 4 + 4 over the categories, every built-in object in several."""
 
@@ -191,7 +192,7 @@ def run_goals(
     ``timed``: compile ahead of the run to time both (that executable is not reused by later calls).
     """
     floor = prep.floor
-    ctrl = EstimatorController.create(prep.discrete, prep.obj.hull, floor, prior, config)
+    ctrl = EstimatorController.create(prep.discrete, prep.obj.hull, floor, prior, config, prep.obj.symmetries)
     cases = [(gc, seed) for gc in configs for seed in range(seeds)]
     keys = jnp.stack(
         [jax.random.fold_in(jax.random.fold_in(key, i), seed) for i, gc in enumerate(configs) for seed in range(seeds)]
