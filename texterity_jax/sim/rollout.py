@@ -39,6 +39,8 @@ __all__ = [
     "rollout_log",
     "validation_trajectories",
     "validation_starts",
+    "GRASP_CENTRE",
+    "GRASP_TILT",
     "validation_logs",
 ]
 
@@ -104,7 +106,10 @@ def control_step(model: mjx.Model, d: mjx.Data, g_prev: jax.Array, g_next: jax.A
         qvel = d.qvel.at[GRIPPER_DOFS].set(vel)
         return mjx.step(model, d.replace(qpos=qpos, qvel=qvel)), None
 
-    d, _ = lax.scan(physics, d, jnp.arange(substeps, dtype=dt.dtype))
+    # Full float32 matmuls: with the GPU default (TF32) the contact solver diverged to NaN in batched
+    # rollouts on an H200 (batch 1,024, the pressed pivot); CPU results are unchanged.
+    with jax.default_matmul_precision("highest"):
+        d, _ = lax.scan(physics, d, jnp.arange(substeps, dtype=dt.dtype))
     return d
 
 
@@ -367,6 +372,14 @@ def rollout_log(
     ).validate()
 
 
+GRASP_CENTRE = ((-4e-3, 4e-3), (-10e-3, -2e-3))
+"""Default gripper-frame box (m) of the silhouette centroid in :func:`validation_starts`: the object held
+near its middle, a little below the pad centre, so that its lower end reaches further than its upper one
+(its 180-degree twin in the grasp would then float off the floor, as in the paper's grasps)."""
+GRASP_TILT = (0.1, 0.8)
+"""Default range (rad) of :func:`validation_starts`' tilt of the lowest point off the gripper's -y axis."""
+
+
 def validation_starts(
     obj: ObjectModel,
     sensor: SensorModel,
@@ -376,7 +389,8 @@ def validation_starts(
     *,
     margin: float = 2e-3,
     jitter: tuple[float, float] = (2.5e-3, float(np.deg2rad(5.0))),
-    centre: tuple[tuple[float, float], tuple[float, float]] | None = None,
+    centre: tuple[tuple[float, float], tuple[float, float]] | None = GRASP_CENTRE,
+    tilt: tuple[float, float] | None = GRASP_TILT,
 ) -> jax.Array:
     """``(n, 3)`` initial relative poses ``X_0 = g^-1 o`` (gripper frame) for :func:`validation_trajectories`.
 
@@ -384,8 +398,10 @@ def validation_starts(
     uniform jitter of up to ``jitter = (translation m, rotation rad)`` per axis (half a 5 mm / 10 deg cell
     by default, so that starts do not sit on cell centres); kept are those whose rendered mask is still
     non-empty and whose object sticks out below the sensor pad by ``margin`` (m), so it can be pressed on
-    the floor, and, with ``centre = ((x_lo, x_hi), (y_lo, y_hi))``, whose silhouette centroid lies in that
-    gripper-frame box (m). ``n`` of them are drawn at random (without replacement when there are enough); ``n=None``
+    the floor; with ``centre = ((x_lo, x_hi), (y_lo, y_hi))`` (m), those whose silhouette centroid lies in
+    that gripper-frame box; with ``tilt = (lo, hi)`` (rad), those whose lowest hull point, seen from the pad
+    centre, is tilted off the gripper's -y axis by ``lo <= |angle| <= hi`` (either side). ``None`` drops a
+    condition. ``n`` of them are drawn at random (without replacement when there are enough); ``n=None``
     returns every candidate, shuffled.
 
     Raises:
@@ -400,10 +416,17 @@ def validation_starts(
         mid = np.asarray(transform_points(jnp.asarray(cands), jnp.mean(obj.silhouette, axis=0)))
         (x_lo, x_hi), (y_lo, y_hi) = centre
         cands = cands[(mid[:, 0] >= x_lo) & (mid[:, 0] <= x_hi) & (mid[:, 1] >= y_lo) & (mid[:, 1] <= y_hi)]
+    if tilt is not None and len(cands):
+        low = np.asarray(jax.vmap(lambda X: lowest_point(X, obj.hull, Floor())[1])(jnp.asarray(cands)))
+        angle = np.abs(np.arctan2(low[:, 0], -low[:, 1]))
+        cands = cands[(angle >= tilt[0]) & (angle <= tilt[1])]
     if len(cands):
         cands = cands[np.asarray(render_masks(sensor, obj, jnp.asarray(cands))).any(axis=(1, 2))]
     if not len(cands):
-        raise ValueError(f"validation_starts: no relative pose of {obj.name!r} touches the pad and sticks out below it")
+        raise ValueError(
+            f"validation_starts: no relative pose of {obj.name!r} touches the pad, sticks out below it and meets "
+            f"centre={centre}, tilt={tilt}"
+        )
     if n is None:
         pick = jax.random.permutation(k_pick, len(cands))
     else:
