@@ -18,11 +18,15 @@ Overall = mean over objects (as the paper's), also over the paper's four objects
 
     python benchmarks/mjx_validation.py            # 8 open-loop x 60 steps, 10 closed-loop x 60 steps
     python benchmarks/mjx_validation.py --quick    # 3 x 30 and 2 x 30, two objects
+    python benchmarks/mjx_validation.py --closed-loop-episodes 0                 # Table I + friction only
+    python benchmarks/mjx_validation.py --episodes 0 --objects aux pin --merge   # Table II of two objects,
+                                                                                 # kept with the rest
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 import sys
 import tempfile
 import time
@@ -33,7 +37,7 @@ import numpy as np
 import trimesh
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from common import write_result  # noqa: E402
+from common import RESULTS_DIR, write_result  # noqa: E402
 
 from texterity_jax.objects import BUILTIN_OBJECTS, ObjectModel  # noqa: E402
 from texterity_jax.pipeline import prepare  # noqa: E402
@@ -54,6 +58,7 @@ PAPER_TABLE_I = {
     "usb": {"single_shot": 1.14, "discrete": 0.20, "continuous": 0.11},
     "overall": {"single_shot": 1.52, "discrete": 0.20, "continuous": 0.10},
 }
+USER_NAME = "l_bracket_user_mesh"
 PAPER_TABLE_II = {"aux": (10, 9), "pin": (6, 3), "stud": (7, 5), "usb": (7, 6)}
 """Successes out of 10 at 1 mm / 0.5 mm clearance."""
 
@@ -71,26 +76,28 @@ def l_bracket(folder: Path) -> Path:
 
 
 def evaluate(obj: ObjectModel, args, key: jax.Array) -> dict:
-    """Table I row, friction fit and Table II row of one object."""
+    """Table I row and friction fit (``args.episodes > 0``) and Table II row (``args.closed_loop_episodes > 0``)
+    of one object."""
     sensor = SensorModel.create()
     k_prep, k_sim, k_loop = jax.random.split(key, 3)
     t0 = time.perf_counter()
     scene = build_scene(obj)
     prep = prepare(obj, sensor, scene.params.floor, key=k_prep)
     timings = {"prepare_s": time.perf_counter() - t0}
-    t0 = time.perf_counter()
-    _, logs = simulate_mjx(
-        obj, sensor, args.episodes, args.steps, k_sim, scene=scene, grid_poses=np.asarray(prep.grid.poses)
-    )
-    timings["simulate_s"] = time.perf_counter() - t0
-    t0 = time.perf_counter()
-    estimation, _ = estimation_report(prep, logs)
-    timings["estimate_s"] = time.perf_counter() - t0
-    t0 = time.perf_counter()
-    half = max(1, len(logs) // 2)
-    friction = friction_report(logs[:half], logs[half:] or logs[:half], obj)
-    timings["friction_s"] = time.perf_counter() - t0
-    row = {"object": obj.name, "table_i": estimation, "friction": friction, "timings": timings}
+    row = {"object": obj.name, "timings": timings}
+    if args.episodes > 0:
+        t0 = time.perf_counter()
+        grid = np.asarray(prep.grid.poses)
+        _, logs = simulate_mjx(obj, sensor, args.episodes, args.steps, k_sim, scene=scene, grid_poses=grid)
+        timings["simulate_s"] = time.perf_counter() - t0
+        t0 = time.perf_counter()
+        row["table_i"], _ = estimation_report(prep, logs)
+        row["table_i"]["sizes"] = {"episodes": args.episodes, "steps": args.steps}
+        timings["estimate_s"] = time.perf_counter() - t0
+        t0 = time.perf_counter()
+        half = max(1, len(logs) // 2)
+        row["friction"] = friction_report(logs[:half], logs[half:] or logs[:half], obj)
+        timings["friction_s"] = time.perf_counter() - t0
     if args.closed_loop_episodes > 0:
         t0 = time.perf_counter()
         closed, _, _ = closed_loop_report(scene, prep, args.closed_loop_episodes, args.closed_loop_steps, k_loop)
@@ -99,28 +106,40 @@ def evaluate(obj: ObjectModel, args, key: jax.Array) -> dict:
     return row
 
 
+def _merge(rows: list[dict], row: dict) -> list[dict]:
+    """``rows`` with ``row``'s parts (Table I, friction, Table II, timings) replacing those of its object."""
+    for old in rows:
+        if old["object"] == row["object"]:
+            timings = {**old.get("timings", {}), **row["timings"]}
+            old.update(row)
+            old["timings"] = timings
+            return rows
+    return [*rows, row]
+
+
 def _overall(rows: list[dict], names) -> dict:
-    rows = [r for r in rows if r["object"] in names]
-    if not rows:
-        return {}
-    out = {
-        m: {s: float(np.mean([r["table_i"][m][s] for r in rows])) for s in STAGES}
-        for m in ("normalized_error", "translation_error_mm", "rotation_error_deg")
-    }
-    closed = [r["table_ii"] for r in rows if "table_ii" in r]
+    out = {}
+    est = [r for r in rows if r["object"] in names and "table_i" in r]
+    if est:
+        out = {
+            m: {s: float(np.mean([r["table_i"][m][s] for r in est])) for s in STAGES}
+            for m in ("normalized_error", "translation_error_mm", "rotation_error_deg")
+        }
+        out["objects"] = [r["object"] for r in est]
+    closed = [r["table_ii"] for r in rows if r["object"] in names and "table_ii" in r]
     if closed:
         out["goal_success_rate"] = float(np.mean([c["goal_success_rate"] for c in closed]))
         out["insertion_success"] = {
             k: float(np.mean([c["insertion_success"][k] for c in closed])) for k in closed[0]["insertion_success"]
         }
-    out["objects"] = [r["object"] for r in rows]
+        out["closed_loop_objects"] = [r["object"] for r in rows if r["object"] in names and "table_ii" in r]
     return out
 
 
 def print_tables(rows: list[dict], overall: dict) -> None:
     print("\nTable I analogue (MJX): normalized error (mm / deg); paper in brackets")
     print(f"{'object':12s}" + "".join(f" {s:>26s}" for s in STAGES))
-    for r in rows + [{"object": "overall", "table_i": overall["all"]}]:
+    for r in [r for r in rows if "table_i" in r] + [{"object": "overall", "table_i": overall["all"]}]:
         t = r["table_i"]
         paper = PAPER_TABLE_I.get(r["object"], {})
         cells = []
@@ -132,7 +151,7 @@ def print_tables(rows: list[dict], overall: dict) -> None:
             )
         print(f"{r['object']:12s}" + "".join(cells))
     print("\nFriction fit on MJX logs: held-out one-step prediction error (mm / deg / normalized)")
-    for r in rows:
+    for r in [r for r in rows if "friction" in r]:
         f = r["friction"]
         p, q = f["heldout_one_step"]["prior"], f["heldout_one_step"]["fitted"]
         print(
@@ -165,6 +184,9 @@ def main() -> None:
     parser.add_argument("--closed-loop-steps", type=int, default=None, help="default 60")
     parser.add_argument("--objects", nargs="*", default=None, help="built-in names and/or 'user' (default all)")
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument(
+        "--merge", action="store_true", help="update the objects' parts in the existing results file, keep the rest"
+    )
     args = parser.parse_args()
     defaults = (3, 30, 2, 30) if args.quick else (8, 60, 10, 60)
     for name, value in zip(("episodes", "steps", "closed_loop_episodes", "closed_loop_steps"), defaults, strict=True):
@@ -172,21 +194,23 @@ def main() -> None:
             setattr(args, name, value)
     names = args.objects or (["aux", "user"] if args.quick else [*BUILTIN_OBJECTS, "user"])
     key = jax.random.PRNGKey(args.seed)
-    rows = []
+    previous = RESULTS_DIR / ("mjx_validation_gpu.json" if jax.default_backend() == "gpu" else "mjx_validation.json")
+    rows = json.loads(previous.read_text())["objects"] if args.merge and previous.exists() else []
     payload = {
-        "sizes": {k: getattr(args, k) for k in ("episodes", "steps", "closed_loop_episodes", "closed_loop_steps")},
         "insertion_depth_mm": 10.0,
         "paper": {"table_i": PAPER_TABLE_I, "table_ii": PAPER_TABLE_II},
     }
+    all_names = [*BUILTIN_OBJECTS, USER_NAME]
     with tempfile.TemporaryDirectory() as tmp:
-        for i, name in enumerate(names):
+        for name in names:
             if name == "user":
-                obj = ObjectModel.from_mesh(l_bracket(Path(tmp)), scale=1e-3, name="l_bracket_user_mesh")
+                obj = ObjectModel.from_mesh(l_bracket(Path(tmp)), scale=1e-3, name=USER_NAME)
             else:
                 obj = ObjectModel.builtin(name)
             print(f"\n=== {obj.name} ===", flush=True)
-            rows.append(evaluate(obj, args, jax.random.fold_in(key, i)))
-            overall = {"all": _overall(rows, names), "paper_objects": _overall(rows, PAPER_TABLE_II)}
+            index = all_names.index(obj.name)
+            rows = _merge(rows, evaluate(obj, args, jax.random.fold_in(key, index)))
+            overall = {"all": _overall(rows, all_names), "paper_objects": _overall(rows, PAPER_TABLE_II)}
             write_result("mjx_validation", {**payload, "objects": rows, "overall": overall})
     print_tables(rows, overall)
 

@@ -135,7 +135,7 @@ def estimation_report(prep: Prepared, logs: list[Log], masks: list[np.ndarray] |
         ``(report, per_log)``: ``report`` holds the mean over logs of each stage's mean errors
         (``normalized_error`` / ``translation_error_mm`` / ``rotation_error_deg``, each ``{stage: value}``),
         the per-step mean normalized error ``series`` ``{stage: [T]}`` (logs of equal length), the number
-        of ``logs`` and ``steps``, the estimators' wall ``seconds`` per log and the continuous solver's
+        of ``logs`` and of ``steps`` in all, the estimators' wall ``seconds`` per log and the continuous solver's
         ``converged_share``; ``per_log`` holds, per log, the estimates ``{stage: (T, 3)}``, the truth
         ``(T, 3)`` (relative poses, gripper frame) and the errors.
     """
@@ -154,7 +154,7 @@ def estimation_report(prep: Prepared, logs: list[Log], masks: list[np.ndarray] |
     if len(lengths) == 1:
         report["series"] = {s: np.mean([p["series"][s] for p in per_log], axis=0).tolist() for s in STAGES}
     report["logs"] = len(logs)
-    report["steps"] = int(sum(lengths) // len(lengths))
+    report["steps"] = int(sum(len(p["truth"]) for p in per_log))
     report["seconds_per_log"] = {"discrete": float(disc[0].seconds), "continuous": float(cont[0].seconds)}
     report["continuous_converged_share"] = float(np.mean([c.converged.mean() for c in cont]))
     return report, per_log

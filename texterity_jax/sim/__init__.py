@@ -39,6 +39,8 @@ _EXPORTS = {
     "validation_trajectories": "rollout",
     "validation_starts": "rollout",
     "validation_logs": "rollout",
+    "GRASP_CENTRE": "rollout",
+    "GRASP_TILT": "rollout",
     "EpisodeParams": "episode",
     "Randomization": "episode",
     "SimEpisode": "episode",

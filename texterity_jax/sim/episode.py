@@ -48,7 +48,7 @@ from texterity_jax.estimator import EstimatorController, Goal
 from texterity_jax.geometry import Floor, compose, lowest_point, relative, transform_points, wrap_angle
 from texterity_jax.metrics import nearest_twin
 from texterity_jax.objects import ObjectModel
-from texterity_jax.sim.rollout import _record, control_step, validation_starts
+from texterity_jax.sim.rollout import GRASP_CENTRE, _record, control_step, validation_starts
 from texterity_jax.sim.scene import GRIPPER_DOFS, OBJECT_DOFS, Scene, SceneParams, qpos_from_poses
 from texterity_jax.single_shot import SingleShotModel, log_likelihood
 from texterity_jax.solver import SolveStatus
@@ -333,7 +333,7 @@ def regrasp_tasks(
     *,
     turn: tuple[float, float] = (float(np.deg2rad(8.0)), float(np.deg2rad(15.0))),
     tilt: tuple[float, float] = (0.15, 0.6),
-    centre: tuple[tuple[float, float], tuple[float, float]] = ((-4e-3, 4e-3), (-10e-3, -2e-3)),
+    centre: tuple[tuple[float, float], tuple[float, float]] = GRASP_CENTRE,
 ) -> tuple[Goal, jax.Array, jax.Array]:
     """``n`` regrasp goals of the paper's first category (relative orientation, stationary contact) for any
     object: the insertion experiments' set-up (TEXterity Sec. IV-B).
@@ -353,7 +353,7 @@ def regrasp_tasks(
         ValueError: no start of ``obj`` has a tilt in range.
     """
     k_start, k_turn = jax.random.split(key)
-    cands = np.asarray(validation_starts(obj, sensor, k_start, None, grid_poses, centre=centre))
+    cands = np.asarray(validation_starts(obj, sensor, k_start, None, grid_poses, centre=centre, tilt=None))
     low = np.asarray(jax.vmap(lambda X: lowest_point(X, obj.hull, Floor())[1])(jnp.asarray(cands)))
     angle = np.arctan2(low[:, 0], -low[:, 1])  # tilt of the lowest point off the gripper's -y axis
     ok = (np.abs(angle) >= tilt[0]) & (np.abs(angle) <= tilt[1])
