@@ -176,7 +176,7 @@ def closed_loop_report(
 
     Each episode: a regrasp goal of the paper's first category (``sim.episode.regrasp_tasks``), conditions
     drawn from ``randomization`` around ``scene.params``, the estimator-controller built on ``prep`` with
-    the friction ``prior`` and the nominal floor, ``steps`` control steps. Then an insertion planned from
+    the friction ``prior``, the nominal floor and the object's symmetries, ``steps`` control steps. Then an insertion planned from
     the final continuous estimate (``sim.episode.insertion_errors``) at each of ``task.clearances``.
 
     Returns:
@@ -190,7 +190,7 @@ def closed_loop_report(
     k_task, k_params, k_run = jax.random.split(key, 3)
     goals, g0s, X0s = regrasp_tasks(obj, sensor, k_task, episodes, np.asarray(prep.grid.poses))
     params = randomization.sample(k_params, episodes, scene.params)
-    ctrl = EstimatorController.create(prep.discrete, obj.hull, prep.floor, prior)
+    ctrl = EstimatorController.create(prep.discrete, obj.hull, prep.floor, prior, symmetries=obj.symmetries)
     t0 = time.perf_counter()
     sim = jax.block_until_ready(
         run_episodes(
