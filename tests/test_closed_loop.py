@@ -1,7 +1,7 @@
 """Closed loop on the friction-model plant: the success test, one noise-free episode, the CLI.
 
-The episode tests share one compiled batch (aux, one episode, 30 steps, default estimator config); the
-CLI test reuses that compilation (same object, batch size and step count).
+The episode tests share one compiled batch (aux, one episode, 30 steps, default estimator config) and
+are marked slow (about 1.5 min on an idle 2-core CPU, 3-4 min on a loaded one: compilation dominates).
 """
 
 import json
@@ -88,6 +88,7 @@ def exact_run():
     return obj, floor, run, jax.tree.map(lambda a: a[0], run.episodes)
 
 
+@pytest.mark.slow
 def test_exact_episode_reaches_its_goal_and_tracks_the_truth_below_the_cell_size(exact_run):
     obj, floor, run, ep = exact_run
     assert float(run.plants.ratio[0]) == pytest.approx(float(PRIOR.ratio))
@@ -100,6 +101,7 @@ def test_exact_episode_reaches_its_goal_and_tracks_the_truth_below_the_cell_size
     assert trn[10:].max() < 1.5e-3 and np.rad2deg(rot[10:]).max() < 2.0, (trn.max(), np.rad2deg(rot).max())
 
 
+@pytest.mark.slow
 def test_exact_episode_is_finite_and_reports_its_solves(exact_run):
     _, _, _, ep = exact_run
     for leaf in jax.tree.leaves(ep):
@@ -112,8 +114,8 @@ def test_exact_episode_is_finite_and_reports_its_solves(exact_run):
         assert np.all(np.asarray(status.final_cost) <= np.asarray(status.initial_cost) * (1 + 1e-4))
 
 
+@pytest.mark.slow
 def test_control_command_writes_figures_and_summary(tmp_path, exact_run):
-    # after exact_run: the same object, batch size and step count reuse its compilation
     out = tmp_path / "ctl"
     assert main(["control", "--object", "aux", "--goal", "0", "--steps", str(STEPS), "--out", str(out)]) == 0
     for name in ("silhouettes.png", "errors.png"):
