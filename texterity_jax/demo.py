@@ -3,6 +3,10 @@
 A synthetic episode (the key slides in the grasp while its tip stays on the floor) is rendered to RGB
 tactile frames, reconstructed to contact masks, and estimated by the single-shot likelihood and the
 discrete Viterbi filter. It prints a table and writes PNGs and an animated GIF of the silhouettes.
+
+The key starts held near its bend, as in the paper's Fig. 1 task (the grasp a regrasp would lengthen):
+the L-shaped imprint tells the key's two ends apart. Held by the long arm alone, the imprint is a plain
+strip that looks the same after a half turn, and the floor is then the only witness of which end is down.
 """
 
 from __future__ import annotations
@@ -34,7 +38,9 @@ def run_demo(out: Path, key: jax.Array, steps: int = 80) -> dict:
     prep = prepare(obj, sensor, floor, key=k_prep)
     timings["prepare_s"] = time.perf_counter() - t0
     t0 = time.perf_counter()
-    episode = kinematic_episode(obj, sensor, floor, k_ep, steps, np.asarray(prep.grid.poses))
+    area = np.asarray(prep.grid.masks).reshape(prep.grid.num_cells, -1).sum(axis=1)
+    near_bend = np.asarray(prep.grid.poses)[area >= np.percentile(area, 75)]  # both arms in the imprint
+    episode = kinematic_episode(obj, sensor, floor, k_ep, steps, near_bend)
     log = episode_log(episode, obj, sensor, floor, k_obs)
     timings["simulate_s"] = time.perf_counter() - t0
     t0 = time.perf_counter()
