@@ -135,9 +135,9 @@ def estimation_report(prep: Prepared, logs: list[Log], masks: list[np.ndarray] |
         ``(report, per_log)``: ``report`` holds the mean over logs of each stage's mean errors
         (``normalized_error`` / ``translation_error_mm`` / ``rotation_error_deg``, each ``{stage: value}``),
         the per-step mean normalized error ``series`` ``{stage: [T]}`` (logs of equal length), the number
-        of ``logs`` and of ``steps`` in all, the estimators' wall ``seconds`` per log and the continuous solver's
-        ``converged_share``; ``per_log`` holds, per log, the estimates ``{stage: (T, 3)}``, the truth
-        ``(T, 3)`` (relative poses, gripper frame) and the errors.
+        of ``logs`` and of ``steps`` in all, the estimators' wall ``seconds`` per log, the continuous solver's
+        ``converged_share`` and ``per_log`` start poses and errors; ``per_log`` holds, per log, the
+        estimates ``{stage: (T, 3)}``, the truth ``(T, 3)`` (relative poses, gripper frame) and the errors.
     """
     if not logs or any(not log.has_ground_truth for log in logs):
         raise ValueError("estimation_report: needs logs, every one with object_poses (ground truth)")
@@ -157,6 +157,7 @@ def estimation_report(prep: Prepared, logs: list[Log], masks: list[np.ndarray] |
     report["steps"] = int(sum(len(p["truth"]) for p in per_log))
     report["seconds_per_log"] = {"discrete": float(disc[0].seconds), "continuous": float(cont[0].seconds)}
     report["continuous_converged_share"] = float(np.mean([c.converged.mean() for c in cont]))
+    report["per_log"] = [{"start": p["truth"][0].tolist(), "errors": p["summary"]} for p in per_log]
     return report, per_log
 
 
@@ -176,8 +177,9 @@ def closed_loop_report(
 
     Each episode: a regrasp goal of the paper's first category (``sim.episode.regrasp_tasks``), conditions
     drawn from ``randomization`` around ``scene.params``, the estimator-controller built on ``prep`` with
-    the friction ``prior``, the nominal floor and the object's symmetries, ``steps`` control steps. Then an insertion planned from
-    the final continuous estimate (``sim.episode.insertion_errors``) at each of ``task.clearances``.
+    the friction ``prior``, the nominal floor and the object's symmetries, ``steps`` control steps. Then an
+    insertion planned from the final continuous estimate (``sim.episode.insertion_errors``) at each of
+    ``task.clearances``.
 
     Returns:
         ``(report, episodes, goals)``: ``report`` with ``goal_success_rate`` (``closed_loop.goal_reached``:
