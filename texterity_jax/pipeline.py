@@ -193,7 +193,12 @@ def estimate_continuous(
     masks = [log_masks(log) for log in logs] if masks is None else masks
     evidence = [np.asarray(log_likelihood(prep.single_shot, jnp.asarray(m))) for m in masks]
     ctrl = EstimatorController.create(
-        prep.discrete, prep.obj.hull, prep.floor, DEFAULT_PRIOR if prior is None else prior, config
+        prep.discrete,
+        prep.obj.hull,
+        prep.floor,
+        DEFAULT_PRIOR if prior is None else prior,
+        config,
+        symmetries=prep.obj.symmetries,
     )
     ev, valid = pad_logs(evidence)
     gp, _ = pad_logs([np.asarray(log.gripper_poses, np.float32) for log in logs])
@@ -227,7 +232,7 @@ def _run_estimator(ctrl, goal, gripper_poses, evidence, valid):
     def one(g_log, e_log, ok_log):
         def body(state, xs):
             g, e, ok = xs
-            new, est = ctrl.step(state, g, e, goal)
+            new, est = ctrl.step(state, g, e, goal, plan=False)
             state = jax.tree.map(lambda n, o: jnp.where(ok, n, o), new, state)
             params = jnp.stack([est.params.ratio, est.params.mu])
             return state, (est.relative, est.object, est.contact, params, est.status)
