@@ -41,6 +41,7 @@ _EXPORTS = {
     "validation_logs": "rollout",
     "GRASP_CENTRE": "rollout",
     "GRASP_TILT": "rollout",
+    "GRASP_REACH": "rollout",
     "EpisodeParams": "episode",
     "Randomization": "episode",
     "SimEpisode": "episode",

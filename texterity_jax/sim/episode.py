@@ -338,8 +338,8 @@ def regrasp_tasks(
     """``n`` regrasp goals of the paper's first category (relative orientation, stationary contact) for any
     object: the insertion experiments' set-up (TEXterity Sec. IV-B).
 
-    Starts: :func:`texterity_jax.sim.rollout.validation_starts` (the object touches the pad and sticks out
-    below it, its silhouette's centroid inside the gripper-frame box ``centre``: held near its middle, a
+    Starts: :func:`texterity_jax.sim.rollout.validation_starts` (the object touches the pad and hangs down
+    from it, its silhouette's centroid inside the gripper-frame box ``centre``: held near its middle, a
     little below the pad centre) whose lowest hull point, seen from the pad centre, is tilted off the
     gripper's -y axis by ``tilt`` (rad, either side); the gripper starts at ``x = 0``, angle 0. Goal: the
     relative angle turned by ``|turn|`` toward the vertical (``-sign(tilt)``), the rest of the relative

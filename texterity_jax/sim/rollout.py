@@ -41,6 +41,7 @@ __all__ = [
     "validation_starts",
     "GRASP_CENTRE",
     "GRASP_TILT",
+    "GRASP_REACH",
     "validation_logs",
 ]
 
@@ -378,6 +379,10 @@ near its middle, a little below the pad centre, so that its lower end reaches fu
 (its 180-degree twin in the grasp would then float off the floor, as in the paper's grasps)."""
 GRASP_TILT = (0.1, 0.8)
 """Default range (rad) of :func:`validation_starts`' tilt of the lowest point off the gripper's -y axis."""
+GRASP_REACH = 0.55
+"""Default least depth of the lowest point below the pad centre in :func:`validation_starts`, in units of
+``l_obj``: the object hangs down from the grasp rather than lying across the pad (a nearly horizontal
+object held near its middle looks the same turned by 180 degrees, to the sensor and to the floor alike)."""
 
 
 def validation_starts(
@@ -391,6 +396,7 @@ def validation_starts(
     jitter: tuple[float, float] = (2.5e-3, float(np.deg2rad(5.0))),
     centre: tuple[tuple[float, float], tuple[float, float]] | None = GRASP_CENTRE,
     tilt: tuple[float, float] | None = GRASP_TILT,
+    reach: float | None = GRASP_REACH,
 ) -> jax.Array:
     """``(n, 3)`` initial relative poses ``X_0 = g^-1 o`` (gripper frame) for :func:`validation_trajectories`.
 
@@ -400,7 +406,8 @@ def validation_starts(
     non-empty and whose object sticks out below the sensor pad by ``margin`` (m), so it can be pressed on
     the floor; with ``centre = ((x_lo, x_hi), (y_lo, y_hi))`` (m), those whose silhouette centroid lies in
     that gripper-frame box; with ``tilt = (lo, hi)`` (rad), those whose lowest hull point, seen from the pad
-    centre, is tilted off the gripper's -y axis by ``lo <= |angle| <= hi`` (either side). ``None`` drops a
+    centre, is tilted off the gripper's -y axis by ``lo <= |angle| <= hi`` (either side); with ``reach``,
+    those whose lowest point lies at least ``reach * l_obj`` below the pad centre. ``None`` drops a
     condition. ``n`` of them are drawn at random (without replacement when there are enough); ``n=None``
     returns every candidate, shuffled.
 
@@ -416,16 +423,21 @@ def validation_starts(
         mid = np.asarray(transform_points(jnp.asarray(cands), jnp.mean(obj.silhouette, axis=0)))
         (x_lo, x_hi), (y_lo, y_hi) = centre
         cands = cands[(mid[:, 0] >= x_lo) & (mid[:, 0] <= x_hi) & (mid[:, 1] >= y_lo) & (mid[:, 1] <= y_hi)]
-    if tilt is not None and len(cands):
+    if (tilt is not None or reach is not None) and len(cands):
         low = np.asarray(jax.vmap(lambda X: lowest_point(X, obj.hull, Floor())[1])(jnp.asarray(cands)))
         angle = np.abs(np.arctan2(low[:, 0], -low[:, 1]))
-        cands = cands[(angle >= tilt[0]) & (angle <= tilt[1])]
+        keep = np.ones(len(cands), bool)
+        if tilt is not None:
+            keep &= (angle >= tilt[0]) & (angle <= tilt[1])
+        if reach is not None:
+            keep &= -low[:, 1] >= reach * float(obj.l_obj)
+        cands = cands[keep]
     if len(cands):
         cands = cands[np.asarray(render_masks(sensor, obj, jnp.asarray(cands))).any(axis=(1, 2))]
     if not len(cands):
         raise ValueError(
             f"validation_starts: no relative pose of {obj.name!r} touches the pad, sticks out below it and meets "
-            f"centre={centre}, tilt={tilt}"
+            f"centre={centre}, tilt={tilt}, reach={reach}"
         )
     if n is None:
         pick = jax.random.permutation(k_pick, len(cands))
