@@ -138,7 +138,7 @@ def _overall(rows: list[dict], names) -> dict:
 
 def print_tables(rows: list[dict], overall: dict) -> None:
     print("\nTable I analogue (MJX): normalized error (mm / deg); paper in brackets")
-    print(f"{'object':12s}" + "".join(f" {s:>26s}" for s in STAGES))
+    print(f"{'object':20s}" + "".join(f" {s:>26s}" for s in STAGES))
     for r in [r for r in rows if "table_i" in r] + [{"object": "overall", "table_i": overall["all"]}]:
         t = r["table_i"]
         paper = PAPER_TABLE_I.get(r["object"], {})
@@ -149,17 +149,19 @@ def print_tables(rows: list[dict], overall: dict) -> None:
                 f" {t['normalized_error'][s]:6.3f} ({t['translation_error_mm'][s]:4.1f} / "
                 f"{t['rotation_error_deg'][s]:5.1f}){ref:>7s}"
             )
-        print(f"{r['object']:12s}" + "".join(cells))
-    print("\nFriction fit on MJX logs: held-out one-step prediction error (mm / deg / normalized)")
+        print(f"{r['object']:20s}" + "".join(cells))
+    print("\nFriction fit on MJX logs: held-out one-step prediction error, all steps | slipping steps (mm / deg)")
     for r in [r for r in rows if "friction" in r]:
         f = r["friction"]
-        p, q = f["heldout_one_step"]["prior"], f["heldout_one_step"]["fitted"]
-        print(
-            f"{r['object']:12s} prior (ratio {f['prior']['ratio']:.0f}, mu {f['prior']['mu']:.2f}): "
-            f"{p['translation_error_mm']:.3f} / {p['rotation_error_deg']:.3f} / {p['normalized_error']:.4f}   "
-            f"fitted (ratio {f['fitted']['ratio']:.0f}, mu {f['fitted']['mu']:.2f}): "
-            f"{q['translation_error_mm']:.3f} / {q['rotation_error_deg']:.3f} / {q['normalized_error']:.4f}"
-        )
+        cells = []
+        for which in ("prior", "fitted"):
+            a, b = f["heldout_one_step"][which], f.get("heldout_one_step_slipping", {}).get(which)
+            slipping = f" | {b['translation_error_mm']:.3f} / {b['rotation_error_deg']:.3f}" if b else ""
+            cells.append(
+                f"{which} (ratio {f[which]['ratio']:.0f}, mu {f[which]['mu']:.2f}) "
+                f"{a['translation_error_mm']:.3f} / {a['rotation_error_deg']:.3f}{slipping}"
+            )
+        print(f"{r['object']:20s} " + "   ".join(cells))
     closed = [r for r in rows if "table_ii" in r]
     if closed:
         print("\nTable II analogue (MJX closed loop): insertion successes / attempts; paper in brackets")
@@ -172,7 +174,7 @@ def print_tables(rows: list[dict], overall: dict) -> None:
                 f"{round(c['insertion_success'][k] * n):2d}/{n}" + (f" [{ref[i]}]" if ref else "")
                 for i, k in enumerate(("1mm", "0.5mm"))
             ]
-            print(f"{r['object']:12s} {round(c['goal_success_rate'] * n):4d}/{n:<3d} {cells[0]:>12s} {cells[1]:>12s}")
+            print(f"{r['object']:20s} {round(c['goal_success_rate'] * n):4d}/{n:<3d} {cells[0]:>12s} {cells[1]:>12s}")
 
 
 def main() -> None:

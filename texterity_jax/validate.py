@@ -262,17 +262,25 @@ def closed_loop_report(
 
 
 def friction_report(
-    train: list[Log], test: list[Log], obj: ObjectModel, prior: FrictionParams = DEFAULT_PRIOR, **fit_options
+    train: list[Log],
+    test: list[Log],
+    obj: ObjectModel,
+    prior: FrictionParams = DEFAULT_PRIOR,
+    slip: tuple[float, float] = (1e-4, float(np.deg2rad(0.2))),
+    **fit_options,
 ) -> dict:
     """Fit ``V = (F_max/M_max, mu)`` to ``train`` logs (ground-truth object poses and contacts) and compare
     the one-step predictions ``friction.step(g_t, o_t, c_t, g_t+1, V).o_next`` of the fitted and the prior
-    parameters with the logged ``o_t+1`` over every step of the held-out ``test`` logs.
+    parameters with the logged ``o_t+1`` over every step of the held-out ``test`` logs, and over the
+    held-out steps where the object slips in the grasp (the logged relative pose ``X = g^-1 o`` changes by
+    more than ``slip = (m, rad)``: where the parameters matter; a step that sticks in the grasp is carried
+    rigidly whatever they are). ``fit_options`` go to ``friction.fit_friction``.
 
     Returns:
         ``prior`` and ``fitted`` parameters (``ratio`` in 1/m, ``mu``; the fit's ``std``, ``identified``,
-        ``status``), and ``heldout_one_step`` ``{"prior": errors, "fitted": errors}`` with the mean
-        ``translation_error_mm``, ``rotation_error_deg`` and ``normalized_error`` of the predicted object
-        pose in W, over ``steps`` held-out steps.
+        ``status``), ``heldout_one_step`` and ``heldout_one_step_slipping``, each ``{"prior": errors,
+        "fitted": errors}`` with the mean ``translation_error_mm``, ``rotation_error_deg`` and
+        ``normalized_error`` of the predicted object pose in W, and the step counts.
     """
     floor = train[0].floor_model()
     arrays = lambda logs, name: np.stack([getattr(log, name) for log in logs])  # noqa: E731
@@ -283,12 +291,17 @@ def friction_report(
     g, o, c = (jnp.asarray(arrays(test, n), jnp.float32) for n in ("gripper_poses", "object_poses", "contacts"))
     l_obj = float(obj.l_obj)
 
-    def errors(params: FrictionParams) -> dict:
+    X = relative(g, o)
+    slipping = (translation_error(X[:, 1:], X[:, :-1]) > slip[0]) | (rotation_error(X[:, 1:], X[:, :-1]) > slip[1])
+
+    def errors(params: FrictionParams, where: jax.Array) -> dict:
         pred = _predict(g, o, c, params, obj.hull, floor)
+        w = where.astype(jnp.float32)
+        mean = lambda e: float(jnp.sum(e * w) / jnp.maximum(jnp.sum(w), 1.0))  # noqa: E731
         return {
-            "translation_error_mm": 1e3 * float(jnp.mean(translation_error(pred, o[:, 1:]))),
-            "rotation_error_deg": float(np.rad2deg(jnp.mean(rotation_error(pred, o[:, 1:])))),
-            "normalized_error": float(jnp.mean(normalized_error(pred, o[:, 1:], l_obj))),
+            "translation_error_mm": 1e3 * mean(translation_error(pred, o[:, 1:])),
+            "rotation_error_deg": float(np.rad2deg(mean(rotation_error(pred, o[:, 1:])))),
+            "normalized_error": mean(normalized_error(pred, o[:, 1:], l_obj)),
         }
 
     fitted = FrictionParams(float(fit.params.ratio), float(fit.params.mu))
@@ -297,6 +310,7 @@ def friction_report(
         "test_logs": len(test),
         "fitted_steps": int(fit.steps),
         "heldout_steps": int(o.shape[0] * (o.shape[1] - 1)),
+        "heldout_slipping_steps": int(jnp.sum(slipping)),
         "prior": {"ratio": float(prior.ratio), "mu": float(prior.mu)},
         "fitted": {
             "ratio": fitted.ratio,
@@ -305,7 +319,11 @@ def friction_report(
             "identified": {"ratio": bool(fit.identified.ratio), "mu": bool(fit.identified.mu)},
             "status": int(fit.status),
         },
-        "heldout_one_step": {"prior": errors(prior), "fitted": errors(fitted)},
+        "heldout_one_step": {
+            "prior": errors(prior, jnp.ones_like(slipping)),
+            "fitted": errors(fitted, jnp.ones_like(slipping)),
+        },
+        "heldout_one_step_slipping": {"prior": errors(prior, slipping), "fitted": errors(fitted, slipping)},
     }
 
 
