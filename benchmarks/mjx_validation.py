@@ -165,7 +165,7 @@ def print_tables(rows: list[dict], overall: dict) -> None:
     closed = [r for r in rows if "table_ii" in r]
     if closed:
         print("\nTable II analogue (MJX closed loop): insertion successes / attempts; paper in brackets")
-        print(f"{'object':12s} {'goal':>8s} {'1 mm':>12s} {'0.5 mm':>12s}")
+        print(f"{'object':20s} {'goal':>8s} {'1 mm':>12s} {'0.5 mm':>12s}")
         for r in closed:
             c = r["table_ii"]
             n = c["episodes"]
