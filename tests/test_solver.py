@@ -20,6 +20,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 import scipy.optimize
+from estimation_helpers import gtsam_lm_params, pose_error
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
@@ -127,15 +128,6 @@ def np_log(t):
 
 def np_between(z, a, b):
     return np_log(np_compose(np_inverse(z), np_compose(np_inverse(a), b)))
-
-
-def angle_diff(a, b):
-    return (np.asarray(a) - np.asarray(b) + np.pi) % (2 * np.pi) - np.pi
-
-
-def pose_error(x, ref) -> float:
-    x, ref = np.asarray(x, np.float64), np.asarray(ref, np.float64)
-    return float(max(np.abs(x[..., :2] - ref[..., :2]).max(), np.abs(angle_diff(x[..., 2], ref[..., 2])).max()))
 
 
 # --- a pose graph -----------------------------------------------------------------------------------------------
@@ -621,11 +613,7 @@ def test_against_gtsam_levenberg_marquardt(graph):
     initial = gtsam.Values()
     for i, p in enumerate(graph["init"]):
         initial.insert(i, gtsam.Pose2(*p))
-    params = gtsam.LevenbergMarquardtParams()
-    params.setRelativeErrorTol(1e-15)
-    params.setAbsoluteErrorTol(1e-15)
-    params.setMaxIterations(200)
-    result = gtsam.LevenbergMarquardtOptimizer(fg, initial, params).optimize()
+    result = gtsam.LevenbergMarquardtOptimizer(fg, initial, gtsam_lm_params(gtsam)).optimize()
     ref = np.array([[result.atPose2(i).x(), result.atPose2(i).y(), result.atPose2(i).theta()] for i in range(n)])
 
     ia, ib = np.array(odo).T

@@ -1,0 +1,405 @@
+"""Continuous estimator-controller: time per receding-horizon update, batched windows, GTSAM on the same graph.
+
+Measured in one run, on friction-model logs (``friction.synthetic_data``: random grasps and gripper
+motions of a 5.2 x 1.6 cm hexagon; stick, slide, separation and contact switches all occur) with
+proprioception noise (0.1 mm, 1 mrad) and a discrete filter over a full 5 mm / 10 deg lattice of 6,084
+cells whose evidence is a synthetic single-shot likelihood (Gaussian, 5 mm / 10 deg, around the true
+relative pose plus noise):
+
+- ``EstimatorController.step`` (20 past + 10 future slots, a relative-orientation goal, the estimator's
+  default LM settings): median time per update once the window is full, LM iterations per solve;
+- the same step with no future slots: the estimation graph alone (F_gp, F_tac, F_cp, F_vp, F_fric, F_oc,
+  F_cc over 20 steps, marginalising the dropped step), the counterpart of a fixed-lag smoother;
+- ``jax.vmap`` of the step over independent windows (one batched update of every window): windows/s;
+- GTSAM 4.3 on the same estimation graph (every factor a ``gtsam.CustomFactor`` evaluated by our JAX
+  residual, via ``texterity_jax.gtsam_bridge``, in float64): ``gtsam.BatchFixedLagSmoother`` with a
+  20-step lag (it relinearises every factor of the window and marginalises the dropped step at each
+  update) against our estimation-only step, and a batch ``LevenbergMarquardtOptimizer`` on a 20-step
+  window against our ``solve`` on the same window from the same initial values. Both optimisers stop
+  after 15 iterations or a relative cost decrease below 1e-5 (the estimator's settings), with
+  Marquardt's diagonal damping.
+
+    python benchmarks/estimator.py            # full: batches of 100 and 1,000 windows
+    python benchmarks/estimator.py --quick    # batch of 64 (1,000 on a GPU), shorter logs
+
+Writes ``benchmarks/results/estimator.json`` (``estimator_gpu.json`` on a GPU).
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import sys
+import time
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from common import sample_times, write_result  # noqa: E402
+from discrete import synthetic_grid  # noqa: E402
+
+from texterity_jax import factors  # noqa: E402
+from texterity_jax import friction as fr  # noqa: E402
+from texterity_jax.discrete import DiscreteModel  # noqa: E402
+from texterity_jax.estimator import EstimatorConfig, EstimatorController, Goal  # noqa: E402
+from texterity_jax.geometry import Floor, compose, lowest_point, relative  # noqa: E402
+from texterity_jax.solver import DensePrior, Problem, solve  # noqa: E402
+
+HULL = np.array([[-0.025, -0.005], [0.0, -0.008], [0.025, -0.004], [0.027, 0.005], [0.0, 0.008], [-0.024, 0.006]])
+"""The object: a convex hexagon, 5.2 x 1.6 cm, in the object frame (m) (``tests/test_friction.py``'s)."""
+TRUTH = fr.FrictionParams(150.0, 0.5)
+PRIOR = fr.FrictionParams(100.0, 0.35)
+GRIPPER_NOISE = np.array([1e-4, 1e-4, 1e-3])
+MAP_NOISE = np.array([2.5e-3, 2.5e-3, 0.08])
+EVIDENCE_SIGMA = np.array([5e-3, 5e-3, np.deg2rad(10.0)])
+PAST, FUTURE = 20, 10
+LM = EstimatorConfig().lm
+"""The estimator's LM settings (15 iterations, relative cost decrease 1e-5)."""
+ESTIMATION_FACTORS = (
+    factors.gripper_prior,
+    factors.tactile,
+    factors.contact_prior,
+    factors.physics_prior,
+    factors.friction,
+    factors.contact_on_object,
+    factors.contact_continuity,
+)
+
+
+def make_logs(n_logs: int, steps: int, seed: int = 0) -> dict:
+    """``n_logs`` friction-model logs of ``steps`` steps: measured gripper poses ``(B, T, 3)``, noisy tactile
+    relative poses ``(B, T, 3)`` (the centre of the synthetic evidence) and the true ones."""
+    data, truth = fr.synthetic_data(seed, TRUTH, HULL, n_logs, steps)
+    rng = np.random.default_rng(seed)
+    gripper = np.asarray(data.gripper, np.float64)
+    X = np.asarray(jax.vmap(relative)(data.gripper, truth.object), np.float64)
+    return {
+        "g": (gripper + rng.standard_normal(gripper.shape) * GRIPPER_NOISE).astype(np.float32),
+        "X_noisy": (X + rng.standard_normal(X.shape) * MAP_NOISE).astype(np.float32),
+        "X": X,
+        "modes": np.asarray(truth.mode[:, 1:]),
+    }
+
+
+def lattice_model() -> DiscreteModel:
+    """The discrete model over a full 13 x 13 x 36 lattice (5 mm, 10 deg): 6,084 cells."""
+    poses, neighbors = synthetic_grid(13 * 13 * 36, keep=1.0)
+    return DiscreteModel.create(poses, neighbors, HULL, Floor())
+
+
+def evidence_for(model: DiscreteModel, X_noisy: np.ndarray) -> np.ndarray:
+    """``(..., S)`` synthetic single-shot log-likelihoods: a Gaussian around each ``(..., 3)`` noisy pose."""
+    cells = np.asarray(model.poses, np.float64)
+    d = cells[None] - np.asarray(X_noisy, np.float64).reshape(-1, 1, 3)
+    d[..., 2] = (d[..., 2] + np.pi) % (2 * np.pi) - np.pi
+    ll = -0.5 * np.sum((d / EVIDENCE_SIGMA) ** 2, axis=-1)
+    return ll.reshape(*np.shape(X_noisy)[:-1], len(cells)).astype(np.float32)
+
+
+def controller(model: DiscreteModel, past: int = PAST, future: int = FUTURE) -> EstimatorController:
+    return EstimatorController.create(model, HULL, Floor(), PRIOR, EstimatorConfig(past=past, future=future))
+
+
+def goal_for(logs: dict, b: int = 0) -> Goal:
+    """Turn the object by 0.2 rad in the grasp (relative angle only)."""
+    X0 = logs["X"][b, 0]
+    return Goal.create(relative=X0 + np.array([0.0, 0.0, 0.2]), relative_mask=(0.0, 0.0, 1.0))
+
+
+_step = jax.jit(EstimatorController.step)
+_batched_step = jax.jit(jax.vmap(EstimatorController.step, in_axes=(None, 0, 0, 0, None)))
+
+
+def time_online(ctrl, goal, g, evidence, warm: int) -> dict:
+    """Median time of ``ctrl.step`` per update over the updates after ``warm`` steps (the window full)."""
+    s = ctrl.empty_state()
+    for t in range(warm):
+        s, _ = _step(ctrl, s, g[t], evidence[t], goal)
+    jax.block_until_ready(s)
+    steps = iter(range(warm, len(g)))
+    iterations, statuses = [], []
+
+    def update():
+        nonlocal s
+        t = next(steps)
+        s, est = _step(ctrl, s, g[t], evidence[t], goal)
+        iterations.append(est.status.iterations)
+        statuses.append(est.status.status)
+        return s
+
+    times = sample_times(update, repeats=len(g) - warm - 3, warmup=3)
+    its = [int(i) for i in iterations]
+    return {
+        "median_ms": 1e3 * statistics.median(times),
+        "min_ms": 1e3 * min(times),
+        "updates": len(times),
+        "iterations_median": statistics.median(its),
+        "iterations_max": max(its),
+        "max_iterations_hit": int(np.sum(np.asarray(statuses) == 1)),
+    }
+
+
+def measured_state(ctrl: EstimatorController, g, X):
+    """The state of a full window of measured steps ``(P, 3)`` (zero prior, values initialised as ``step``
+    initialises a new slot: ``o = g X``, ``c`` its lowest point; future slots repeat the last)."""
+    P, F = ctrl.config.past, ctrl.config.future
+    g, X = jnp.asarray(g, jnp.result_type(float)), jnp.asarray(X, jnp.result_type(float))
+    o = compose(g, X)
+    c = jax.vmap(lambda p: lowest_point(p, ctrl.hull, ctrl.floor)[1])(o).astype(g.dtype)
+    src = np.concatenate([np.arange(P), np.full(F, P - 1)])
+    s = ctrl.empty_state()
+    values = s.values.set(g=g[src], o=o[src], c=c[src])
+    prior_slots = tuple(s.prior.slots)
+    return s._replace(
+        values=values,
+        g_measured=g,
+        X_map=X,
+        map_weight=jnp.ones(P, g.dtype),
+        filled=jnp.ones(P, bool),
+        first_slot=jnp.int32(0),
+        prior=DensePrior.create(values, prior_slots),
+        count=jnp.int32(P),
+    )
+
+
+def time_batched(ctrl, goal, logs, model, batch: int) -> dict:
+    """One vmapped ``step`` of ``batch`` independent full windows (each absorbs its next measurement)."""
+    states = [measured_state(ctrl, logs["g"][b, :PAST], logs["X_noisy"][b, :PAST]) for b in range(batch)]
+    s = jax.tree.map(lambda *a: jnp.stack(a), *states)
+    evidence = [evidence_for(model, logs["X_noisy"][:batch, t]) for t in range(PAST, PAST + 5)]
+    out = iter(range(5))
+    iterations = []
+
+    def update():
+        nonlocal s
+        k = next(out)
+        s, est = _batched_step(ctrl, s, jnp.asarray(logs["g"][:batch, PAST + k]), jnp.asarray(evidence[k]), goal)
+        iterations.append(np.asarray(est.status.iterations))
+        return s
+
+    times = sample_times(update, repeats=3, warmup=2)
+    t = statistics.median(times)
+    return {
+        "batch": batch,
+        "median_s": t,
+        "windows_per_s": batch / t,
+        "iterations_median": float(np.median(np.concatenate(iterations[2:]))),
+        "iterations_max": int(np.max(np.concatenate(iterations[2:]))),
+    }
+
+
+def estimation_problem(ctrl0: EstimatorController, g, X) -> tuple[Problem, object]:
+    """The estimation factors of a window of measured steps (``ctrl0`` has no future slots)."""
+    state = measured_state(ctrl0, g, X)
+    problem = ctrl0._problem(state, Goal.create(), state.prior)
+    return Problem(tuple(fg for fg in problem.factors if fg.residual in ESTIMATION_FACTORS)), state.values
+
+
+def gtsam_params(gtsam):
+    """GTSAM's LM with the estimator's stopping rules and Marquardt (diagonal) damping like ours."""
+    params = gtsam.LevenbergMarquardtParams()
+    params.setMaxIterations(int(LM.max_iterations))
+    params.setRelativeErrorTol(float(LM.cost_rtol))
+    params.setAbsoluteErrorTol(0.0)
+    params.setDiagonalDamping(True)
+    params.setlambdaUpperBound(1e10)
+    return params
+
+
+def time_gtsam(model, logs, n_windows: int) -> dict:
+    """GTSAM's fixed-lag smoother over one log and batch LM on ``n_windows`` windows, against ours on the
+    same estimation graph; ours in float32 (default), GTSAM's callbacks in float64."""
+    import gtsam
+
+    from texterity_jax.gtsam_bridge import custom_factors, keys_for, to_gtsam, to_gtsam_values
+
+    steps = logs["g"].shape[1]
+    ours_online = time_online(
+        controller(model, future=0), Goal.create(), logs["g"][0], evidence_for(model, logs["X_noisy"][0]), PAST + 2
+    )
+
+    # batch LM on 20-step windows, same initial values
+    ctrl0 = controller(model, future=0)
+    windows = [estimation_problem(ctrl0, logs["g"][b, :PAST], logs["X_noisy"][b, :PAST]) for b in range(n_windows)]
+    order = iter(list(range(n_windows)) * 4)
+    ours_iterations = []
+
+    def ours_batch():
+        problem, init = windows[next(order)]
+        values, status = solve(problem, init, LM)
+        ours_iterations.append(int(status.iterations))
+        return values
+
+    ours_batch_times = sample_times(ours_batch, repeats=2 * n_windows, warmup=n_windows)
+
+    with jax.enable_x64(True):
+        ctrl0_64 = controller(model, future=0)
+        graphs = []
+        for b in range(n_windows):
+            problem, init = estimation_problem(ctrl0_64, logs["g"][b, :PAST], logs["X_noisy"][b, :PAST])
+            graphs.append(to_gtsam(problem, init))
+        gtsam_iterations = []
+
+        def gtsam_batch(b):
+            gp = graphs[b]
+            optimizer = gtsam.LevenbergMarquardtOptimizer(gp.graph, gp.initial, gtsam_params(gtsam))
+            result = optimizer.optimize()
+            gtsam_iterations.append(optimizer.iterations())
+            return result
+
+        gtsam_batch(0)  # compiles the factors' callbacks
+        order_g = iter(list(range(n_windows)) * 2)
+        gtsam_batch_times = sample_times(lambda: gtsam_batch(next(order_g)), repeats=n_windows, warmup=n_windows)
+
+        # fixed-lag smoother over log 0: the factors of the whole log, fed step by step
+        ctrl_log = controller(model, past=steps, future=0)
+        problem, init = estimation_problem(ctrl_log, logs["g"][0], logs["X_noisy"][0])
+        keys = keys_for(init)
+        by_step: dict[int, list] = {}
+        for slots, factor in custom_factors(problem, init, keys):
+            by_step.setdefault(max((i for name, i in slots if name != "v"), default=0), []).append(factor)
+        # one Python -> JAX callback: linearising a single F_fric and a single F_gp CustomFactor
+        (fric_slots, fric), *_ = [(sl, f) for sl, f in custom_factors(problem, init, keys) if len(sl) == 6]
+        (gp_slots, gp_factor), *_ = [(sl, f) for sl, f in custom_factors(problem, init, keys) if len(sl) == 1]
+        callback_us = {
+            name: 1e6 * statistics.median(sample_times(lambda f=f, v=v: f.linearize(v), repeats=200, warmup=5))
+            for name, f, v in (
+                ("friction", fric, to_gtsam_values(init, keys, fric_slots)),
+                ("gripper_prior", gp_factor, to_gtsam_values(init, keys, gp_slots)),
+            )
+        }
+
+        smoother = gtsam.BatchFixedLagSmoother(PAST - 0.5, gtsam_params(gtsam))
+        smoother_times, smoother_iterations = [], []
+        for t in range(steps):
+            graph = gtsam.NonlinearFactorGraph()
+            for factor in by_step.get(t, []):
+                graph.add(factor)
+            slots = [("g", t), ("o", t), ("c", t)] + ([("v", 0)] if t == 0 else [])
+            new = to_gtsam_values(init, keys, slots)
+            stamps = {keys[s]: float(t) for s in [*slots, ("v", 0)]}
+            t0 = time.perf_counter()
+            result = smoother.update(graph, new, stamps)
+            smoother.calculateEstimate()
+            elapsed = time.perf_counter() - t0
+            if t >= PAST + 2:
+                smoother_times.append(elapsed)
+                smoother_iterations.append(result.getIterations())
+
+    return {
+        "ours_estimation_step": ours_online,
+        "ours_batch_lm": {
+            "median_ms": 1e3 * statistics.median(ours_batch_times),
+            "iterations_median": statistics.median(ours_iterations),
+        },
+        "gtsam_batch_lm": {
+            "median_ms": 1e3 * statistics.median(gtsam_batch_times),
+            "iterations_median": statistics.median(gtsam_iterations),
+        },
+        "gtsam_fixed_lag": {
+            "kind": "gtsam.BatchFixedLagSmoother (relinearises every factor of the window each update)",
+            "median_ms": 1e3 * statistics.median(smoother_times),
+            "updates": len(smoother_times),
+            "iterations_median": statistics.median(smoother_iterations),
+        },
+        "factors_per_window": sum(len(by_step.get(t, [])) for t in range(PAST)),
+        "callback_linearize_us": callback_us,
+    }
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--quick", action="store_true", help="batch of 64 on a CPU (1,000 on a GPU), shorter logs")
+    args = parser.parse_args()
+    gpu = jax.default_backend() == "gpu"
+    batches = ([1000] if gpu else [64]) if args.quick else [100, 1000]
+    steps = 40 if args.quick else 60
+    model = lattice_model()
+    logs = make_logs(max(batches), steps)
+    goal = goal_for(logs)
+
+    evidence0 = evidence_for(model, logs["X_noisy"][0])
+    online = time_online(controller(model), goal, logs["g"][0], evidence0, PAST + 2)
+    print(f"step (20 past + 10 future): {online['median_ms']:.2f} ms median, {online['iterations_median']} iterations")
+    batched = [time_batched(controller(model), goal, logs, model, b) for b in batches]
+    for r in batched:
+        print(f"vmapped step, {r['batch']} windows: {r['median_s']:.3f} s, {r['windows_per_s']:.0f} windows/s")
+    try:
+        import gtsam  # noqa: F401
+
+        comparison = time_gtsam(model, logs, 4 if args.quick else 8)
+    except ImportError:
+        comparison = None
+        print("gtsam not installed: no GTSAM comparison")
+
+    rows = [
+        (
+            "EstimatorController.step, 20 past + 10 future",
+            f"{online['median_ms']:.2f} ms",
+            online["iterations_median"],
+            "",
+        ),
+    ]
+    for r in batched:
+        rows.append(
+            (f"vmapped step, {r['batch']} windows", f"{r['windows_per_s']:.0f} windows/s", r["iterations_median"], "")
+        )
+    if comparison:
+        c = comparison
+        ratio_lag = c["gtsam_fixed_lag"]["median_ms"] / c["ours_estimation_step"]["median_ms"]
+        ratio_lm = c["gtsam_batch_lm"]["median_ms"] / c["ours_batch_lm"]["median_ms"]
+        c["ratio_fixed_lag"], c["ratio_batch_lm"] = ratio_lag, ratio_lm
+        rows += [
+            (
+                "ours: estimation-only step (20 past)",
+                f"{c['ours_estimation_step']['median_ms']:.2f} ms",
+                c["ours_estimation_step"]["iterations_median"],
+                "",
+            ),
+            (
+                "GTSAM BatchFixedLagSmoother, lag 20",
+                f"{c['gtsam_fixed_lag']['median_ms']:.2f} ms",
+                c["gtsam_fixed_lag"]["iterations_median"],
+                f"{ratio_lag:.1f}x ours",
+            ),
+            (
+                "ours: solve, 20-step window",
+                f"{c['ours_batch_lm']['median_ms']:.2f} ms",
+                c["ours_batch_lm"]["iterations_median"],
+                "",
+            ),
+            (
+                "GTSAM LevenbergMarquardt, same window",
+                f"{c['gtsam_batch_lm']['median_ms']:.2f} ms",
+                c["gtsam_batch_lm"]["iterations_median"],
+                f"{ratio_lm:.1f}x ours",
+            ),
+        ]
+    print(f"\n{'case':48s} {'time':>18s} {'LM its':>7s}  ratio")
+    for name, t, its, ratio in rows:
+        print(f"{name:48s} {t:>18s} {its!s:>7s}  {ratio}")
+    if comparison:
+        us = comparison["callback_linearize_us"]
+        print(
+            f"GTSAM: {comparison['factors_per_window']} CustomFactors per window; one linearisation (Python -> JAX "
+            f"callback) {us['friction']:.0f} us (F_fric), {us['gripper_prior']:.0f} us (F_gp)"
+        )
+    path = write_result(
+        "estimator",
+        {
+            "quick": args.quick,
+            "log": {"steps": steps, "modes": np.bincount(logs["modes"].ravel(), minlength=5).tolist()},
+            "discrete_cells": model.num_cells,
+            "online_step": online,
+            "batched_step": batched,
+            "gtsam": comparison,
+        },
+    )
+    print(f"wrote {path}")
+
+
+if __name__ == "__main__":
+    main()
