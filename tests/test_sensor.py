@@ -3,7 +3,7 @@ import jax.numpy as jnp
 import jax_dataclasses as jdc
 import numpy as np
 import pytest
-from hypothesis import assume, given, settings
+from hypothesis import assume, example, given, settings
 from hypothesis import strategies as st
 
 from texterity_jax.objects import BUILTIN_OBJECTS, FAR_DEPTH, ObjectModel
@@ -100,11 +100,6 @@ def object_points(sensor, X):
     return np.stack([c * dx + s * dy, -s * dx + c * dy], axis=-1)
 
 
-def iou(a, b):
-    union = np.sum(a | b)
-    return 1.0 if union == 0 else np.sum(a & b) / union
-
-
 # --- geometry ------------------------------------------------------------------------------------------
 
 
@@ -127,20 +122,26 @@ def test_pixel_points_follow_the_convention(sensor):
     y=st.floats(-6e-3, 6e-3),
     theta=st.floats(-np.pi, np.pi),
 )
+@example(x=0.0, y=0.00024906110112445524, theta=0.0)  # both edges on pixel centres (a CI failure)
 def test_flat_face_mask_is_its_footprint(sensor, box, x, y, theta):
     X = np.array([x, y, theta])
-    q = object_points(sensor, X)
-    truth = (np.abs(q[..., 0]) <= BOX_A) & (np.abs(q[..., 1]) <= BOX_B)
-    # A face mostly clipped by the pad edge leaves a sliver whose IoU hinges on single pixel centres
-    # lying on an edge; the footprint claim is for faces the pad sees properly.
-    assume(truth.sum() >= 150)
+    q = np.abs(object_points(sensor, X))
+    # The face heightmap is sampled bilinearly at face_res, so a pixel centre within a couple of cells of
+    # the box edge may fall either way; every other pixel must be exactly right.
+    band = 2.0 * float(box.face_res)
+    inner = (q[..., 0] <= BOX_A - band) & (q[..., 1] <= BOX_B - band)
+    outer = (q[..., 0] <= BOX_A + band) & (q[..., 1] <= BOX_B + band)
+    # A face mostly clipped by the pad edge leaves a sliver; the footprint claim is for faces the pad
+    # sees properly.
+    assume(inner.sum() >= 150)
     mask = np.asarray(render_mask(sensor, box, jnp.asarray(X)))
     assert mask.dtype == bool and mask.shape == sensor.shape
-    assert iou(mask, truth) > 0.98
+    assert mask[inner].all(), f"{int((~mask[inner]).sum())} pixels inside the face are missing"
+    assert not mask[~outer].any(), f"{int(mask[~outer].sum())} pixels outside the face are set"
     # Depth: the full penetration depth on the face, zero off it.
     depth = np.asarray(render_depth(sensor, box, jnp.asarray(X)))
     np.testing.assert_array_equal(depth > 0, mask)
-    np.testing.assert_allclose(depth[mask & truth], float(sensor.penetration_depth), rtol=1e-5)
+    np.testing.assert_allclose(depth[inner], float(sensor.penetration_depth), rtol=1e-5)
 
 
 def test_cylinder_depth_matches_analytic(sensor, cylinder):
