@@ -72,10 +72,12 @@ class PoseGrid:
 
     @property
     def num_cells(self) -> int:
+        """``S``, the number of valid cells (rows of ``poses``)."""
         return int(self.poses.shape[0])
 
     @property
     def dense_shape(self) -> tuple[int, int, int]:
+        """``(A, Nx, Ny)``: the dense grid's angle, x and y sizes (the shape of ``dense_index``)."""
         return tuple(int(n) for n in self.dense_index.shape)
 
     @classmethod

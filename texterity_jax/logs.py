@@ -65,10 +65,12 @@ class Log:
 
     @property
     def num_steps(self) -> int:
+        """``T``, the number of time steps (the length of ``timestamps``)."""
         return int(self.timestamps.shape[0])
 
     @property
     def has_ground_truth(self) -> bool:
+        """Whether the log carries true object poses (``object_poses``, ``(T, 3)`` in W)."""
         return self.object_poses is not None
 
     def validate(self, where: str = "log") -> Log:

@@ -109,6 +109,7 @@ class SingleShotModel:
 
     @property
     def num_cells(self) -> int:
+        """``S``, the number of pose-grid cells scored (the first axis of ``weights``)."""
         return int(self.weights.shape[0])
 
 
