@@ -3,8 +3,8 @@
 texterity demo [--out DIR]
 texterity tactile --object NAME|MESH --pose X Y THETA --out DIR
 texterity simulate [--kinematic] --object NAME|MESH --episodes N --steps T --out DIR
-texterity validate --object NAME|MESH --episodes N --out DIR [--steps T] [--closed-loop-steps T]
-texterity estimate LOG... --stage discrete|continuous --backend native|pgmax --out FILE.json
+texterity validate --object NAME|MESH --episodes N --out DIR [--steps T] [--closed-loop-steps T] [--devices N]
+texterity estimate LOG... --stage discrete|continuous --backend native|pgmax --out FILE.json [--devices N]
 texterity fit-friction LOG... --out FILE.json [--prior-ratio R --prior-mu MU] [--noise SIGMA]
 texterity control --object NAME|MESH --goal CATEGORY|INDEX --out DIR [--steps T] [--seed S]
 """
@@ -131,6 +131,19 @@ def _simulate_mjx(args) -> int:
     return 0
 
 
+def _devices(args):
+    """``--devices N`` checked against the local devices (``sharding.resolve_devices``); ``None``: all."""
+    from texterity_jax.sharding import resolve_devices
+
+    if args.devices is None:
+        return None
+    try:
+        resolve_devices(args.devices)
+    except ValueError as exc:
+        raise SystemExit(f"{args.command}: --{exc}") from exc
+    return args.devices
+
+
 def _cmd_validate(args) -> int:
     import jax
 
@@ -149,6 +162,7 @@ def _cmd_validate(args) -> int:
         closed_loop_steps=args.closed_loop_steps,
         key=jax.random.PRNGKey(args.seed),
         object_ref=_object_ref(args.object, args.scale),
+        devices=_devices(args),
     )
     print_summary(summary)
     print(f"wrote {args.out}/summary.json")
@@ -158,7 +172,7 @@ def _cmd_validate(args) -> int:
 def _cmd_estimate(args) -> int:
     from texterity_jax.estimate_logs import estimate_files
 
-    estimate_files(args.logs, stage=args.stage, backend=args.backend, out=Path(args.out))
+    estimate_files(args.logs, stage=args.stage, backend=args.backend, out=Path(args.out), devices=_devices(args))
     return 0
 
 
@@ -197,6 +211,9 @@ def _cmd_demo(args) -> int:
     run_demo(Path(args.out), key=jax.random.PRNGKey(args.seed))
     print(f"demo finished in {time.perf_counter() - t0:.1f} s; outputs in {args.out}/")
     return 0
+
+
+DEVICES_HELP = "split the batch over the first N local devices (default: all of them)"
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -242,6 +259,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--steps", type=int, default=60, help="control steps per open-loop episode (default 60)")
     p.add_argument("--closed-loop-steps", type=int, default=80, help="steps per closed-loop episode (default 80)")
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--devices", type=int, default=None, help=DEVICES_HELP)
     p.add_argument("--out", required=True, help="output folder")
     p.set_defaults(func=_cmd_validate)
 
@@ -254,6 +272,7 @@ def build_parser() -> argparse.ArgumentParser:
         help="discrete: masks -> single shot -> Viterbi; continuous: + the LM estimator (default discrete)",
     )
     p.add_argument("--backend", choices=("native", "pgmax"), default="native")
+    p.add_argument("--devices", type=int, default=None, help=DEVICES_HELP)
     p.add_argument("--out", required=True, help="output JSON file")
     p.set_defaults(func=_cmd_estimate)
 

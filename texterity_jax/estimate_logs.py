@@ -26,8 +26,10 @@ STAGES = ("discrete", "continuous")
 estimator-controller (estimation only) on top."""
 
 
-def estimate_files(paths, *, stage: str = "discrete", backend: str = "native", out: Path) -> dict:
+def estimate_files(paths, *, stage: str = "discrete", backend: str = "native", out: Path, devices=None) -> dict:
     """Load, group by (object, sensor, floor), estimate, and write per-log results to ``out`` (JSON).
+
+    Each group's batch of logs is split over ``devices`` (``sharding.Devices``; default every local device).
 
     Returns the written payload: ``logs`` (one entry per file: path, steps, per-stage relative-pose
     estimates (gripper frame) and, with ground truth, errors; for ``continuous`` also the estimated
@@ -47,8 +49,10 @@ def estimate_files(paths, *, stage: str = "discrete", backend: str = "native", o
         prep = prepare(obj, first.sensor_model(), first.floor_model())
         masks = [log_masks(log) for _, log in members]
         member_logs = [log for _, log in members]
-        estimates = estimate_discrete(prep, member_logs, backend=backend, masks=masks)
-        continuous = estimate_continuous(prep, member_logs, masks=masks) if stage == "continuous" else None
+        estimates = estimate_discrete(prep, member_logs, backend=backend, masks=masks, devices=devices)
+        continuous = (
+            estimate_continuous(prep, member_logs, masks=masks, devices=devices) if stage == "continuous" else None
+        )
         for k, ((path, log), est) in enumerate(zip(members, estimates, strict=True)):
             stages = {"single_shot": est.single_shot, "discrete": est.discrete}
             entry = {

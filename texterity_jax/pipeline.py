@@ -21,6 +21,7 @@ from texterity_jax.geometry import Floor
 from texterity_jax.grid import PoseGrid
 from texterity_jax.logs import Log
 from texterity_jax.objects import ObjectModel
+from texterity_jax.sharding import Devices, replicate, shard_batch, unpad
 from texterity_jax.single_shot import SingleShotModel, calibrate_temperature, log_likelihood, simulate_observations
 from texterity_jax.solver import Status
 from texterity_jax.tactile.reconstruct import reconstruct_mask
@@ -110,7 +111,11 @@ class DiscreteEstimate(NamedTuple):
 
 
 def estimate_discrete(
-    prep: Prepared, logs: list[Log], backend: Literal["native", "pgmax"] = "native", masks=None
+    prep: Prepared,
+    logs: list[Log],
+    backend: Literal["native", "pgmax"] = "native",
+    masks=None,
+    devices: Devices = None,
 ) -> list[DiscreteEstimate]:
     """Single-shot and discrete MAP estimates of several logs at once.
 
@@ -120,6 +125,8 @@ def estimate_discrete(
         backend: ``"native"`` (batched lax.scan Viterbi) or ``"pgmax"`` (PGMax max-product, one log at a
             time; slow, for comparison).
         masks: optional precomputed ``log_masks`` per log.
+        devices: the native decode's batch of logs is split over these (``sharding.Devices``; default every
+            local device), padded to a multiple of their number.
     """
     if backend not in ("native", "pgmax"):
         raise ValueError(f"backend: expected 'native' or 'pgmax', got {backend!r}")
@@ -132,10 +139,12 @@ def estimate_discrete(
     if backend == "native":
         ev, valid = pad_logs(evidence)
         gp, _ = pad_logs([np.asarray(log.gripper_poses, np.float32) for log in logs])
-        res = jax.block_until_ready(decode_batch(prep.discrete, jnp.asarray(ev), jnp.asarray(gp), jnp.asarray(valid)))
+        (ev, gp, valid), n_logs = shard_batch((ev, gp, valid), devices)
+        res = decode_batch(replicate(prep.discrete, devices), ev, gp, valid)
+        res = jax.tree.map(np.asarray, unpad(res, n_logs))
         per = (time.perf_counter() - t0) / len(logs)
         results = [
-            (np.asarray(res.path[b, : len(e)]), np.asarray(res.confidence[b, : len(e)]), float(res.score[b]), per)
+            (res.path[b, : len(e)], res.confidence[b, : len(e)], float(res.score[b]), per)
             for b, e in enumerate(evidence)
         ]
     else:
@@ -175,7 +184,12 @@ class ContinuousEstimate(NamedTuple):
 
 
 def estimate_continuous(
-    prep: Prepared, logs: list[Log], prior: FrictionParams | None = None, masks=None, config=None
+    prep: Prepared,
+    logs: list[Log],
+    prior: FrictionParams | None = None,
+    masks=None,
+    config=None,
+    devices: Devices = None,
 ) -> list[ContinuousEstimate]:
     """The full pipeline's last stage on several logs at once: the estimator-controller run online over
     each log with every goal off (estimation only), the discrete filter inside it, one ``lax.scan`` per
@@ -187,6 +201,8 @@ def estimate_continuous(
         prior: prior on the friction parameters (default ``friction.DEFAULT_PRIOR``).
         masks: optional precomputed ``log_masks`` per log.
         config: optional ``EstimatorConfig``.
+        devices: the batch of logs is split over these (``sharding.Devices``; default every local device),
+            padded to a multiple of their number.
     """
     if not logs:
         raise ValueError("estimate_continuous: no logs given")
@@ -203,10 +219,10 @@ def estimate_continuous(
     ev, valid = pad_logs(evidence)
     gp, _ = pad_logs([np.asarray(log.gripper_poses, np.float32) for log in logs])
     t0 = time.perf_counter()
-    out = _run_estimator(ctrl, Goal.create(), jnp.asarray(gp), jnp.asarray(ev), jnp.asarray(valid))
-    out = jax.block_until_ready(out)
+    (gp, ev, valid), n_logs = shard_batch((gp, ev, valid), devices)
+    out = _run_estimator(*replicate((ctrl, Goal.create()), devices), gp, ev, valid)
+    relative, obj, contact, params, status = jax.tree.map(np.asarray, unpad(out, n_logs))
     per = (time.perf_counter() - t0) / len(logs)
-    relative, obj, contact, params, status = jax.tree.map(np.asarray, out)
     results = []
     for b, e in enumerate(evidence):
         n = len(e)

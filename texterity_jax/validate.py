@@ -38,6 +38,7 @@ from texterity_jax.metrics import error_summary, nearest_twin, normalized_error,
 from texterity_jax.objects import ObjectModel
 from texterity_jax.outputs import write_json
 from texterity_jax.pipeline import Prepared, estimate_continuous, estimate_discrete, log_masks, prepare
+from texterity_jax.sharding import Devices
 from texterity_jax.sim.episode import (
     InsertionTask,
     Randomization,
@@ -83,12 +84,15 @@ def simulate_mjx(
     object_ref: dict | None = None,
     out: Path | None = None,
     progress: bool = True,
+    devices: Devices = None,
 ) -> tuple[Scene, list[Log]]:
     """``episodes`` open-loop MJX validation episodes of ``steps`` control steps, one batched rollout call.
 
     Start poses: ``sim.rollout.validation_starts`` over ``grid_poses`` (default the ``PoseGrid`` cells of
     ``obj`` and ``sensor``). With ``out`` the logs are written (atomically, ``logs.save``) as
-    ``out/episode_NNNN.npz``. Returns the scene (built with ``SceneParams()`` unless given) and the logs.
+    ``out/episode_NNNN.npz``. The rollout's batch of episodes is split over ``devices``
+    (``sharding.Devices``; default every local device). Returns the scene (built with ``SceneParams()``
+    unless given) and the logs.
     """
     if episodes < 1 or steps < 3:
         raise ValueError(f"simulate_mjx: expected episodes >= 1 and steps >= 3, got {episodes}, {steps}")
@@ -99,7 +103,9 @@ def simulate_mjx(
         grid_poses = np.asarray(PoseGrid.build(obj, sensor).poses)
     k_start, k_sim = jax.random.split(key)
     starts = validation_starts(obj, sensor, k_start, episodes, grid_poses)
-    logs, _ = validation_logs(scene, obj, sensor, starts, steps, k_sim, object_ref=object_ref, progress=progress)
+    logs, _ = validation_logs(
+        scene, obj, sensor, starts, steps, k_sim, object_ref=object_ref, progress=progress, devices=devices
+    )
     if out is not None:
         for i, log in enumerate(tqdm(logs, desc="write logs", unit="log", disable=not progress)):
             save(log, Path(out) / f"episode_{i:04d}.npz")
@@ -123,13 +129,16 @@ def _mean_over(entries: list[dict]) -> dict:
     return {m: {s: float(np.mean([e[s][m] for e in entries])) for s in entries[0]} for m in metrics}
 
 
-def estimation_report(prep: Prepared, logs: list[Log], masks: list[np.ndarray] | None = None) -> tuple[dict, list]:
+def estimation_report(
+    prep: Prepared, logs: list[Log], masks: list[np.ndarray] | None = None, devices: Devices = None
+) -> tuple[dict, list]:
     """Run single shot, discrete and continuous estimation on logs with ground truth and score them.
 
     Args:
         prep: the shared models (``pipeline.prepare``) of the logs' object, sensor and floor.
         logs: logs with ``object_poses``.
         masks: optional precomputed ``pipeline.log_masks`` per log (else reconstructed from the RGB frames).
+        devices: the batch of logs is split over these (``sharding.Devices``; default every local device).
 
     Returns:
         ``(report, per_log)``: ``report`` holds the mean over logs of each stage's mean errors
@@ -142,8 +151,8 @@ def estimation_report(prep: Prepared, logs: list[Log], masks: list[np.ndarray] |
     if not logs or any(not log.has_ground_truth for log in logs):
         raise ValueError("estimation_report: needs logs, every one with object_poses (ground truth)")
     masks = [log_masks(log) for log in logs] if masks is None else masks
-    disc = estimate_discrete(prep, logs, masks=masks)
-    cont = estimate_continuous(prep, logs, masks=masks)
+    disc = estimate_discrete(prep, logs, masks=masks, devices=devices)
+    cont = estimate_continuous(prep, logs, masks=masks, devices=devices)
     per_log = []
     for log, d, c in zip(logs, disc, cont, strict=True):
         truth = np.asarray(relative(log.gripper_poses, log.object_poses))
@@ -172,6 +181,7 @@ def closed_loop_report(
     task: InsertionTask = InsertionTask(),  # noqa: B008 - immutable
     prior: FrictionParams = DEFAULT_PRIOR,
     batch_size: int | None = 1,
+    devices: Devices = None,
 ) -> tuple[dict, SimEpisode, Goal]:
     """Closed-loop regrasp episodes on the MJX plant (``sim.episode``), scored.
 
@@ -179,7 +189,8 @@ def closed_loop_report(
     drawn from ``randomization`` around ``scene.params``, the estimator-controller built on ``prep`` with
     the friction ``prior``, the nominal floor and the object's symmetries, ``steps`` control steps. Then an
     insertion planned from the final continuous estimate (``sim.episode.insertion_errors``) at each of
-    ``task.clearances``.
+    ``task.clearances``. Episodes run ``batch_size`` at a time (rounded up to a multiple of the number of
+    ``devices``), each chunk split over ``devices`` (``sim.episode.run_episodes``).
 
     Returns:
         ``(report, episodes, goals)``: ``report`` with ``goal_success_rate`` (``closed_loop.goal_reached``:
@@ -208,6 +219,7 @@ def closed_loop_report(
             steps,
             jax.random.split(k_run, episodes),
             batch_size=batch_size,
+            devices=devices,
         )
     )
     seconds = time.perf_counter() - t0
@@ -377,6 +389,7 @@ def validate(
     object_ref: dict | None = None,
     batch_size: int | None = 1,
     progress: bool = True,
+    devices: Devices = None,
 ) -> dict:
     """Simulate, estimate and control in MJX; write ``out/summary.json``, PNGs and the open-loop logs.
 
@@ -394,6 +407,8 @@ def validate(
         object_ref: the logs' object entry (default the scene's).
         batch_size: closed-loop episodes vmapped together (``sim.episode.run_episodes``).
         progress: progress bars.
+        devices: the batches of episodes and logs are split over these (``sharding.Devices``; default every
+            local device); the closed loop's ``batch_size`` is rounded up to a multiple of their number.
 
     Returns:
         The summary: ``object``, ``episodes``, ``normalized_error`` / ``translation_error_mm`` /
@@ -423,13 +438,16 @@ def validate(
         object_ref=object_ref,
         out=out / "logs",
         progress=progress,
+        devices=devices,
     )
     seconds["simulate"] = time.perf_counter() - t0
     t0 = time.perf_counter()
-    report, per_log = estimation_report(prep, logs)
+    report, per_log = estimation_report(prep, logs, devices=devices)
     seconds["estimate"] = time.perf_counter() - t0
     t0 = time.perf_counter()
-    closed, sim, goals = closed_loop_report(scene, prep, episodes, closed_loop_steps, k_loop, batch_size=batch_size)
+    closed, sim, goals = closed_loop_report(
+        scene, prep, episodes, closed_loop_steps, k_loop, batch_size=batch_size, devices=devices
+    )
     seconds["closed_loop"] = time.perf_counter() - t0
     _plots(out, prep, logs, per_log, report, sim, goals)
     rows = closed.pop("rows")

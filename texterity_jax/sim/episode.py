@@ -48,6 +48,7 @@ from texterity_jax.estimator import EstimatorController, Goal
 from texterity_jax.geometry import Floor, compose, lowest_point, relative, transform_points, wrap_angle
 from texterity_jax.metrics import nearest_twin
 from texterity_jax.objects import ObjectModel
+from texterity_jax.sharding import Devices, batch_mesh, padded_size, replicate, shard_batch
 from texterity_jax.sim.rollout import GRASP_CENTRE, _record, control_step, validation_starts
 from texterity_jax.sim.scene import GRIPPER_DOFS, OBJECT_DOFS, Scene, SceneParams, qpos_from_poses
 from texterity_jax.single_shot import SingleShotModel, log_likelihood
@@ -249,6 +250,7 @@ def run_episodes(
     max_trn: float = 1e-3,
     max_rot: float = 0.035,
     batch_size: int | None = None,
+    devices: Devices = None,
 ) -> SimEpisode:
     """Run ``B`` closed-loop episodes of one object on the MJX plant, vmapped over episodes.
 
@@ -276,6 +278,8 @@ def run_episodes(
         batch_size: episodes vmapped together (default all ``B``); the rest run chunk after chunk. On a
             CPU small chunks compile faster (the vmapped LM solver compiled in 1.6 min for 1 episode
             and 3.3 min for 2 on a loaded 2-core CPU) and run as fast; on a GPU take them large.
+        devices: each chunk is split over these (``sharding.Devices``; default every local device); the
+            chunk size is rounded up to a multiple of their number.
 
     Returns:
         A :class:`SimEpisode` with ``(B, T, ...)`` leaves.
@@ -288,35 +292,39 @@ def run_episodes(
         )
     if steps < 1:
         raise ValueError(f"run_episodes steps: expected >= 1, got {steps}")
-    size = B if batch_size is None else max(1, min(int(batch_size), B))
+    mesh = batch_mesh(devices)
+    size = padded_size(B if batch_size is None else max(1, min(int(batch_size), B)), mesh.size)
     height = jnp.asarray(scene.params.floor_height, jnp.float32)
     floor_geom = int(scene.mj_model.geom("floor").id)
     limits = (jnp.float32(max_trn), jnp.float32(max_rot))
+    model, height, ctrl, single_shot, sensor, obj = replicate(
+        (scene.model, height, ctrl, single_shot, sensor, obj), mesh
+    )
     chunks = []
     for lo in range(0, B, size):
         # the last chunk is padded with copies of its last episode (same shapes: no recompilation)
         idx = jnp.minimum(jnp.arange(lo, lo + size), B - 1)
         take = lambda a, idx=idx: a[idx]  # noqa: E731
-        goal_c, param_c, key_c = (jax.tree.map(take, t) for t in (goals, params, keys))
+        s = jax.tree.map(lambda a: jnp.broadcast_to(a, (size, *a.shape)), ctrl.empty_state())
+        (goal_c, param_c, key_c, g0_c, X0_c, s), _ = shard_batch(
+            (*(jax.tree.map(take, t) for t in (goals, params, keys, g0s, X0s)), s), mesh
+        )
         d = _advance_batch(
-            scene.model,
+            model,
             height,
             param_c,
-            _start_batch(scene.model, height, obj, g0s[idx], X0s[idx], param_c, floor_geom=floor_geom),
+            _start_batch(model, height, obj, g0_c, X0_c, param_c, floor_geom=floor_geom),
             None,
             floor_geom=floor_geom,
             substeps=scene.params.substeps,
         )  # the object settles on the floor for one control step, the gripper held still
-        s = jax.tree.map(lambda a: jnp.broadcast_to(a, (size, *a.shape)), ctrl.empty_state())
         step_keys = jax.vmap(lambda k: jax.random.split(k, steps), out_axes=1)(key_c)  # (T, size, 2)
         records = []
         for t in range(steps):
             s, record, g_cmd = _sense_and_plan_batch(
                 ctrl, single_shot, sensor, obj, height, goal_c, param_c, d, s, step_keys[t], *limits
             )
-            d = _advance_batch(
-                scene.model, height, param_c, d, g_cmd, floor_geom=floor_geom, substeps=scene.params.substeps
-            )
+            d = _advance_batch(model, height, param_c, d, g_cmd, floor_geom=floor_geom, substeps=scene.params.substeps)
             records.append(record)
         keep = min(size, B - lo)
         chunks.append(jax.tree.map(lambda *a, keep=keep: jnp.stack(a, axis=1)[:keep], *records))

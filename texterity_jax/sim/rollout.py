@@ -26,6 +26,7 @@ from mujoco import mjx
 from texterity_jax.geometry import Floor, compose, lowest_point, relative, transform_points, wrap_angle
 from texterity_jax.logs import Log, sensor_to_dict
 from texterity_jax.objects import ObjectModel
+from texterity_jax.sharding import Devices, replicate, shard_batch, unpad
 from texterity_jax.sim.kinematic import _start_candidates, observe
 from texterity_jax.sim.scene import CONTACT_RADIUS, GRIPPER_DOFS, Scene, qpos_from_poses, relative_from_qpos
 from texterity_jax.tactile.sensor import SensorModel, render_masks
@@ -142,7 +143,7 @@ def _rollout_batch(model, hull, floor_height, gripper, relative0, substeps):
     return jax.vmap(sim, in_axes=(None, None, None, 0, 0))(model, hull, floor_height, gripper, relative0)
 
 
-def rollout(scene: Scene, gripper: jax.Array, relative0: jax.Array) -> Rollout:
+def rollout(scene: Scene, gripper: jax.Array, relative0: jax.Array, devices: Devices = None) -> Rollout:
     """Simulate the scene for prescribed gripper trajectories.
 
     Args:
@@ -151,10 +152,12 @@ def rollout(scene: Scene, gripper: jax.Array, relative0: jax.Array) -> Rollout:
         relative0: ``(3,)`` or ``(B, 3)`` initial relative poses ``X_0 = g_0^-1 o_0``; the object starts
             at rest. Place it on the floor (e.g. :func:`validation_trajectories`): a gap makes it drop,
             a penetration makes the contact push it out.
+        devices: a batch is split over these (``sharding.Devices``; default every local device), padded to
+            a multiple of their number.
 
     Returns:
         A :class:`Rollout` with arrays ``(T, ...)`` or ``(B, T, ...)``. One jitted call (compiled once
-        per scene structure, batch size and ``T``).
+        per scene structure, batch size, ``T`` and device set).
     """
     gripper = jnp.asarray(gripper, jnp.float32)
     relative0 = jnp.asarray(relative0, jnp.float32)
@@ -163,9 +166,12 @@ def rollout(scene: Scene, gripper: jax.Array, relative0: jax.Array) -> Rollout:
         raise ValueError(f"rollout gripper: expected (T, 3) or (B, T, 3) poses, got {gripper.shape}")
     if relative0.shape != gripper.shape[:-2] + (3,):
         raise ValueError(f"rollout relative0: expected shape {gripper.shape[:-2] + (3,)}, got {relative0.shape}")
-    fn = _rollout_batch if batched else _rollout_one
     height = jnp.asarray(scene.params.floor_height, jnp.float32)
-    return Rollout(*fn(scene.model, scene.hull, height, gripper, relative0, scene.params.substeps))
+    if not batched:
+        return Rollout(*_rollout_one(scene.model, scene.hull, height, gripper, relative0, scene.params.substeps))
+    (gripper, relative0), n = shard_batch((gripper, relative0), devices)
+    shared = replicate((scene.model, scene.hull, height), devices)
+    return Rollout(*unpad(_rollout_batch(*shared, gripper, relative0, scene.params.substeps), n))
 
 
 def rollout_mujoco(scene: Scene, gripper: np.ndarray, relative0: np.ndarray) -> Rollout:
@@ -455,6 +461,7 @@ def validation_logs(
     key: jax.Array,
     object_ref: dict | None = None,
     progress: bool = True,
+    devices: Devices = None,
 ) -> tuple[list[Log], Rollout]:
     """Simulate ``B`` validation episodes in ONE batched :func:`rollout` call and turn each into a ``Log``.
 
@@ -467,6 +474,7 @@ def validation_logs(
         key: PRNG key (trajectory parameters and image noise).
         object_ref: the logs' object entry (default ``scene.object_ref``).
         progress: show a progress bar over the rendered logs.
+        devices: the rollout's batch is split over these (:func:`rollout`).
 
     Returns:
         ``(logs, rollout)``: ``B`` validated logs of ``T`` steps (:func:`rollout_log`) and the batched
@@ -477,7 +485,7 @@ def validation_logs(
     k_traj, k_obs = jax.random.split(key)
     relative0 = jnp.asarray(relative0, jnp.float32)
     gripper = validation_trajectories(obj, relative0, steps, k_traj, scene.params.floor)
-    result = rollout(scene, gripper, relative0)
+    result = rollout(scene, gripper, relative0, devices)
     logs = []
     for b in tqdm(range(relative0.shape[0]), desc=f"render {obj.name} logs", unit="log", disable=not progress):
         one = jax.tree.map(lambda a, b=b: a[b], result)
