@@ -20,13 +20,6 @@ import texterity_jax
 PACKAGE = texterity_jax.__name__
 ROOT = Path(__file__).resolve().parents[1]
 
-# Public names still without a docstring, in files that were being edited by others when this test was
-# written: give them a docstring there and remove them from this set.
-KNOWN_MISSING = {
-    "texterity_jax.cli.main",
-    "texterity_jax.estimator.EstimatorController.floor",
-}
-
 
 def public_modules() -> tuple[list[types.ModuleType], list[str]]:
     """Every module of the package, imported; and those skipped for an optional dependency not installed."""
@@ -101,7 +94,7 @@ def missing_docstrings() -> list[str]:
                 missing.append(f"{module.__name__}.{name}")
             if inspect.isclass(obj) and obj.__module__.startswith(PACKAGE):
                 missing += [f"{module.__name__}.{name}.{m}" for m, fn in _methods(obj) if not _has_doc(fn)]
-    return sorted(set(missing) - KNOWN_MISSING)
+    return sorted(set(missing))
 
 
 def test_public_api_has_docstrings():

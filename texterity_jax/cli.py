@@ -297,6 +297,8 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
+    """The ``texterity`` command: parse ``argv`` (default ``sys.argv[1:]``), run the subcommand, return its
+    exit code."""
     args = build_parser().parse_args(argv)
     return args.func(args)
 

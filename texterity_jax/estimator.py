@@ -246,6 +246,7 @@ class EstimatorController:
 
     @property
     def floor(self) -> Floor:
+        """The floor prior as a :class:`~texterity_jax.geometry.Floor`."""
         return Floor(height=self.floor_params[0], normal_angle=self.floor_params[1])
 
     # ------------------------------------------------------------------ problem
