@@ -105,17 +105,49 @@ class Lattice:
     neighbourhood (angle wraps around the full circle, x and y do not); the max-product step then runs
     as 27 shifted slices of a dense box instead of index gathers (several times faster on a CPU).
 
+    The filter scatters a message into a padded box of shape ``(NA + 2, (NX + 2) (NY + 2))``: one row per
+    lattice angle plus a wrapped copy on either side, the ``(x, y)`` plane flattened with a border of
+    ``-inf`` so that every shift ``(dx, dy)`` is one contiguous slice of a row. The stencil is evaluated
+    on the rows' interior columns (``(NX - 1) (NY + 2) + NY`` of them, from lattice point ``(0, 0)`` to
+    ``(NX - 1, NY - 1)``; the border columns in between are computed and ignored).
+
     Attributes:
         shape: ``(NA, NX, NY)`` lattice points along angle, x and y.
         dense_index: ``(S,)`` int32 flat index of each cell in the row-major ``(NA, NX, NY)`` box.
         origin: ``(2,)`` gripper-frame ``x, y`` (m) of lattice point ``(., 0, 0)``.
         spacing: ``(2,)`` lattice spacing along ``x, y`` (m); lattice angles are ``2 pi / NA`` apart.
+        box_index: ``(S + R,)`` int32 flat indices into the padded box: each cell's own place, then the
+            places of the ``R`` wrapped copies (the last angle's cells above the first row, the first
+            angle's cells below the last).
+        wrap_cells: ``(R,)`` int32 cell of each wrapped copy.
+        interior_index: ``(S,)`` int32 flat index of each cell in the ``(NA, interior columns)`` output.
+        interior_xy: ``(2, interior columns)`` gripper-frame ``x, y`` (m) of each interior column's
+            lattice point (the border columns get the coordinates of their formal lattice position).
     """
 
     shape: jdc.Static[tuple[int, int, int]]
     dense_index: jax.Array
     origin: jax.Array
     spacing: jax.Array
+    box_index: jax.Array
+    wrap_cells: jax.Array
+    interior_index: jax.Array
+    interior_xy: jax.Array
+
+    @property
+    def row_width(self) -> int:
+        """``(NY + 2)``: columns per padded x line; a shift ``(dx, dy)`` moves ``dx * row_width + dy``."""
+        return self.shape[2] + 2
+
+    @property
+    def interior_start(self) -> int:
+        """Padded-row column of lattice point ``(0, 0)``."""
+        return self.row_width + 1
+
+    @property
+    def interior_size(self) -> int:
+        """Columns of the stencil output per angle row."""
+        return (self.shape[1] - 1) * self.row_width + self.shape[2]
 
 
 @jdc.pytree_dataclass
@@ -309,11 +341,23 @@ def _find_lattice(poses: np.ndarray, edges: np.ndarray) -> tuple[np.ndarray, np.
     if lattice_edges.shape != edges.shape or np.any(lattice_edges != edges):
         return None
     angles = distinct[0] + step * np.arange(num_angles)
+    width = shape[2] + 2
+    size = (shape[1] - 1) * width + shape[2]
+    plane = (shape[1] + 2) * width
+    row, in_row = (coords[:, 0] + 1) * plane, (coords[:, 1] + 1) * width + coords[:, 2] + 1
+    last, zero = coords[:, 0] == num_angles - 1, coords[:, 0] == 0
+    column = np.arange(size)
     lattice = Lattice(
         shape=shape,
         dense_index=jnp.asarray(flat, dtype=jnp.int32),
         origin=jnp.asarray([x[1], y[1]], dtype=jnp.float32),
         spacing=jnp.asarray([x[2], y[2]], dtype=jnp.float32),
+        box_index=jnp.asarray(
+            np.concatenate([row + in_row, in_row[last], (num_angles + 1) * plane + in_row[zero]]), dtype=jnp.int32
+        ),
+        wrap_cells=jnp.asarray(np.concatenate([np.flatnonzero(last), np.flatnonzero(zero)]), dtype=jnp.int32),
+        interior_index=jnp.asarray(coords[:, 0] * size + coords[:, 1] * width + coords[:, 2], dtype=jnp.int32),
+        interior_xy=jnp.asarray([x[1] + x[2] * (column // width), y[1] + y[2] * (column % width)], dtype=jnp.float32),
     )
     return angles, coords[:, 0], lattice
 
@@ -334,8 +378,11 @@ def cell_heights(model: DiscreteModel, gripper_pose: jax.Array, cells: jax.Array
     """
     support, normal, offset = height_terms(model, gripper_pose)
     if cells is None:
-        return support[model.angle_index] + model.poses[:, :2] @ normal + offset
-    return support[model.angle_index[cells]] + model.poses[cells, :2] @ normal + offset
+        angle, x, y = model.angle_index, model.poses[:, 0], model.poses[:, 1]
+    else:
+        angle, x, y = model.angle_index[cells], model.poses[cells, 0], model.poses[cells, 1]
+    # Written out rather than as a matrix product, so that XLA fuses it into its consumer.
+    return support[angle] + (x * normal[0] + y * normal[1]) + offset
 
 
 def height_terms(model: DiscreteModel, gripper_pose: jax.Array) -> tuple[jax.Array, jax.Array, jax.Array]:
@@ -353,8 +400,9 @@ def height_terms(model: DiscreteModel, gripper_pose: jax.Array) -> tuple[jax.Arr
     n = floor.normal()
     c, s = jnp.cos(gripper_pose[2]), jnp.sin(gripper_pose[2])
     normal = jnp.stack([c * n[0] + s * n[1], -s * n[0] + c * n[1]])
-    support = jnp.min(model.rotated_hulls @ normal, axis=1)
-    return support, normal, gripper_pose[:2] @ n - floor.height
+    hulls = model.rotated_hulls
+    support = jnp.min(hulls[..., 0] * normal[0] + hulls[..., 1] * normal[1], axis=1)
+    return support, normal, gripper_pose[0] * n[0] + gripper_pose[1] * n[1] - floor.height
 
 
 def log_prior(model: DiscreteModel, heights: jax.Array) -> jax.Array:

@@ -92,50 +92,92 @@ def _empty_state(model: DiscreteModel, dtype) -> FilterState:
 
 
 def _neighbour_max(
-    model: DiscreteModel, values: jax.Array, g_here: jax.Array, g_there: jax.Array, table: jax.Array
+    model: DiscreteModel,
+    values: jax.Array,
+    g_here: jax.Array,
+    g_there: jax.Array,
+    table: jax.Array,
+    skip: jax.Array,
 ) -> jax.Array:
     """``out[c] = max_{n in table[c]} values[n] + log N(d_here(c) - d_there(n); 0, height_sigma)``.
 
     ``values`` live on the cells at gripper pose ``g_there``, the output on the cells at ``g_here``.
     Forward (``table = predecessors``, there = previous step) this is the max-product message into step
     ``t``; backward (``table = successors``, there = next step) the message out of it. On a lattice the
-    neighbourhood is symmetric, so both use the same dense 27-slice stencil.
+    neighbourhood is symmetric, so both use the same dense 27-slice stencil. Where the scalar bool
+    ``skip`` holds, the work is skipped and the output is 0 (for the caller to replace).
     """
     sigma = model.config.height_sigma
     log_const = -jnp.log(sigma) - _LOG_SQRT_2PI
     if model.lattice is None:
-        d_here, d_there = cell_heights(model, g_here), cell_heights(model, g_there)
-        z = (d_here[:, None] - d_there[table]) / sigma
-        return jnp.max(values[table] - 0.5 * jnp.square(z), axis=1) + log_const
+
+        def gathered():
+            d_here, d_there = cell_heights(model, g_here), cell_heights(model, g_there)
+            z = (d_here[:, None] - d_there[table]) / sigma
+            return jnp.max(values[table] - 0.5 * jnp.square(z), axis=1) + log_const
+
+        return jax.lax.cond(skip, lambda: jnp.zeros(model.num_cells, values.dtype), gathered)
+    lat = model.lattice
+    # The stencil runs on the dense box; only the lattice points that are cells are read back. The
+    # conditional is also what keeps XLA from fusing that read-back gather into the stencil, which would
+    # evaluate the stencil point by point with index arithmetic instead of as contiguous vector loops
+    # (about three times slower on a CPU).
+    box = jax.lax.cond(
+        skip,
+        lambda: jnp.zeros((lat.shape[0], lat.interior_size), values.dtype),
+        lambda: _stencil(model, values, g_here, g_there),
+    )
+    return box.reshape(-1)[lat.interior_index] + log_const
+
+
+def _stencil(model: DiscreteModel, values: jax.Array, g_here: jax.Array, g_there: jax.Array) -> jax.Array:
+    """The lattice case of :func:`_neighbour_max` without the constant, on the ``(NA, interior)`` box."""
+    sigma = model.config.height_sigma
     lat = model.lattice
     na, nx, ny = lat.shape
-    box = jnp.full(na * nx * ny, -jnp.inf, values.dtype).at[lat.dense_index].set(values).reshape(lat.shape)
-    box = jnp.concatenate([box[-1:], box, box[:1]], axis=0)  # the angle wraps
-    box = jnp.pad(box, ((0, 0), (1, 1), (1, 1)), constant_values=-jnp.inf)
+    width, first, size = lat.row_width, lat.interior_start, lat.interior_size
+    # A scatter with unique indices into a -inf box is far cheaper on a CPU than a gather of the box; the
+    # wrapped copies of the first and last angle are scattered along.
+    box = jnp.full((na + 2) * (nx + 2) * width, -jnp.inf, values.dtype)
+    updates = jnp.concatenate([values, values[lat.wrap_cells]])
+    box = box.at[lat.box_index].set(updates, unique_indices=True, mode="promise_in_bounds").reshape(na + 2, -1)
     s_here, n_here, c_here = height_terms(model, g_here)
     s_there, n_there, c_there = height_terms(model, g_there)
     # d_here(a, x, y) - d_there(a + da, x + dx, y + dy) = p[k, a] + q[x, y] for offset k = (da, dx, dy).
-    xs = (lat.origin[0] + lat.spacing[0] * jnp.arange(nx)) * (n_here[0] - n_there[0])
-    ys = (lat.origin[1] + lat.spacing[1] * jnp.arange(ny)) * (n_here[1] - n_there[1])
-    q = (xs[:, None] + ys[None, :]) / sigma
+    xy = lat.interior_xy
+    q = (xy[0] * (n_here[0] - n_there[0]) + xy[1] * (n_here[1] - n_there[1])) / sigma
     rolled = jnp.stack([jnp.roll(s_there, 1), s_there, jnp.roll(s_there, -1)])  # [da + 1, a] = s_there[a + da]
     step = lat.spacing * n_there
     p = (s_here - rolled[_DA + 1] - (_DX * step[0] + _DY * step[1])[:, None] + c_here - c_there) / sigma
-    best = None
+    cands = []
     for k, (da, dx, dy) in enumerate(OFFSETS):
-        shifted = box[1 + da : 1 + da + na, 1 + dx : 1 + dx + nx, 1 + dy : 1 + dy + ny]
-        cand = shifted - 0.5 * jnp.square(p[k, :, None, None] + q[None])
-        best = cand if best is None else jnp.maximum(best, cand)
-    return best.reshape(-1)[lat.dense_index] + log_const
+        shift = first + dx * width + dy
+        shifted = box[1 + da : 1 + da + na, shift : shift + size]
+        cands.append(shifted - 0.5 * jnp.square(p[k, :, None] + q[None]))
+    return _tree_max(cands)
+
+
+def _tree_max(values: list[jax.Array]) -> jax.Array:
+    """Elementwise max of equally shaped arrays, as a balanced tree of compare-and-selects.
+
+    ``where(a > b, a, b)`` instead of ``maximum``: XLA's maximum propagates NaN (and orders -0 < +0),
+    which costs several instructions per element on a CPU; the messages hold no NaN, so the select gives
+    the same values. The tree shortens the dependency chain.
+    """
+    while len(values) > 1:
+        pairs = [jnp.where(a > b, a, b) for a, b in zip(values[0::2], values[1::2], strict=False)]
+        values = pairs + values[len(pairs) * 2 :]
+    return values[0]
 
 
 def _absorb(model: DiscreteModel, state: FilterState, evidence: jax.Array, g: jax.Array) -> FilterState:
     """One valid step: prior (first step) or max-product transition, then evidence (the floor-contact
     term already added, see :func:`with_contact`), then renormalise."""
-    moved = jax.lax.cond(
-        state.count == 0,
-        lambda: log_prior(model, cell_heights(model, g)).astype(evidence.dtype),
-        lambda: _neighbour_max(model, state.log_msg, g, state.gripper_pose, model.predecessors),
+    first = state.count == 0
+    moved = jnp.where(
+        first,
+        log_prior(model, cell_heights(model, g)).astype(evidence.dtype),
+        _neighbour_max(model, state.log_msg, g, state.gripper_pose, model.predecessors, skip=first),
     )
     alpha = evidence + moved
     top = jnp.max(alpha)
@@ -207,11 +249,7 @@ def _decode(model: DiscreteModel, evidence: jax.Array, gripper_poses: jax.Array,
         # carry: (w, g_next, has_next) with w = e + beta of the next valid step, renormalised.
         w, g_next, has_next = carry
         e, g, ok = xs
-        beta = jax.lax.cond(
-            has_next,
-            lambda: _neighbour_max(model, w, g, g_next, model.successors),
-            lambda: jnp.zeros(num_cells, dtype),
-        )
+        beta = jnp.where(has_next, _neighbour_max(model, w, g, g_next, model.successors, skip=~has_next), 0.0)
         beta = beta - jnp.max(beta)
         w_new = e + beta
         return _where(ok, (w_new - jnp.max(w_new), g, jnp.bool_(True)), carry), beta
