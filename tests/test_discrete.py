@@ -294,6 +294,36 @@ def test_lattice_and_gather_agree():
     np.testing.assert_allclose(a.final_state.log_msg, b.final_state.log_msg, atol=1e-3)
 
 
+@pytest.mark.parametrize("shape, keep", [((1, 4, 3), 1.0), ((2, 3, 4), 0.8), ((9, 7, 6), 0.4)])
+def test_lattice_filter_step_matches_gather(shape, keep):
+    """The dense stencil (padded box, angle wrap scattered along, compare-select max) against index gathers,
+    step by step, with large gripper rotations and a first step from an empty state."""
+    lattice, _ = make_model(*shape, keep=keep, seed=sum(shape))
+    gather, _ = make_model(*shape, keep=keep, seed=sum(shape), dense_stencil=False)
+    assert lattice.lattice is not None and gather.lattice is None
+    rng = np.random.default_rng(len(shape) + shape[0])
+    num_steps = 15
+    evidence = jnp.asarray(3.0 * rng.standard_normal((num_steps, lattice.num_cells)), jnp.float32)
+    walk = jnp.asarray(np.cumsum(rng.normal(0.0, [0.004, 0.004, 0.4], (num_steps, 3)), axis=0), jnp.float32)
+    # A state that has absorbed nothing (all steps invalid): the next step applies the prior, as init does.
+    empty = [decode(m, evidence[:2], walk[:2], jnp.zeros(2, bool)).final_state for m in (lattice, gather)]
+    states = [filter_step(m, s, evidence[0], walk[0]) for m, s in zip((lattice, gather), empty, strict=True)]
+    first = init(lattice, evidence[0], walk[0])
+    np.testing.assert_allclose(states[0].log_msg, first.log_msg, rtol=1e-6, atol=1e-6)
+    for t in range(1, num_steps):
+        states = [filter_step(m, s, evidence[t], walk[t]) for m, s in zip((lattice, gather), states, strict=True)]
+        a, b = states
+        assert int(jnp.argmax(a.log_msg)) == int(jnp.argmax(b.log_msg))
+        # float32 heights (~0.04 m, ulp ~4e-9 m) differ by rounding between the two layouts; the old
+        # 27-slice stencil is off from the gathers by the same ~1.5e-5 here.
+        np.testing.assert_allclose(a.log_msg, b.log_msg, rtol=1e-5, atol=5e-5)
+        np.testing.assert_allclose(a.score, b.score, rtol=1e-6, atol=1e-5)
+    a, b = decode(lattice, evidence, walk), decode(gather, evidence, walk)
+    np.testing.assert_array_equal(a.path, b.path)
+    np.testing.assert_allclose(a.score, b.score, rtol=1e-6, atol=1e-5)
+    np.testing.assert_allclose(a.confidence, b.confidence, atol=1e-5)
+
+
 # ------------------------------------------------------------------ online / offline / padding
 
 

@@ -40,6 +40,9 @@ from texterity_jax.discrete.model import (
 __all__ = ["FilterState", "DecodeResult", "init", "filter_step", "decode", "decode_batch"]
 
 _DA, _DX, _DY = (np.array(column) for column in zip(*OFFSETS, strict=True))
+_SCATTER_DIMS = jax.lax.ScatterDimensionNumbers(
+    update_window_dims=(), inserted_window_dims=(0,), scatter_dims_to_operand_dims=(0,)
+)
 
 
 class FilterState(NamedTuple):
@@ -138,9 +141,16 @@ def _stencil(model: DiscreteModel, values: jax.Array, g_here: jax.Array, g_there
     width, first, size = lat.row_width, lat.interior_start, lat.interior_size
     # A scatter with unique indices into a -inf box is far cheaper on a CPU than a gather of the box; the
     # wrapped copies of the first and last angle are scattered along.
-    box = jnp.full((na + 2) * (nx + 2) * width, -jnp.inf, values.dtype)
-    updates = jnp.concatenate([values, values[lat.wrap_cells]])
-    box = box.at[lat.box_index].set(updates, unique_indices=True, mode="promise_in_bounds").reshape(na + 2, -1)
+    # (lax.scatter directly: the indices are known to be in bounds and non-negative, no normalisation pass.)
+    box = jax.lax.scatter(
+        jnp.full((na + 2) * (nx + 2) * width, -jnp.inf, values.dtype),
+        lat.box_index[:, None],
+        jnp.concatenate([values, values[lat.wrap_cells]]),
+        _SCATTER_DIMS,
+        indices_are_sorted=False,
+        unique_indices=True,
+        mode=jax.lax.GatherScatterMode.PROMISE_IN_BOUNDS,
+    ).reshape(na + 2, -1)
     s_here, n_here, c_here = height_terms(model, g_here)
     s_there, n_there, c_there = height_terms(model, g_there)
     # d_here(a, x, y) - d_there(a + da, x + dx, y + dy) = p[k, a] + q[x, y] for offset k = (da, dx, dy).
