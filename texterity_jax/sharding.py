@@ -14,9 +14,16 @@ The batched entry points (``pipeline.estimate_discrete`` / ``estimate_continuous
 * :func:`unpad`: drops the padding from the outputs.
 
 With one device the mesh is that device, nothing is padded and the results are those of the unsharded
-call. Several hosts: start every process with ``jax.distributed.initialize()`` and let each run its own
-share of the items (:func:`process_share`) on its local devices; the items are independent, so no data
-crosses hosts (README, "Several GPUs").
+call. With several, each item's result is what one device computes for the per-device batch; where XLA's
+float32 round-off depends on the batch size (the MJX rollout), it can differ from one device's whole batch
+by that round-off (``tests/test_sharding.py``). On CPU host devices (``XLA_FLAGS=
+--xla_force_host_platform_device_count=N``) with jaxlib 0.10, leave some unused for programs with batched
+LAPACK calls (the LM solver's Cholesky): those wait on XLA:CPU's intra-op pool, which has one thread per
+host device, and deadlock when every device is busy.
+
+Several hosts: start every process with ``jax.distributed.initialize()`` and let each run its own share
+of the items (:func:`process_share`) on its local devices; the items are independent, so no data crosses
+hosts (README, "Several GPUs").
 """
 
 from __future__ import annotations
