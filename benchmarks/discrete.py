@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import resource
 import subprocess
 import sys
@@ -172,7 +173,7 @@ def run_case(problem: Path, case: str, steps: int, batch: int, repeats: int) -> 
         row["score_diff"] = float(jnp.abs(result.score - native.score))
     else:
         raise ValueError(f"case: unknown {case!r}")
-    return {**row, **_peak_memory_mb(), "baseline_rss_mb": baseline}
+    return {**row, **_peak_memory_mb(), "baseline_rss_mb": baseline, "load1": os.getloadavg()[0]}
 
 
 def _spawn(problem: Path, case: str, steps: int, batch: int, repeats: int) -> dict:
@@ -214,7 +215,7 @@ def _format(row: dict) -> str:
         return f"{row['grid']:>10} {row['case']:>12} T={row['steps']:<4} ERROR {row['error']}"
     t = row["time_s"]
     shown = f"{t * 1e3:10.3f} ms" if t < 1 else f"{t:10.2f} s "
-    mem = f"peak {row['peak_rss_mb']:7.0f} MB (base {row['baseline_rss_mb']:4.0f})"
+    mem = f"peak {row['peak_rss_mb']:7.0f} MB (base {row['baseline_rss_mb']:4.0f}) load {row['load1']:.1f}"
     if "device_peak_mb" in row:
         mem += f" device {row['device_peak_mb']:7.0f} MB"
     extra = f" B={row['batch']} batch_size={row['batch_size']} input {row['input_mb']:.0f} MB" if "batch" in row else ""
