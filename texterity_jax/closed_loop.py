@@ -112,14 +112,14 @@ def run_episode(
         mask = render_mask(sensor, obj, relative(g_true, o_true))
         mask = mask ^ (jax.random.uniform(k_m, mask.shape) < noise.flip)
         g_meas = g_true + jax.random.normal(k_g, (3,)) * noise.gripper
-        return g_meas, log_likelihood(single_shot, mask)
+        return g_meas, log_likelihood(single_shot, mask), mask
 
     cells = ctrl.discrete.poses
 
     def body(carry, k):
         g, o, c, est_state = carry
-        g_meas, ev = observe(g, o, k)
-        est_state, est = ctrl.step(est_state, g_meas, ev, goal)
+        g_meas, ev, mask = observe(g, o, k)
+        est_state, est = ctrl.step(est_state, g_meas, ev, goal, mask=mask)
         out = (
             g,
             o,

@@ -55,6 +55,7 @@ from texterity_jax.solver import (
     solve_two_phase,
     touching,
 )
+from texterity_jax.tactile.registration import Imprint, register
 
 __all__ = [
     "EstimatorConfig",
@@ -81,6 +82,11 @@ class EstimatorConfig:
             of its neighbourhood, :meth:`EstimatorController._refined_map`) instead of the cell centre.
         sigma_fric / sigma_fric_plan: F_fric noise ``[x, y, theta]`` on measured steps (model mismatch) and
             on planned steps (how far a plan may depart from the model).
+        registration_weight / registration_max_rms: with a contact mask and an imprint, the MAP is also
+            registered to the mask (``tactile.registration``); where the rim fits within
+            ``registration_max_rms`` (m) a second tactile factor holds the registered pose with the
+            registration's information scaled by ``registration_weight`` (rim pixels are not independent)
+            and by the MAP's confidence.
         cm_epsilon: the F_cm margin: the plan pushes the contact at least this far into the floor per step.
             Every step of push slides the object along the grasp, so it is small (0.03 mm; 0.2 mm shoved
             the object 12 mm up the grasp in 60 steps).
@@ -101,6 +107,8 @@ class EstimatorConfig:
     sigma_cp: jax.Array | float = 1e-3
     sigma_vp: jax.Array = jdc.field(default_factory=lambda: jnp.array([0.5, 0.5]))
     sigma_motion: jax.Array = jdc.field(default_factory=lambda: jnp.array([2e-3, 2e-3, 0.03]))
+    registration_weight: jax.Array | float = 0.25
+    registration_max_rms: jax.Array | float = 3e-4
     cm_epsilon: jax.Array | float = 3e-5
     sigma_cm: jax.Array | float = 2e-4
     sigma_goal_relative: jax.Array = jdc.field(default_factory=lambda: jnp.array([5e-4, 5e-4, 5e-3]))
@@ -153,6 +161,11 @@ class EstimatorState(NamedTuple):
     """``(P, 3)`` discrete MAP relative poses fed to F_tac."""
     map_weight: jax.Array
     """``(P,)`` confidence of each MAP in [0, 1]; 0 = no tactile factor at that slot."""
+    X_reg: jax.Array
+    """``(P, 3)`` the MAP registered to each slot's mask (``tactile.registration``)."""
+    reg_sqrt_info: jax.Array
+    """``(P, 3, 3)`` upper Cholesky factor of each registration's weighted information; zero where the
+    slot's mask was not registered (its registered tactile factor is then off)."""
     filled: jax.Array
     """``(P,)`` bool: the slot holds a measured step."""
     first_slot: jax.Array
@@ -213,6 +226,8 @@ class EstimatorController:
         symmetries: ``(M, 3)`` object-frame transforms ``S`` under which the object looks the same
             (``ObjectModel.symmetries``, identity first): the tactile factor takes the twin ``X_map S`` nearest
             the window's prediction, so a filter that hops between twins does not tear the estimate apart.
+        imprint: the object's :class:`~texterity_jax.tactile.registration.Imprint` on the sensor, or
+            ``None``: with it, :meth:`step` given the contact mask registers the MAP to the mask.
     """
 
     config: EstimatorConfig
@@ -221,6 +236,7 @@ class EstimatorController:
     v_prior: jax.Array
     discrete: DiscreteModel
     symmetries: jax.Array
+    imprint: Imprint | None = None
 
     @staticmethod
     def create(
@@ -230,8 +246,10 @@ class EstimatorController:
         prior: FrictionParams,
         config: EstimatorConfig | None = None,
         symmetries=None,
+        imprint: Imprint | None = None,
     ) -> EstimatorController:
-        """``symmetries``: the object's ``(M, 3)`` ``ObjectModel.symmetries`` (default: none)."""
+        """``symmetries``: the object's ``(M, 3)`` ``ObjectModel.symmetries`` (default: none); ``imprint``:
+        ``tactile.registration.Imprint.create(obj, sensor)`` for sub-cell tactile measurements."""
         hull = jnp.asarray(hull, jnp.float32)
         return EstimatorController(
             config=EstimatorConfig() if config is None else config,
@@ -242,6 +260,7 @@ class EstimatorController:
             v_prior=FrictionParams(jnp.float32(prior.ratio), jnp.float32(prior.mu)).to_log(),
             discrete=discrete,
             symmetries=jnp.zeros((1, 3), jnp.float32) if symmetries is None else jnp.asarray(symmetries, jnp.float32),
+            imprint=imprint,
         )
 
     @property
@@ -262,6 +281,7 @@ class EstimatorController:
         hull_p = jnp.broadcast_to(self.hull, (N - 1, *self.hull.shape))
         floor_p = jnp.broadcast_to(self.floor_params, (N - 1, 2))
         tac_sigma = cfg.sigma_tac / jnp.sqrt(jnp.maximum(s.map_weight, 1e-3))[:, None]
+        registered = jnp.any(s.reg_sqrt_info != 0, axis=(1, 2)).astype(f32)
         goal_sigma = jnp.where(goal.relative_mask > 0, cfg.sigma_goal_relative, _OFF)
         last = jnp.array([N - 1])
         first = jnp.maximum(s.first_slot, 0)[None]
@@ -275,6 +295,15 @@ class EstimatorController:
                 loss="cauchy",
                 loss_scale=cfg.tac_loss_scale,
                 active=filled * (s.map_weight > 0),
+            ),
+            FactorGroup.create(
+                factors.tactile_registered,
+                [("g", past), ("o", past)],
+                (s.X_reg, jnp.sqrt(s.map_weight)[:, None, None] * s.reg_sqrt_info),
+                jnp.ones(3),
+                loss="cauchy",
+                loss_scale=cfg.tac_loss_scale,
+                active=filled * (s.map_weight > 0) * registered,
             ),
             FactorGroup.create(
                 factors.contact_prior,
@@ -406,6 +435,8 @@ class EstimatorController:
             g_measured=jnp.zeros((P, 3)),
             X_map=jnp.zeros((P, 3)),
             map_weight=jnp.zeros(P),
+            X_reg=jnp.zeros((P, 3)),
+            reg_sqrt_info=jnp.zeros((P, 3, 3)),
             filled=jnp.zeros(P, bool),
             first_slot=jnp.int32(P),
             prior=DensePrior.create(values, _PRIOR_SLOTS),
@@ -416,10 +447,11 @@ class EstimatorController:
         )
 
     def init(
-        self, gripper_pose: jax.Array, evidence: jax.Array, goal: Goal, plan: bool = True
+        self, gripper_pose: jax.Array, evidence: jax.Array, goal: Goal, plan: bool = True, mask: jax.Array | None = None
     ) -> tuple[EstimatorState, Estimate]:
-        """Start an episode from the first measurement: gripper pose ``(3,)`` and evidence ``(S,)``."""
-        return self.step(self.empty_state(), gripper_pose, evidence, goal, plan)
+        """Start an episode from the first measurement: gripper pose ``(3,)``, evidence ``(S,)`` and
+        optionally the contact mask (see :meth:`step`)."""
+        return self.step(self.empty_state(), gripper_pose, evidence, goal, plan, mask)
 
     def _solve(self, s: EstimatorState, goal: Goal, plan: bool) -> tuple[EstimatorState, Estimate]:
         """Estimate, then plan (``solver.solve_two_phase``, one loop): the window is solved with the goal
@@ -459,12 +491,20 @@ class EstimatorController:
         return s, est
 
     def step(
-        self, s: EstimatorState, gripper_pose: jax.Array, evidence: jax.Array, goal: Goal, plan: bool = True
+        self,
+        s: EstimatorState,
+        gripper_pose: jax.Array,
+        evidence: jax.Array,
+        goal: Goal,
+        plan: bool = True,
+        mask: jax.Array | None = None,
     ) -> tuple[EstimatorState, Estimate]:
         """Absorb one measurement (gripper pose ``(3,)`` in W, evidence ``(S,)``), slide, re-solve.
 
         ``plan`` (static): also solve for the plan toward ``goal``; ``False`` for pure estimation (half the
-        solver work, e.g. offline smoothing of logs with the goal off)."""
+        solver work, e.g. offline smoothing of logs with the goal off). ``mask``: the ``(rows, cols)``
+        contact mask the evidence came from; with an ``imprint`` the tactile measurement is then the MAP
+        registered to it (``EstimatorConfig.registration_*``)."""
         cfg = self.config
         P = cfg.past
         full = s.filled[0]
@@ -488,7 +528,16 @@ class EstimatorController:
         # nearest twin: 1 rad counts like 1 cm
         dist = jnp.abs(wrap_angle(twins[:, 2] - X_pred[2])) + jnp.linalg.norm(twins[:, :2] - X_pred[:2], axis=1) / 0.01
         X_map = twins[jnp.where(fresh, 0, jnp.argmin(dist))]
-        o_new = compose(gripper_pose, X_map)
+        X_reg, reg_sqrt_info = X_map, jnp.zeros((3, 3))
+        if mask is not None and self.imprint is not None:
+            reg = register(self.imprint, mask, X_map)
+            # a ridge (sigma 100 sigma_tac) keeps directions the rim does not fix factorisable
+            info = cfg.registration_weight * 0.5 * (reg.information + reg.information.T)
+            upper = jnp.linalg.cholesky(info + 1e-4 * jnp.diag(cfg.sigma_tac**-2)).T
+            ok = (reg.rms <= cfg.registration_max_rms) & (reg.rim > 0) & jnp.all(jnp.isfinite(upper))
+            X_reg = jnp.where(ok, reg.X, X_map)
+            reg_sqrt_info = jnp.where(ok, upper, 0.0)
+        o_new = compose(gripper_pose, X_reg)
         c_new = lowest_point(o_new, self.hull, self.floor)[1]
         start = lambda a, x: jnp.where(fresh, jnp.broadcast_to(x, a.shape), roll(a))  # noqa: E731
         values = v.set(
@@ -500,6 +549,8 @@ class EstimatorController:
             g_measured=roll(s.g_measured).at[P - 1].set(gripper_pose),
             X_map=roll(s.X_map).at[P - 1].set(X_map),
             map_weight=roll(s.map_weight).at[P - 1].set(jnp.where(use_map, conf, 0.0)),
+            X_reg=roll(s.X_reg).at[P - 1].set(X_reg),
+            reg_sqrt_info=roll(s.reg_sqrt_info).at[P - 1].set(reg_sqrt_info),
             filled=roll(s.filled).at[P - 1].set(True),
             first_slot=jnp.where(s.first_slot >= 0, s.first_slot - 1, -1).astype(jnp.int32),
             prior=prior,

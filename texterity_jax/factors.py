@@ -24,6 +24,7 @@ from texterity_jax.geometry import Floor, between, lowest_point, relative, to_se
 __all__ = [
     "gripper_prior",
     "tactile",
+    "tactile_registered",
     "contact_prior",
     "physics_prior",
     "friction",
@@ -49,6 +50,13 @@ def gripper_prior(g: jax.Array, g_measured: jax.Array) -> jax.Array:
 def tactile(g: jax.Array, o: jax.Array, X_map: jax.Array) -> jax.Array:
     """F_tac (3,): the relative pose ``g^-1 o`` against the discrete MAP ``X_map``, ``log(X_map^-1 g^-1 o)``."""
     return between(X_map, relative(g, o))
+
+
+def tactile_registered(g: jax.Array, o: jax.Array, X_reg: jax.Array, sqrt_info: jax.Array) -> jax.Array:
+    """F_tac of a registered mask (3,): ``g^-1 o`` against the sub-cell measurement ``X_reg``
+    (``tactile.registration``), ``L^T log(X_reg^-1 g^-1 o)`` whitened by ``sqrt_info = L^T`` ``(3, 3)``,
+    the upper Cholesky factor of the registration's information ``L L^T``."""
+    return sqrt_info @ between(X_reg, relative(g, o))
 
 
 def contact_prior(c: jax.Array, floor: jax.Array) -> jax.Array:

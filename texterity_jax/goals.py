@@ -29,6 +29,7 @@ from texterity_jax.friction import FrictionParams
 from texterity_jax.geometry import Floor, wrap_angle
 from texterity_jax.objects import ObjectModel
 from texterity_jax.pipeline import Prepared
+from texterity_jax.tactile.registration import Imprint
 
 __all__ = ["Category", "GoalConfig", "GOALS", "PRIOR", "GoalRun", "goals_for", "select", "run_goals"]
 
@@ -192,7 +193,9 @@ def run_goals(
     ``timed``: compile ahead of the run to time both (that executable is not reused by later calls).
     """
     floor = prep.floor
-    ctrl = EstimatorController.create(prep.discrete, prep.obj.hull, floor, prior, config, prep.obj.symmetries)
+    ctrl = EstimatorController.create(
+        prep.discrete, prep.obj.hull, floor, prior, config, prep.obj.symmetries, Imprint.create(prep.obj, prep.sensor)
+    )
     cases = [(gc, seed) for gc in configs for seed in range(seeds)]
     keys = jnp.stack(
         [jax.random.fold_in(jax.random.fold_in(key, i), seed) for i, gc in enumerate(configs) for seed in range(seeds)]

@@ -25,6 +25,7 @@ from texterity_jax.sharding import Devices, replicate, shard_batch, unpad
 from texterity_jax.single_shot import SingleShotModel, calibrate_temperature, log_likelihood, simulate_observations
 from texterity_jax.solver import Status
 from texterity_jax.tactile.reconstruct import reconstruct_mask
+from texterity_jax.tactile.registration import Imprint
 from texterity_jax.tactile.sensor import SensorModel
 
 __all__ = [
@@ -215,12 +216,14 @@ def estimate_continuous(
         DEFAULT_PRIOR if prior is None else prior,
         config,
         symmetries=prep.obj.symmetries,
+        imprint=Imprint.create(prep.obj, prep.sensor),
     )
     ev, valid = pad_logs(evidence)
     gp, _ = pad_logs([np.asarray(log.gripper_poses, np.float32) for log in logs])
+    mk, _ = pad_logs([np.asarray(m, bool) for m in masks])
     t0 = time.perf_counter()
-    (gp, ev, valid), n_logs = shard_batch((gp, ev, valid), devices)
-    out = _run_estimator(*replicate((ctrl, Goal.create()), devices), gp, ev, valid)
+    (gp, ev, mk, valid), n_logs = shard_batch((gp, ev, mk, valid), devices)
+    out = _run_estimator(*replicate((ctrl, Goal.create()), devices), gp, ev, mk, valid)
     relative, obj, contact, params, status = jax.tree.map(np.asarray, unpad(out, n_logs))
     per = (time.perf_counter() - t0) / len(logs)
     results = []
@@ -242,18 +245,18 @@ def estimate_continuous(
 
 
 @jax.jit
-def _run_estimator(ctrl, goal, gripper_poses, evidence, valid):
-    """``(B, T, 3)``, ``(B, T, S)``, ``(B, T)`` -> per-step estimates of every log (see above)."""
+def _run_estimator(ctrl, goal, gripper_poses, evidence, masks, valid):
+    """``(B, T, 3)``, ``(B, T, S)``, ``(B, T, rows, cols)``, ``(B, T)`` -> per-step estimates of every log."""
 
-    def one(g_log, e_log, ok_log):
+    def one(g_log, e_log, m_log, ok_log):
         def body(state, xs):
-            g, e, ok = xs
-            new, est = ctrl.step(state, g, e, goal, plan=False)
+            g, e, m, ok = xs
+            new, est = ctrl.step(state, g, e, goal, plan=False, mask=m)
             state = jax.tree.map(lambda n, o: jnp.where(ok, n, o), new, state)
             params = jnp.stack([est.params.ratio, est.params.mu])
             return state, (est.relative, est.object, est.contact, params, est.status)
 
-        _, out = jax.lax.scan(body, ctrl.empty_state(), (g_log, e_log, ok_log))
+        _, out = jax.lax.scan(body, ctrl.empty_state(), (g_log, e_log, m_log, ok_log))
         return out
 
-    return jax.vmap(one)(gripper_poses, evidence, valid)
+    return jax.vmap(one)(gripper_poses, evidence, masks, valid)

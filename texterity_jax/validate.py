@@ -50,6 +50,7 @@ from texterity_jax.sim.episode import (
 )
 from texterity_jax.sim.rollout import validation_logs, validation_starts
 from texterity_jax.sim.scene import Scene, SceneParams, build_scene
+from texterity_jax.tactile.registration import Imprint
 from texterity_jax.tactile.sensor import SensorModel
 
 __all__ = [
@@ -203,7 +204,9 @@ def closed_loop_report(
     k_task, k_params, k_run = jax.random.split(key, 3)
     goals, g0s, X0s = regrasp_tasks(obj, sensor, k_task, episodes, np.asarray(prep.grid.poses))
     params = randomization.sample(k_params, episodes, scene.params)
-    ctrl = EstimatorController.create(prep.discrete, obj.hull, prep.floor, prior, symmetries=obj.symmetries)
+    ctrl = EstimatorController.create(
+        prep.discrete, obj.hull, prep.floor, prior, symmetries=obj.symmetries, imprint=Imprint.create(obj, sensor)
+    )
     t0 = time.perf_counter()
     sim = jax.block_until_ready(
         run_episodes(

@@ -193,7 +193,7 @@ def _sense_and_plan(
     mask = mask ^ (jax.random.uniform(k_m, mask.shape) < p.flip)
     evidence = log_likelihood(single_shot, mask)
     g_meas = g_true + jax.random.normal(k_g, (3,)) * p.gripper_noise
-    s, est = ctrl.step(s, g_meas, evidence, goal)
+    s, est = ctrl.step(s, g_meas, evidence, goal, mask=mask)
     g_cmd = _limit(g_true, est.plan[0], max_trn, max_rot)
     record = (
         g_true,
