@@ -203,12 +203,10 @@ def _cmd_control(args) -> int:
 
 
 def _cmd_demo(args) -> int:
-    import jax
-
     from texterity_jax.demo import run_demo
 
     t0 = time.perf_counter()
-    run_demo(Path(args.out), key=jax.random.PRNGKey(args.seed))
+    run_demo(Path(args.out), seed=args.seed)
     print(f"demo finished in {time.perf_counter() - t0:.1f} s; outputs in {args.out}/")
     return 0
 

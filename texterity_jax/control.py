@@ -20,17 +20,19 @@ from texterity_jax.metrics import nearest_twin, normalized_error
 from texterity_jax.objects import ObjectModel
 from texterity_jax.outputs import write_json
 from texterity_jax.pipeline import prepare
-from texterity_jax.plots import plot_error_series, plot_silhouettes
+from texterity_jax.plots import animate_silhouettes, plot_error_series, plot_silhouettes
 from texterity_jax.tactile.sensor import SensorModel, render_mask
 
 __all__ = ["run_control"]
 
 
-def run_control(obj: ObjectModel, goal: str, out: Path, steps: int = 80, seed: int = 0, spread: float = 0.3) -> dict:
+def run_control(
+    obj: ObjectModel, goal: str, out: Path, steps: int = 80, seed: int = 0, spread: float = 0.3, gif: bool = False
+) -> dict:
     """Run one episode of goal ``goal`` (category name or index) on ``obj``; write ``silhouettes.png``
     (gripper pad, true and estimated object, goal, in W), ``errors.png`` (normalized error per step of the
-    continuous, discrete and single-shot estimates) and ``summary.json`` under ``out``; print a table and
-    return the summary."""
+    continuous, discrete and single-shot estimates), with ``gif`` also ``silhouettes.gif`` (the same over
+    time), and ``summary.json`` under ``out``; print a table and return the summary."""
     if steps < 2:
         raise SystemExit(f"control: --steps must be >= 2, got {steps}")
     try:
@@ -66,6 +68,10 @@ def run_control(obj: ObjectModel, goal: str, out: Path, steps: int = 80, seed: i
     if float(np.sum(target.relative_mask)) > 0:
         goal_pose = lambda t: np.asarray(compose(g[t], target.relative))  # noqa: E731
     plot_silhouettes(out / "silhouettes.png", obj, sensor, g, world, floor_y=float(floor.height), goal=goal_pose)
+    if gif:
+        animate_silhouettes(
+            out / "silhouettes.gif", obj, sensor, g, world, floor_y=float(floor.height), goal=goal_pose, every=2
+        )
     truth = relative(ep.gripper, ep.object)
     l_obj = float(obj.l_obj)
     series = {
