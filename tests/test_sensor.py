@@ -100,6 +100,11 @@ def object_points(sensor, X):
     return np.stack([c * dx + s * dy, -s * dx + c * dy], axis=-1)
 
 
+def iou(a, b):
+    union = np.sum(a | b)
+    return 1.0 if union == 0 else np.sum(a & b) / union
+
+
 # --- geometry ------------------------------------------------------------------------------------------
 
 

@@ -532,7 +532,11 @@ class EstimatorController:
         if mask is not None and self.imprint is not None:
             reg = register(self.imprint, mask, X_map)
             # a ridge (sigma 100 sigma_tac) keeps directions the rim does not fix factorisable
-            info = cfg.registration_weight * 0.5 * (reg.information + reg.information.T)
+            # the registration's information is in [x, y, theta] of the gripper frame, F_tac's residual
+            # log(X_reg^-1 X) in the frame of X_reg: rotate it there
+            c, s_ = jnp.cos(reg.X[2]), jnp.sin(reg.X[2])
+            to_local = jnp.array([[c, -s_, 0.0], [s_, c, 0.0], [0.0, 0.0, 1.0]])
+            info = cfg.registration_weight * to_local.T @ (0.5 * (reg.information + reg.information.T)) @ to_local
             upper = jnp.linalg.cholesky(info + 1e-4 * jnp.diag(cfg.sigma_tac**-2)).T
             ok = (reg.rms <= cfg.registration_max_rms) & (reg.rim > 0) & jnp.all(jnp.isfinite(upper))
             X_reg = jnp.where(ok, reg.X, X_map)
