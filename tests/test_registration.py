@@ -5,6 +5,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from texterity_jax.estimator import registered_sqrt_info
+from texterity_jax.factors import tactile_registered
 from texterity_jax.geometry import wrap_angle
 from texterity_jax.objects import FAR_DEPTH, ObjectModel
 from texterity_jax.tactile import SensorModel, render_mask
@@ -109,3 +111,20 @@ def test_a_face_the_sensor_cannot_reach_is_refused(sensor):
     deep = ObjectModel(**{**deep.__dict__, "face_depth": jnp.full_like(deep.face_depth, 5e-3)})
     with pytest.raises(ValueError, match="penetration_depth"):
         Imprint.create(deep, sensor)
+
+
+def test_registered_factor_weighs_offsets_by_the_registration_information():
+    """The factor's residual lives in the registered pose's frame; its whitening must reproduce the
+    gripper-frame information for any registered angle."""
+    rng = np.random.default_rng(3)
+    A = rng.standard_normal((3, 3)) * np.array([3e3, 1e2, 30.0])
+    information = jnp.asarray(A @ A.T, jnp.float32)
+    sigma_tac = jnp.array([2.5e-3, 2.5e-3, 0.08])
+    for angle in (0.0, 0.7, 2.5, -2.0):
+        X_reg = jnp.array([1e-3, -2e-3, angle])
+        upper = registered_sqrt_info(X_reg, information, 0.5, sigma_tac)
+        for _ in range(4):
+            d = jnp.asarray(rng.standard_normal(3) * np.array([1e-4, 1e-4, 2e-3]), jnp.float32)
+            whitened = tactile_registered(jnp.zeros(3), X_reg + d, X_reg, upper)
+            expected = 0.5 * d @ information @ d + d @ jnp.diag(1e-4 * sigma_tac**-2) @ d
+            np.testing.assert_allclose(float(whitened @ whitened), float(expected), rtol=2e-2)

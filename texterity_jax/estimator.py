@@ -64,6 +64,7 @@ __all__ = [
     "EstimatorState",
     "Estimate",
     "tie",
+    "registered_sqrt_info",
 ]
 
 _OFF = 1e6
@@ -206,6 +207,20 @@ class Estimate(NamedTuple):
 def tie(g: jax.Array, o: jax.Array, c: jax.Array, g_next: jax.Array, o_next: jax.Array, c_next: jax.Array):
     """(8,) residual tying an unfilled slot to its successor (keeps the window well posed at the start)."""
     return jnp.concatenate([between(g_next, g), between(o_next, o), c - c_next])
+
+
+def registered_sqrt_info(X_reg: jax.Array, information: jax.Array, weight, sigma_tac: jax.Array) -> jax.Array:
+    """``(3, 3)`` upper factor ``L^T`` whitening ``factors.tactile_registered`` at the registered pose ``X_reg``.
+
+    ``information`` (``tactile.registration.Registration.information``) is in ``[x, y, theta]`` of the
+    gripper frame; the factor's residual ``log(X_reg^-1 X)`` is in the frame of ``X_reg``, so it is rotated
+    there: ``|L^T log(X_reg^-1 X)|^2 ~ weight * d^T information d`` for a small gripper-frame offset ``d``
+    of ``X``. A ridge of ``(100 sigma_tac)^-2`` keeps directions the rim does not fix factorisable.
+    """
+    c, s = jnp.cos(X_reg[2]), jnp.sin(X_reg[2])
+    to_local = jnp.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+    info = weight * to_local.T @ (0.5 * (information + information.T)) @ to_local
+    return jnp.linalg.cholesky(info + 1e-4 * jnp.diag(sigma_tac**-2)).T
 
 
 _PRIOR_SLOTS = (("g", 0), ("o", 0), ("c", 0), ("v", 0))
@@ -531,13 +546,7 @@ class EstimatorController:
         X_reg, reg_sqrt_info = X_map, jnp.zeros((3, 3))
         if mask is not None and self.imprint is not None:
             reg = register(self.imprint, mask, X_map)
-            # a ridge (sigma 100 sigma_tac) keeps directions the rim does not fix factorisable
-            # the registration's information is in [x, y, theta] of the gripper frame, F_tac's residual
-            # log(X_reg^-1 X) in the frame of X_reg: rotate it there
-            c, s_ = jnp.cos(reg.X[2]), jnp.sin(reg.X[2])
-            to_local = jnp.array([[c, -s_, 0.0], [s_, c, 0.0], [0.0, 0.0, 1.0]])
-            info = cfg.registration_weight * to_local.T @ (0.5 * (reg.information + reg.information.T)) @ to_local
-            upper = jnp.linalg.cholesky(info + 1e-4 * jnp.diag(cfg.sigma_tac**-2)).T
+            upper = registered_sqrt_info(reg.X, reg.information, cfg.registration_weight, cfg.sigma_tac)
             ok = (reg.rms <= cfg.registration_max_rms) & (reg.rim > 0) & jnp.all(jnp.isfinite(upper))
             X_reg = jnp.where(ok, reg.X, X_map)
             reg_sqrt_info = jnp.where(ok, upper, 0.0)
