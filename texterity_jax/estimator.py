@@ -513,13 +513,16 @@ class EstimatorController:
         goal: Goal,
         plan: bool = True,
         mask: jax.Array | None = None,
+        discrete_estimate: tuple[jax.Array, jax.Array] | None = None,
     ) -> tuple[EstimatorState, Estimate]:
         """Absorb one measurement (gripper pose ``(3,)`` in W, evidence ``(S,)``), slide, re-solve.
 
         ``plan`` (static): also solve for the plan toward ``goal``; ``False`` for pure estimation (half the
         solver work, e.g. offline smoothing of logs with the goal off). ``mask``: the ``(rows, cols)``
         contact mask the evidence came from; with an ``imprint`` the tactile measurement is then the MAP
-        registered to it (``EstimatorConfig.registration_*``)."""
+        registered to it (``EstimatorConfig.registration_*``). ``discrete_estimate``: ``((3,) pose,
+        confidence)`` to take instead of the filter's MAP, e.g. the Viterbi path of the whole log offline
+        (``discrete.decode``), which knows the future steps the filter has not seen yet."""
         cfg = self.config
         P = cfg.past
         full = s.filled[0]
@@ -539,6 +542,8 @@ class EstimatorController:
         v = s.values
         X_pred = relative(v["g"][P], v["o"][P])  # the last solve's prediction of this step
         X_ref = self._refined_map(fstate)
+        if discrete_estimate is not None:
+            X_ref, conf = discrete_estimate
         twins = jax.vmap(lambda S: compose(X_ref, S))(self.symmetries)
         # nearest twin: 1 rad counts like 1 cm
         dist = jnp.abs(wrap_angle(twins[:, 2] - X_pred[2])) + jnp.linalg.norm(twins[:, :2] - X_pred[:2], axis=1) / 0.01

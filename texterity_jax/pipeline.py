@@ -191,10 +191,11 @@ def estimate_continuous(
     masks=None,
     config=None,
     devices: Devices = None,
+    smoothed: bool = True,
 ) -> list[ContinuousEstimate]:
-    """The full pipeline's last stage on several logs at once: the estimator-controller run online over
-    each log with every goal off (estimation only), the discrete filter inside it, one ``lax.scan`` per
-    log, ``vmap`` over logs (padded steps leave the state unchanged).
+    """The full pipeline's last stage on several logs at once: the estimator-controller run over each log
+    with every goal off (estimation only), one ``lax.scan`` per log, ``vmap`` over logs (padded steps leave
+    the state unchanged).
 
     Args:
         prep: the shared models (same object, sensor and floor as the logs).
@@ -204,6 +205,8 @@ def estimate_continuous(
         config: optional ``EstimatorConfig``.
         devices: the batch of logs is split over these (``sharding.Devices``; default every local device),
             padded to a multiple of their number.
+        smoothed: the tactile factors take the whole log's Viterbi path (``discrete.decode_batch``), as an
+            offline smoother may; ``False``: the discrete filter's MAP of each step, as online.
     """
     if not logs:
         raise ValueError("estimate_continuous: no logs given")
@@ -223,7 +226,9 @@ def estimate_continuous(
     mk, _ = pad_logs([np.asarray(m, bool) for m in masks])
     t0 = time.perf_counter()
     (gp, ev, mk, valid), n_logs = shard_batch((gp, ev, mk, valid), devices)
-    out = _run_estimator(*replicate((ctrl, Goal.create()), devices), gp, ev, mk, valid)
+    ctrl, goal = replicate((ctrl, Goal.create()), devices)
+    path = decode_batch(ctrl.discrete, ev, gp, valid) if smoothed else None
+    out = _run_estimator(ctrl, goal, gp, ev, mk, valid, path)
     relative, obj, contact, params, status = jax.tree.map(np.asarray, unpad(out, n_logs))
     per = (time.perf_counter() - t0) / len(logs)
     results = []
@@ -245,18 +250,22 @@ def estimate_continuous(
 
 
 @jax.jit
-def _run_estimator(ctrl, goal, gripper_poses, evidence, masks, valid):
-    """``(B, T, 3)``, ``(B, T, S)``, ``(B, T, rows, cols)``, ``(B, T)`` -> per-step estimates of every log."""
+def _run_estimator(ctrl, goal, gripper_poses, evidence, masks, valid, path=None):
+    """``(B, T, 3)``, ``(B, T, S)``, ``(B, T, rows, cols)``, ``(B, T)`` and optionally the Viterbi paths
+    (``DecodeResult``, ``(B, T)`` cells and confidences) -> per-step estimates of every log."""
+    cells = jnp.zeros(valid.shape, jnp.int32) if path is None else path.path
+    confidence = jnp.ones(valid.shape) if path is None else path.confidence
 
-    def one(g_log, e_log, m_log, ok_log):
+    def one(g_log, e_log, m_log, ok_log, cell_log, conf_log):
         def body(state, xs):
-            g, e, m, ok = xs
-            new, est = ctrl.step(state, g, e, goal, plan=False, mask=m)
+            g, e, m, ok, cell, conf = xs
+            smoothed = None if path is None else (ctrl.discrete.poses[cell], conf)
+            new, est = ctrl.step(state, g, e, goal, plan=False, mask=m, discrete_estimate=smoothed)
             state = jax.tree.map(lambda n, o: jnp.where(ok, n, o), new, state)
             params = jnp.stack([est.params.ratio, est.params.mu])
             return state, (est.relative, est.object, est.contact, params, est.status)
 
-        _, out = jax.lax.scan(body, ctrl.empty_state(), (g_log, e_log, m_log, ok_log))
+        _, out = jax.lax.scan(body, ctrl.empty_state(), (g_log, e_log, m_log, ok_log, cell_log, conf_log))
         return out
 
-    return jax.vmap(one)(gripper_poses, evidence, masks, valid)
+    return jax.vmap(one)(gripper_poses, evidence, masks, valid, cells, confidence)
