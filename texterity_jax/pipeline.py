@@ -168,7 +168,7 @@ def estimate_discrete(
 class ContinuousEstimate(NamedTuple):
     """Per-log result of the continuous stage (relative poses ``X = g^-1 o`` in the gripper frame).
 
-    relative: ``(T, 3)`` the estimator's current relative pose after each step (filtered, as online).
+    relative: ``(T, 3)`` the estimator's relative pose at the newest step of its window after each step.
     object: ``(T, 3)`` estimated object pose in W. contact: ``(T, 2)`` estimated contact point in W.
     params: ``(T, 2)`` estimated ``[F_max/M_max, mu]``. iterations / converged: ``(T,)`` per solve.
     final_cost: ``(T,)`` the solves' final costs. seconds: wall time of this log's share of the batch.
