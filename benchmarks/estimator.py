@@ -41,10 +41,10 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from common import sample_times, write_result  # noqa: E402
 from discrete import synthetic_grid  # noqa: E402
 
-from texterity_jax import factors  # noqa: E402
 from texterity_jax import friction as fr  # noqa: E402
 from texterity_jax.discrete import DiscreteModel  # noqa: E402
 from texterity_jax.estimator import EstimatorConfig, EstimatorController, Goal  # noqa: E402
+from texterity_jax.factors import ESTIMATION_FACTORS  # noqa: E402
 from texterity_jax.geometry import Floor, compose, lowest_point, relative  # noqa: E402
 from texterity_jax.solver import DensePrior, Problem, solve  # noqa: E402
 
@@ -58,15 +58,6 @@ EVIDENCE_SIGMA = np.array([5e-3, 5e-3, np.deg2rad(10.0)])
 PAST, FUTURE = 20, 10
 LM = EstimatorConfig().lm
 """The estimator's LM settings (15 iterations, relative cost decrease 1e-5)."""
-ESTIMATION_FACTORS = (
-    factors.gripper_prior,
-    factors.tactile,
-    factors.contact_prior,
-    factors.physics_prior,
-    factors.friction,
-    factors.contact_on_object,
-    factors.contact_continuity,
-)
 
 
 def make_logs(n_logs: int, steps: int, seed: int = 0) -> dict:

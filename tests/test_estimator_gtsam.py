@@ -30,6 +30,7 @@ from test_friction import HULL
 from texterity_jax import factors
 from texterity_jax import friction as fr
 from texterity_jax.estimator import EstimatorConfig, EstimatorController, Goal
+from texterity_jax.factors import ESTIMATION_FACTORS
 from texterity_jax.geometry import Floor, between, transform_points
 from texterity_jax.gtsam_bridge import custom_factors, from_gtsam_values, keys_for, to_gtsam, to_gtsam_values
 from texterity_jax.solver import LMConfig, Status, Values, linearize, solve
@@ -40,16 +41,6 @@ TIGHT = LMConfig(max_iterations=300, cost_rtol=1e-15, step_tol=1e-13, grad_tol=0
 """Our LM run to its limits (the estimator's own setting stops after 15 iterations)."""
 FLOAT32 = LMConfig(max_iterations=300, cost_rtol=1e-9)
 """The same in float32, where the cost's rounding ends the solve near 1e-9 relative decrease."""
-
-ESTIMATION_FACTORS = (
-    factors.gripper_prior,
-    factors.tactile,
-    factors.contact_prior,
-    factors.physics_prior,
-    factors.friction,
-    factors.contact_on_object,
-    factors.contact_continuity,
-)
 
 
 def _controller(steps: int) -> EstimatorController:

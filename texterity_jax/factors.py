@@ -23,6 +23,7 @@ from texterity_jax.geometry import Floor, between, lowest_point, relative, to_se
 
 __all__ = [
     "gripper_prior",
+    "ESTIMATION_FACTORS",
     "tactile",
     "tactile_registered",
     "contact_prior",
@@ -126,3 +127,16 @@ def goal_orientation(o: jax.Array, theta_goal: jax.Array) -> jax.Array:
 def goal_contact(c: jax.Array, c_goal: jax.Array, floor: jax.Array) -> jax.Array:
     """F_goal,c (1,): the contact location along the floor against the goal contact point."""
     return (_floor(floor).tangent() @ (c - c_goal))[None]
+
+
+ESTIMATION_FACTORS = (
+    gripper_prior,
+    tactile,
+    contact_prior,
+    physics_prior,
+    friction,
+    contact_on_object,
+    contact_continuity,
+)
+"""The paper's factors of a measured window (F_gp, F_tac, F_cp, F_vp, F_fric, F_oc, F_cc): the estimation
+problem that is compared with GTSAM."""

@@ -168,18 +168,20 @@ def register(
         return (J * w[:, None]).T @ J, (J * w[:, None]).T @ r
 
     def body(_, carry):
-        X, lam, _moved = carry
+        X, current, lam, _moved = carry
         H, g = normal_equations(X)
         H = H + jnp.diag(prior_info) * cauchy_scale**2
         g = g + prior_info * (X - X0) * cauchy_scale**2
         step = -jnp.linalg.solve(H + lam * jnp.diag(jnp.diag(H)), g)
         step = jnp.where(jnp.all(jnp.isfinite(step)), step, 0.0)
-        better = cost(X + step) <= cost(X)
+        trial = cost(X + step)
+        better = trial <= current
         X_new = jnp.where(better, X + step, X)
         moved = jnp.where(better, jnp.maximum(jnp.max(jnp.abs(step[:2])) / 1e-6, jnp.abs(step[2]) / 1e-4), 0.0)
-        return X_new, jnp.where(better, lam * 0.3, lam * 10.0), moved
+        return X_new, jnp.where(better, trial, current), jnp.where(better, lam * 0.3, lam * 10.0), moved
 
-    X, _, moved = jax.lax.fori_loop(0, iterations, body, (X0, jnp.float32(1e-3), jnp.float32(jnp.inf)))
+    start = (X0, cost(X0), jnp.float32(1e-3), jnp.float32(jnp.inf))
+    X, _, _, moved = jax.lax.fori_loop(0, iterations, body, start)
     X = jnp.where(n_rim > 0, X, X0)
     r = residuals(X)
     rms = jnp.sqrt(jnp.sum(w_rim * r**2) / jnp.maximum(n_rim, 1.0))
