@@ -119,18 +119,30 @@ def _neighbour_max(
             z = (d_here[:, None] - d_there[table]) / sigma
             return jnp.max(values[table] - 0.5 * jnp.square(z), axis=1) + log_const
 
-        return jax.lax.cond(skip, lambda: jnp.zeros(model.num_cells, values.dtype), gathered)
+        return _skippable(skip, jnp.zeros(model.num_cells, values.dtype), gathered)
     lat = model.lattice
-    # The stencil runs on the dense box; only the lattice points that are cells are read back. The
-    # conditional is also what keeps XLA from fusing that read-back gather into the stencil, which would
-    # evaluate the stencil point by point with index arithmetic instead of as contiguous vector loops
-    # (about three times slower on a CPU).
-    box = jax.lax.cond(
+    # The stencil runs on the dense box; only the lattice points that are cells are read back. On a CPU
+    # the conditional is also what keeps XLA from fusing that read-back gather into the stencil, which
+    # would evaluate the stencil point by point with index arithmetic instead of as contiguous vector
+    # loops (about three times slower).
+    box = _skippable(
         skip,
-        lambda: jnp.zeros((lat.shape[0], lat.interior_size), values.dtype),
+        jnp.zeros((lat.shape[0], lat.interior_size), values.dtype),
         lambda: _stencil(model, values, g_here, g_there),
     )
     return box.reshape(-1)[lat.interior_index] + log_const
+
+
+def _skippable(skip: jax.Array, skipped: jax.Array, compute) -> jax.Array:
+    """``skipped`` where the scalar bool ``skip`` holds, else ``compute()``.
+
+    A conditional on a CPU (the work is skipped); a select elsewhere: a GPU conditional reads its
+    predicate back to the host, a synchronisation that costs more than the work it would skip.
+    """
+    return jax.lax.platform_dependent(
+        cpu=lambda: jax.lax.cond(skip, lambda: skipped, compute),
+        default=lambda: jnp.where(skip, skipped, compute()),
+    )
 
 
 def _stencil(model: DiscreteModel, values: jax.Array, g_here: jax.Array, g_there: jax.Array) -> jax.Array:
@@ -273,13 +285,10 @@ def _decode(model: DiscreteModel, evidence: jax.Array, gripper_poses: jax.Array,
         new = _absorb(model, state, e, g)
         joint = new.log_msg + beta
 
-        def follow():
-            succ = model.successors[cell]
-            d_prev = cell_heights(model, state.gripper_pose, cell)
-            scores = log_transition(model, d_prev, cell_heights(model, g, succ)) + e[succ] + beta[succ]
-            return succ[jnp.argmax(scores)]
-
-        nxt = jax.lax.cond(state.count == 0, lambda: jnp.argmax(joint).astype(jnp.int32), follow)
+        succ = model.successors[cell]  # garbage at the first step (cell -1), where it is not taken
+        d_prev = cell_heights(model, state.gripper_pose, cell)
+        scores = log_transition(model, d_prev, cell_heights(model, g, succ)) + e[succ] + beta[succ]
+        nxt = jnp.where(state.count == 0, jnp.argmax(joint).astype(jnp.int32), succ[jnp.argmax(scores)])
         p = jnp.exp(joint[nxt] - jax.nn.logsumexp(joint))
         carry = _where(ok, (new, nxt, p), carry)
         return carry, carry[1:]
