@@ -1,7 +1,8 @@
 """Closed loop on the friction-model plant: the estimator-controller drives a simulated gripper.
 
 The plant is ``friction.step`` with its own (true) parameters, which differ from the estimator's prior.
-Each step the first planned gripper pose is commanded (clipped to a per-step motion limit), the plant
+Each step the plan's first step is commanded (``next_command``: relative to the estimated gripper pose,
+clipped to a per-step motion limit), the plant
 moves the object, the sensor renders the contact mask of the true relative pose (with pixel flips as
 noise), the single-shot model turns it into evidence, and the estimator absorbs the noisy gripper pose and
 the evidence. The whole episode is one ``lax.scan``: jit it, vmap it over episodes.
@@ -16,7 +17,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from texterity_jax.estimator import EstimatorController, Goal
+from texterity_jax.estimator import Estimate, EstimatorController, Goal
 from texterity_jax.friction import FrictionParams
 from texterity_jax.friction import step as plant_step
 from texterity_jax.geometry import Floor, between, compose, lowest_point, relative, to_se2, to_xyt, wrap_angle
@@ -30,6 +31,7 @@ __all__ = [
     "PlantNoise",
     "Episode",
     "resting_start",
+    "next_command",
     "run_episode",
     "run_batch",
     "perturbed_params",
@@ -79,9 +81,17 @@ def resting_start(obj: ObjectModel, floor: Floor, gripper_pose: jax.Array, X: ja
     return g0, o0, lowest_point(o0, obj.hull, floor)[1]
 
 
-def _limit(g: jax.Array, g_cmd: jax.Array, max_trn: float, max_rot: float) -> jax.Array:
-    """Clip the commanded gripper step (in the gripper frame) to the per-step motion limits."""
-    d = between(g, g_cmd)
+def next_command(g: jax.Array, estimate: Estimate, max_trn: float, max_rot: float) -> jax.Array:
+    """The gripper pose to command next, ``(3,)`` in W.
+
+    The plan's first step is taken as a motion relative to the estimated current gripper pose
+    (``log(g_est^-1 plan[0])``, in the gripper frame), clipped to the per-step limits (the whole twist
+    scaled) and applied to the gripper's actual pose ``g`` (the last command, which a position-controlled
+    arm holds). Relative, so the proprioceptive noise in ``g_est`` does not enter the motion: the plan
+    pushes into the floor by a few hundredths of a millimetre per step, below that noise, and an
+    absolute command lifted the object off the floor on about half the steps.
+    """
+    d = between(estimate.gripper, estimate.plan[0])
     scale = jnp.minimum(max_trn / (jnp.linalg.norm(d[:2]) + 1e-12), max_rot / (jnp.abs(d[2]) + 1e-12))
     scale = jnp.minimum(1.0, scale)
     return to_xyt(to_se2(g) @ type(to_se2(g)).exp(d * scale))
@@ -132,7 +142,7 @@ def run_episode(
             est.status,
             est.plan_status,
         )
-        g_cmd = _limit(g, est.plan[0], max_trn, max_rot)
+        g_cmd = next_command(g, est, max_trn, max_rot)
         res = plant_step(g, o, c, g_cmd, plant, obj.hull, floor)
         return (g_cmd, res.o_next, res.c_next, est_state), out
 

@@ -106,11 +106,14 @@ def motion(g_prev: jax.Array, g: jax.Array) -> jax.Array:
 def contact_maintenance(
     g_prev: jax.Array, c_prev: jax.Array, g: jax.Array, epsilon: jax.Array, floor: jax.Array
 ) -> jax.Array:
-    """F_cm (1,): hinge ``max(0, zeta + eps)``; ``zeta`` is the normal component of the virtual
-    displacement of the contact point carried by the gripper motion, so the plan keeps pushing into the
-    floor (``zeta <= -eps``)."""
+    """F_cm (1,): hinge ``max(0, zeta + eps)`` on the contact point carried rigidly by the gripper motion,
+    so the plan keeps pushing into the floor (``zeta <= -eps``). ``zeta`` is the larger of the carried
+    point's normal displacement (the paper's: push deeper than where the contact is) and its height above
+    the known floor (a contact estimated above the floor, the object lifted off it, is pushed back down
+    to it rather than only ``eps`` below where it floats)."""
+    floor = _floor(floor)
     carried = (to_se2(g) @ to_se2(g_prev).inverse()) @ c_prev
-    zeta = _floor(floor).normal() @ (carried - c_prev)
+    zeta = jnp.maximum(floor.normal() @ (carried - c_prev), floor.signed_distance(carried))
     return jnp.maximum(0.0, zeta + epsilon[0])[None]
 
 
