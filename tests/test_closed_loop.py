@@ -13,7 +13,7 @@ import pytest
 
 from texterity_jax.cli import main
 from texterity_jax.closed_loop import Episode, PlantNoise, goal_reached
-from texterity_jax.estimator import Goal
+from texterity_jax.estimator import Goal, goal_twin
 from texterity_jax.geometry import Floor, compose, relative
 from texterity_jax.goals import GOALS, PRIOR, Category, GoalConfig, run_goals, select
 from texterity_jax.objects import ObjectModel
@@ -60,6 +60,30 @@ def test_goal_reached_matches_a_hand_computation():
     assert float(res["relative_trn"]) == 0.0 and bool(res["success"])
     o4 = np.asarray(compose(jnp.asarray(g, jnp.float32), jnp.asarray(X + [0, 0, np.deg2rad(2.0)], jnp.float32)))
     assert not bool(goal_reached(_episode(g, o4, contact), angle_only, floor)["success"])
+
+
+def test_a_symmetric_objects_goal_is_reached_on_its_twin():
+    """A C2-symmetric object (the pin's symmetries) at the goal grasp turned half a turn, with the world
+    angle turned likewise, is the same configuration: reached with the symmetries, not without; the twin
+    :func:`goal_twin` picks is the goal pose composed with the half turn."""
+    floor = Floor()
+    half = np.array([[0.0, 0.0, 0.0], [0.0, 0.0, np.pi]], np.float32)
+    X_goal = np.array([0.001, -0.006, 1.3])
+    goal = Goal.create(relative=X_goal, relative_mask=(1.0, 1.0, 1.0), orientation=1.4)
+    g = np.array([0.01, 0.02, 0.1], np.float32)
+    X_twin = np.asarray(compose(jnp.asarray(X_goal, jnp.float32), jnp.asarray(half[1])))
+    o = np.asarray(compose(jnp.asarray(g), jnp.asarray(X_twin + [0.0, 0.0, np.deg2rad(1.0)], jnp.float32)))
+    ep = _episode(g, o, [0.0, 0.0])
+    assert not bool(goal_reached(ep, goal, floor)["success"])
+    res = goal_reached(ep, goal, floor, symmetries=half)
+    assert bool(res["success"])
+    np.testing.assert_allclose(float(res["relative_rot"]), np.deg2rad(1.0), atol=1e-5)
+    twin = goal_twin(goal, jnp.asarray(half), jnp.asarray(g), jnp.asarray(o))
+    np.testing.assert_allclose(np.asarray(twin.relative), X_twin, atol=1e-6)
+    np.testing.assert_allclose(float(twin.orientation), 1.4 - np.pi, atol=1e-6)
+    # near the goal as given, the identity twin is kept
+    o_near = np.asarray(compose(jnp.asarray(g), jnp.asarray(X_goal, jnp.float32)))
+    np.testing.assert_allclose(np.asarray(goal_twin(goal, jnp.asarray(half), g, o_near).relative), X_goal, atol=1e-6)
 
 
 def test_goal_set_covers_the_four_categories_and_every_object():

@@ -17,7 +17,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from texterity_jax.estimator import Estimate, EstimatorController, Goal
+from texterity_jax.estimator import Estimate, EstimatorController, Goal, goal_twin
 from texterity_jax.friction import FrictionParams
 from texterity_jax.friction import step as plant_step
 from texterity_jax.geometry import Floor, between, compose, lowest_point, relative, to_se2, to_xyt, wrap_angle
@@ -151,12 +151,20 @@ def run_episode(
 
 
 def goal_reached(
-    ep: Episode, goal: Goal, floor: Floor, tol_trn: float = 2e-3, tol_rot: float = float(np.deg2rad(3.0))
+    ep: Episode,
+    goal: Goal,
+    floor: Floor,
+    tol_trn: float = 2e-3,
+    tol_rot: float = float(np.deg2rad(3.0)),
+    symmetries: jax.Array | None = None,
 ) -> dict:
     """Success test on the final true state: relative pose within 2 mm / 3 deg of the goal (on the goal's
     active components: position offset ``[dx, dy]`` in the goal pose's frame, angle offset), world angle
-    within 3 deg and contact within 2 mm along the floor where the goal has them. Returns the flag and
-    the errors (m, rad; 0 for components the goal does not have)."""
+    within 3 deg and contact within 2 mm along the floor where the goal has them. With the object's
+    ``(M, 3)`` ``symmetries`` the goal's twin nearest the final state counts (``estimator.goal_twin``).
+    Returns the flag and the errors (m, rad; 0 for components the goal does not have)."""
+    if symmetries is not None:
+        goal = goal_twin(goal, jnp.asarray(symmetries, jnp.float32), ep.gripper[-1], ep.object[-1])
     X = relative(ep.gripper[-1], ep.object[-1])
     d = relative(goal.relative, X)  # the final relative pose in the goal's frame
     trn = jnp.linalg.norm(d[:2] * goal.relative_mask[:2])
@@ -173,7 +181,7 @@ def episode_summary(ep: Episode, goal: Goal, obj: ObjectModel, floor: Floor) -> 
     estimates against the truth (nearest symmetric twin, ``metrics.error_summary``), the final
     continuous-estimate error, and the solver's statuses (counts per ``solver.Status`` code)."""
     truth = relative(ep.gripper, ep.object)
-    reached = goal_reached(ep, goal, floor)
+    reached = goal_reached(ep, goal, floor, symmetries=obj.symmetries)
     l_obj = float(obj.l_obj)
     errors = {
         name: error_summary(est, truth, l_obj, symmetries=obj.symmetries)

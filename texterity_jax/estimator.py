@@ -42,6 +42,7 @@ from texterity_jax.discrete.viterbi import filter_step as discrete_step
 from texterity_jax.discrete.viterbi import init as discrete_init
 from texterity_jax.friction import FrictionParams
 from texterity_jax.geometry import Floor, between, compose, lowest_point, relative, wrap_angle
+from texterity_jax.metrics import nearest_twin
 from texterity_jax.solver import (
     DensePrior,
     FactorGroup,
@@ -65,10 +66,13 @@ __all__ = [
     "Estimate",
     "tie",
     "registered_sqrt_info",
+    "goal_twin",
 ]
 
 _OFF = 1e6
 """Sigma of a switched-off goal component (its residual then weighs nothing)."""
+_TWIN_LENGTH = 0.02
+"""Object length (m) in the normalized error by which a symmetric twin is picked: 1 rad counts like 1 cm."""
 
 
 @jdc.pytree_dataclass
@@ -221,6 +225,28 @@ def registered_sqrt_info(X_reg: jax.Array, information: jax.Array, weight, sigma
     to_local = jnp.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
     info = weight * to_local.T @ (0.5 * (information + information.T)) @ to_local
     return jnp.linalg.cholesky(info + 1e-4 * jnp.diag(sigma_tac**-2)).T
+
+
+def goal_twin(goal: Goal, symmetries: jax.Array, g: jax.Array, o: jax.Array) -> Goal:
+    """The twin of ``goal`` nearest the gripper and object poses ``g``, ``o`` (``(3,)`` in W).
+
+    For an object with symmetries (``(M, 3)`` ``ObjectModel.symmetries``) every twin ``X_goal S`` of the goal
+    grasp, with the world-angle goal turned by ``S``'s angle, is the same configuration, and an estimate
+    may sit on another twin than the one the goal was given in: the plan then heads for the nearest
+    instead of turning the object half a turn. Only the goal's active components count in the distance
+    (1 rad like 1 cm, as the tactile factor's twin choice).
+    """
+    twins = jax.vmap(lambda S: compose(goal.relative, S))(symmetries)
+    turned = goal.orientation + symmetries[:, 2]
+    X = relative(g, o)
+    mask = goal.relative_mask
+    dist = (
+        mask[2] * jnp.abs(wrap_angle(twins[:, 2] - X[2]))
+        + jnp.linalg.norm(mask[:2] * (twins[:, :2] - X[:2]), axis=1) / (0.5 * _TWIN_LENGTH)
+        + goal.use_orientation * jnp.abs(wrap_angle(turned - o[2]))
+    )
+    k = jnp.argmin(dist)
+    return jdc.replace(goal, relative=twins[k], orientation=wrap_angle(turned[k]))
 
 
 _PRIOR_SLOTS = (("g", 0), ("o", 0), ("c", 0), ("v", 0))
@@ -478,6 +504,7 @@ class EstimatorController:
         cfg = self.config
         P, N = cfg.past, cfg.past + cfg.future
         no_goal = jax.tree.map(jnp.zeros_like, goal)
+        goal = goal_twin(goal, self.symmetries, s.values["g"][P - 1], s.values["o"][P - 1])
         problem = self._problem(s, no_goal, s.prior)
         select = touching(problem, _DROP_SLOTS)
         if plan:
@@ -544,10 +571,7 @@ class EstimatorController:
         X_ref = self._refined_map(fstate)
         if discrete_estimate is not None:
             X_ref, conf = discrete_estimate
-        twins = jax.vmap(lambda S: compose(X_ref, S))(self.symmetries)
-        # nearest twin: 1 rad counts like 1 cm
-        dist = jnp.abs(wrap_angle(twins[:, 2] - X_pred[2])) + jnp.linalg.norm(twins[:, :2] - X_pred[:2], axis=1) / 0.01
-        X_map = twins[jnp.where(fresh, 0, jnp.argmin(dist))]
+        X_map = jnp.where(fresh, X_ref, nearest_twin(X_pred, X_ref, _TWIN_LENGTH, self.symmetries))
         X_reg, reg_sqrt_info = X_map, jnp.zeros((3, 3))
         if mask is not None and self.imprint is not None:
             reg = register(self.imprint, mask, X_map)

@@ -232,7 +232,7 @@ def closed_loop_report(
     rows, errors = [], []
     for b in range(episodes):
         ep, goal = jax.tree.map(lambda a, b=b: a[b], (sim, goals))
-        reached = goal_reached(ep, goal, prep.floor)
+        reached = goal_reached(ep, goal, prep.floor, symmetries=prep.obj.symmetries)
         est = {"single_shot": ep.single_shot, "discrete": ep.discrete, "continuous": ep.estimate}
         err = _stage_errors({k: np.asarray(v) for k, v in est.items()}, truth[b], obj)
         errors.append(err["summary"])
