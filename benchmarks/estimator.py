@@ -16,7 +16,7 @@ relative pose plus noise):
   20-step lag (it relinearises every factor of the window and marginalises the dropped step at each
   update) against our estimation-only step, and a batch ``LevenbergMarquardtOptimizer`` on a 20-step
   window against our ``solve`` on the same window from the same initial values. Both optimisers stop
-  after 15 iterations or a relative cost decrease below 1e-5 (the estimator's settings), with
+  after 6 iterations or a relative cost decrease below 1e-5 (the estimator's settings), with
   Marquardt's diagonal damping.
 
     python benchmarks/estimator.py            # full: batches of 100 and 1,000 windows
@@ -57,7 +57,7 @@ MAP_NOISE = np.array([2.5e-3, 2.5e-3, 0.08])
 EVIDENCE_SIGMA = np.array([5e-3, 5e-3, np.deg2rad(10.0)])
 PAST, FUTURE = 20, 10
 LM = EstimatorConfig().lm
-"""The estimator's LM settings (15 iterations, relative cost decrease 1e-5)."""
+"""The estimator's LM settings (6 iterations, relative cost decrease 1e-5)."""
 
 
 def make_logs(n_logs: int, steps: int, seed: int = 0) -> dict:

@@ -95,7 +95,10 @@ class EstimatorConfig:
         cm_epsilon: the F_cm margin: the plan pushes the contact at least this far into the floor per step.
             Every step of push slides the object along the grasp, so it is small (0.03 mm; 0.2 mm shoved
             the object 12 mm up the grasp in 60 steps).
-        lm: solver settings (each of the two phases of a step gets ``max_iterations``).
+        lm: solver settings (each of the two phases of a step gets ``max_iterations``). Six: each step
+            warm-starts from the last, so the receding horizon needs no full convergence per step; on the
+            friction-model closed loop (aux, stud, pin goals, 2 seeds x 80 steps) 6 iterations reached
+            every goal that 15 did, with the same estimation error, in about half the time (4 missed one).
     """
 
     past: jdc.Static[int] = 20
@@ -120,7 +123,7 @@ class EstimatorConfig:
     sigma_goal_orientation: jax.Array | float = 5e-3
     sigma_goal_contact: jax.Array | float = 5e-4
     sigma_tie: jax.Array | float = 1e-3
-    lm: LMConfig = jdc.field(default_factory=lambda: LMConfig(max_iterations=15, cost_rtol=1e-5))
+    lm: LMConfig = jdc.field(default_factory=lambda: LMConfig(max_iterations=6, cost_rtol=1e-5))
 
 
 @jdc.pytree_dataclass
