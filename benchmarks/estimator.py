@@ -8,8 +8,9 @@ relative pose plus noise):
 
 - ``EstimatorController.step`` (20 past + 10 future slots, a relative-orientation goal, the estimator's
   default LM settings): median time per update once the window is full, LM iterations per solve;
-- the same step with no future slots: the estimation graph alone (F_gp, F_tac, F_cp, F_vp, F_fric, F_oc,
-  F_cc over 20 steps, marginalising the dropped step), the counterpart of a fixed-lag smoother;
+- the same step with no future slots and no planning phase (``plan=False``): the estimation graph alone
+  (F_gp, F_tac, F_cp, F_vp, F_fric, F_oc, F_cc over 20 steps, marginalising the dropped step), the
+  counterpart of a fixed-lag smoother;
 - ``jax.vmap`` of the step over independent windows (one batched update of every window): windows/s;
 - GTSAM 4.3 on the same estimation graph (every factor a ``gtsam.CustomFactor`` evaluated by our JAX
   residual, via ``texterity_jax.gtsam_bridge``, in float64): ``gtsam.BatchFixedLagSmoother`` with a
@@ -28,6 +29,7 @@ Writes ``benchmarks/results/estimator.json`` (``estimator_gpu.json`` on a GPU).
 from __future__ import annotations
 
 import argparse
+import functools
 import statistics
 import sys
 import time
@@ -101,14 +103,17 @@ def goal_for(logs: dict, b: int = 0) -> Goal:
 
 
 _step = jax.jit(EstimatorController.step)
+_estimation_step = jax.jit(functools.partial(EstimatorController.step, plan=False))
 _batched_step = jax.jit(jax.vmap(EstimatorController.step, in_axes=(None, 0, 0, 0, None)))
 
 
-def time_online(ctrl, goal, g, evidence, warm: int) -> dict:
-    """Median time of ``ctrl.step`` per update over the updates after ``warm`` steps (the window full)."""
+def time_online(ctrl, goal, g, evidence, warm: int, plan: bool = True) -> dict:
+    """Median time of ``ctrl.step`` per update over the updates after ``warm`` steps (the window full);
+    ``plan=False``: the estimation phase alone (``EstimatorController.step(plan=False)``)."""
+    step = _step if plan else _estimation_step
     s = ctrl.empty_state()
     for t in range(warm):
-        s, _ = _step(ctrl, s, g[t], evidence[t], goal)
+        s, _ = step(ctrl, s, g[t], evidence[t], goal)
     jax.block_until_ready(s)
     steps = iter(range(warm, len(g)))
     iterations, statuses = [], []
@@ -116,7 +121,7 @@ def time_online(ctrl, goal, g, evidence, warm: int) -> dict:
     def update():
         nonlocal s
         t = next(steps)
-        s, est = _step(ctrl, s, g[t], evidence[t], goal)
+        s, est = step(ctrl, s, g[t], evidence[t], goal)
         iterations.append(est.status.iterations)
         statuses.append(est.status.status)
         return s
@@ -209,7 +214,12 @@ def time_gtsam(model, logs, n_windows: int) -> dict:
 
     steps = logs["g"].shape[1]
     ours_online = time_online(
-        controller(model, future=0), Goal.create(), logs["g"][0], evidence_for(model, logs["X_noisy"][0]), PAST + 2
+        controller(model, future=0),
+        Goal.create(),
+        logs["g"][0],
+        evidence_for(model, logs["X_noisy"][0]),
+        PAST + 2,
+        plan=False,
     )
 
     # batch LM on 20-step windows, same initial values

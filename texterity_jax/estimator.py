@@ -563,10 +563,10 @@ class EstimatorController:
         )
         roll = lambda a: jnp.concatenate([a[1:], a[-1:]])  # noqa: E731
         fresh = s.count == 0
-        fstate = jax.tree.map(
-            lambda a, b: jnp.where(fresh, a, b),
-            discrete_init(self.discrete, evidence, gripper_pose),
-            discrete_step(self.discrete, s.discrete, evidence, gripper_pose),
+        fstate = jax.lax.cond(
+            fresh,
+            lambda: discrete_init(self.discrete, evidence, gripper_pose),
+            lambda: discrete_step(self.discrete, s.discrete, evidence, gripper_pose),
         )
         _, conf = self._map(fstate)
         v = s.values
