@@ -2,10 +2,10 @@
 
 The plant is ``friction.step`` with its own (true) parameters, which differ from the estimator's prior.
 Each step the plan's first step is commanded (``next_command``: relative to the estimated gripper pose,
-clipped to a per-step motion limit), the plant
-moves the object, the sensor renders the contact mask of the true relative pose (with pixel flips as
-noise), the single-shot model turns it into evidence, and the estimator absorbs the noisy gripper pose and
-the evidence. The whole episode is one ``lax.scan``: jit it, vmap it over episodes.
+clipped to a per-step motion limit), the plant moves the object, the sensor renders the contact mask of
+the true relative pose (with pixel flips as noise), the single-shot model turns it into evidence, and the
+estimator absorbs the noisy gripper pose and the evidence. The whole episode is one ``lax.scan``: jit it,
+vmap it over episodes.
 """
 
 from __future__ import annotations
