@@ -568,11 +568,11 @@ class EstimatorController:
             lambda: discrete_init(self.discrete, evidence, gripper_pose),
             lambda: discrete_step(self.discrete, s.discrete, evidence, gripper_pose),
         )
-        _, conf = self._map(fstate)
         v = s.values
         X_pred = relative(v["g"][P], v["o"][P])  # the last solve's prediction of this step
-        X_ref = self._refined_map(fstate)
-        if discrete_estimate is not None:
+        if discrete_estimate is None:
+            X_ref, (_, conf) = self._refined_map(fstate), self._map(fstate)
+        else:
             X_ref, conf = discrete_estimate
         X_map = jnp.where(fresh, X_ref, nearest_twin(X_pred, X_ref, _TWIN_LENGTH, self.symmetries))
         X_reg, reg_sqrt_info = X_map, jnp.zeros((3, 3))
