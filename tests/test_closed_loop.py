@@ -12,8 +12,9 @@ import numpy as np
 import pytest
 
 from texterity_jax.cli import main
-from texterity_jax.closed_loop import Episode, PlantNoise, goal_reached
-from texterity_jax.estimator import Goal, goal_twin
+from texterity_jax.closed_loop import Episode, PlantNoise, estimate_at_goal, goal_reached, next_command
+from texterity_jax.estimator import Estimate, Goal, goal_twin
+from texterity_jax.friction import FrictionParams
 from texterity_jax.geometry import Floor, compose, relative
 from texterity_jax.goals import GOALS, PRIOR, Category, GoalConfig, run_goals, select
 from texterity_jax.objects import ObjectModel
@@ -84,6 +85,44 @@ def test_a_symmetric_objects_goal_is_reached_on_its_twin():
     # near the goal as given, the identity twin is kept
     o_near = np.asarray(compose(jnp.asarray(g), jnp.asarray(X_goal, jnp.float32)))
     np.testing.assert_allclose(np.asarray(goal_twin(goal, jnp.asarray(half), g, o_near).relative), X_goal, atol=1e-6)
+
+
+def test_the_controller_holds_once_the_estimate_is_at_the_goal():
+    """Within half the tolerances by the estimate the command is the gripper's own pose (pushing on would
+    slide the object past the goal); 1.2 mm off (over half of 2 mm) it moves again, by the clipped plan."""
+    floor = Floor()
+    X_goal = np.array([0.002, -0.02, 1.6], np.float32)
+    goal = Goal.create(relative=X_goal, relative_mask=(1.0, 1.0, 1.0))
+    g = jnp.array([0.01, 0.05, 0.1])
+    plan = jnp.tile(g + jnp.array([0.0, -0.003, 0.02]), (10, 1))
+
+    def estimate(X):
+        o = compose(g, jnp.asarray(X, jnp.float32))
+        zs = SolveStatus(*(jnp.zeros((), t) for t in (jnp.int32, jnp.int32, float, float, float, float)))
+        return Estimate(g, o, jnp.asarray(X), jnp.zeros(2), FrictionParams(1.0, 1.0), plan, jnp.asarray(X), zs, zs)
+
+    near, far = estimate(X_goal + [0.0, 0.0009, 0.01]), estimate(X_goal + [0.0, 0.0012, 0.0])
+    assert bool(estimate_at_goal(near, goal, floor, None)) and not bool(estimate_at_goal(far, goal, floor, None))
+    g_cmd = jnp.array([0.011, 0.051, 0.1])  # the commanded pose the arm holds, a little off the estimate
+    held = next_command(g_cmd, near, 1e-3, 0.035, estimate_at_goal(near, goal, floor, None))
+    np.testing.assert_array_equal(np.asarray(held), np.asarray(g_cmd))
+    moved = next_command(g_cmd, far, 1e-3, 0.035, estimate_at_goal(far, goal, floor, None))
+    step = np.asarray(relative(g_cmd, moved))
+    assert np.isclose(np.hypot(step[0], step[1]), 1e-3, rtol=1e-3)  # the 3 mm step clipped to 1 mm
+
+
+def test_a_relative_pose_goal_turns_about_the_pad_centre_and_slides():
+    """The object point at the pad centre at the start ends ``slide`` along the gripper's y axis, whatever
+    the mesh origin: the Allen key's origin is 29 mm from its grasp point."""
+    for gc in (gc for gc in GOALS if gc.category is Category.RELATIVE_POSE):
+        obj = ObjectModel.builtin(gc.object)
+        X0 = jnp.asarray(gc.start, jnp.float32)
+        X = gc.goal(obj, Floor()).relative
+        grasp_point = relative(X0, jnp.zeros(3))[:2]  # the pad centre in the object frame at the start
+        np.testing.assert_allclose(
+            np.asarray(compose(X, jnp.array([*grasp_point, 0.0]))[:2]), [0.0, gc.slide], atol=1e-6
+        )
+        np.testing.assert_allclose(float(X[2] - X0[2]), gc.turn, atol=1e-6)
 
 
 def test_goal_set_covers_the_four_categories_and_every_object():

@@ -252,7 +252,7 @@ def test_decode_property_brute_force(seed, scale, prior_sigma, height_sigma, con
 
 
 def test_config_is_traced():
-    model, _ = make_model(3, 2, 1, config=DiscreteConfig(jnp.float32(0.005), jnp.float32(0.003)))
+    model, _ = make_model(3, 2, 1, config=DiscreteConfig(jnp.float32(0.005), jnp.float32(0.003), jnp.float32(0.004)))
     evidence, gripper_poses = random_log(6, 4, seed=0)
     first = decode(model, evidence, gripper_poses)
     compiles = []
@@ -263,7 +263,7 @@ def test_config_is_traced():
 
     jax.monitoring.register_event_duration_secs_listener(listener)
     try:
-        wide = jdc.replace(model, config=DiscreteConfig(jnp.float32(0.05), jnp.float32(0.03)))
+        wide = jdc.replace(model, config=DiscreteConfig(jnp.float32(0.05), jnp.float32(0.03), jnp.float32(0.04)))
         second = decode(wide, evidence, gripper_poses)
         jax.jit(lambda x: x + 1)(1.0)  # one compilation, so the listener is known to work
     finally:

@@ -2,7 +2,8 @@
 
 The plant is ``friction.step`` with its own (true) parameters, which differ from the estimator's prior.
 Each step the plan's first step is commanded (``next_command``: relative to the estimated gripper pose,
-clipped to a per-step motion limit), the plant moves the object, the sensor renders the contact mask of
+clipped to a per-step motion limit; held still while the estimate is within half the success tolerances
+of the goal, ``estimate_at_goal``), the plant moves the object, the sensor renders the contact mask of
 the true relative pose (with pixel flips as noise), the single-shot model turns it into evidence, and the
 estimator absorbs the noisy gripper pose and the evidence. The whole episode is one ``lax.scan``: jit it,
 vmap it over episodes.
@@ -35,6 +36,11 @@ __all__ = [
     "run_episode",
     "run_batch",
     "perturbed_params",
+    "TOL_TRN",
+    "TOL_ROT",
+    "HOLD_FRACTION",
+    "goal_errors",
+    "estimate_at_goal",
     "goal_reached",
     "episode_summary",
 ]
@@ -81,8 +87,11 @@ def resting_start(obj: ObjectModel, floor: Floor, gripper_pose: jax.Array, X: ja
     return g0, o0, lowest_point(o0, obj.hull, floor)[1]
 
 
-def next_command(g: jax.Array, estimate: Estimate, max_trn: float, max_rot: float) -> jax.Array:
-    """The gripper pose to command next, ``(3,)`` in W.
+def next_command(
+    g: jax.Array, estimate: Estimate, max_trn: float, max_rot: float, hold: jax.Array | bool = False
+) -> jax.Array:
+    """The gripper pose to command next, ``(3,)`` in W; ``g`` itself while ``hold`` (e.g.
+    :func:`estimate_at_goal`: pushing on would slide the object on past the goal).
 
     The plan's first step is taken as a motion relative to the estimated current gripper pose
     (``log(g_est^-1 plan[0])``, in the gripper frame), clipped to the per-step limits (the whole twist
@@ -94,7 +103,51 @@ def next_command(g: jax.Array, estimate: Estimate, max_trn: float, max_rot: floa
     d = between(estimate.gripper, estimate.plan[0])
     scale = jnp.minimum(max_trn / (jnp.linalg.norm(d[:2]) + 1e-12), max_rot / (jnp.abs(d[2]) + 1e-12))
     scale = jnp.minimum(1.0, scale)
-    return to_xyt(to_se2(g) @ type(to_se2(g)).exp(d * scale))
+    return jnp.where(hold, g, to_xyt(to_se2(g) @ type(to_se2(g)).exp(d * scale)))
+
+
+TOL_TRN = 2e-3
+"""Success tolerance (m) on the relative position and the contact location."""
+TOL_ROT = float(np.deg2rad(3.0))
+"""Success tolerance (rad) on the relative and the world angle."""
+HOLD_FRACTION = 0.5
+"""The controller holds still once the *estimate* is within this fraction of the success tolerances."""
+
+
+def goal_errors(
+    gripper: jax.Array, obj: jax.Array, contact: jax.Array, goal: Goal, floor: Floor, symmetries: jax.Array | None
+) -> dict:
+    """Errors of a state (gripper and object poses ``(3,)`` and contact ``(2,)`` in W) against ``goal``, on
+    its active components (m, rad; 0 for the others): ``relative_trn`` (position offset ``[dx, dy]`` in
+    the goal pose's frame), ``relative_rot``, ``orientation`` (world angle), ``contact`` (along the floor).
+    With the object's ``(M, 3)`` ``symmetries`` the goal's twin nearest the state counts
+    (``estimator.goal_twin``)."""
+    if symmetries is not None:
+        goal = goal_twin(goal, jnp.asarray(symmetries, jnp.float32), gripper, obj)
+    d = relative(goal.relative, relative(gripper, obj))  # the relative pose in the goal's frame
+    return {
+        "relative_trn": jnp.linalg.norm(d[:2] * goal.relative_mask[:2]),
+        "relative_rot": jnp.abs(d[2]) * goal.relative_mask[2],
+        "orientation": jnp.abs(wrap_angle(obj[2] - goal.orientation)) * goal.use_orientation,
+        "contact": jnp.abs(floor.tangent() @ (contact - goal.contact)) * goal.use_contact,
+    }
+
+
+def _within(errors: dict, tol_trn, tol_rot) -> jax.Array:
+    return (
+        (errors["relative_trn"] <= tol_trn)
+        & (errors["relative_rot"] <= tol_rot)
+        & (errors["orientation"] <= tol_rot)
+        & (errors["contact"] <= tol_trn)
+    )
+
+
+def estimate_at_goal(
+    estimate: Estimate, goal: Goal, floor: Floor, symmetries: jax.Array | None, fraction: float = HOLD_FRACTION
+) -> jax.Array:
+    """Whether the estimated state is within ``fraction`` of the success tolerances of ``goal`` (bool)."""
+    errors = goal_errors(estimate.gripper, estimate.object, estimate.contact, goal, floor, symmetries)
+    return _within(errors, fraction * TOL_TRN, fraction * TOL_ROT)
 
 
 def run_episode(
@@ -142,7 +195,7 @@ def run_episode(
             est.status,
             est.plan_status,
         )
-        g_cmd = next_command(g, est, max_trn, max_rot)
+        g_cmd = next_command(g, est, max_trn, max_rot, estimate_at_goal(est, goal, floor, ctrl.symmetries))
         res = plant_step(g, o, c, g_cmd, plant, obj.hull, floor)
         return (g_cmd, res.o_next, res.c_next, est_state), out
 
@@ -154,25 +207,15 @@ def goal_reached(
     ep: Episode,
     goal: Goal,
     floor: Floor,
-    tol_trn: float = 2e-3,
-    tol_rot: float = float(np.deg2rad(3.0)),
+    tol_trn: float = TOL_TRN,
+    tol_rot: float = TOL_ROT,
     symmetries: jax.Array | None = None,
 ) -> dict:
-    """Success test on the final true state: relative pose within 2 mm / 3 deg of the goal (on the goal's
-    active components: position offset ``[dx, dy]`` in the goal pose's frame, angle offset), world angle
-    within 3 deg and contact within 2 mm along the floor where the goal has them. With the object's
-    ``(M, 3)`` ``symmetries`` the goal's twin nearest the final state counts (``estimator.goal_twin``).
+    """Success test on the final true state: relative pose within 2 mm / 3 deg of the goal, world angle
+    within 3 deg and contact within 2 mm along the floor where the goal has them (:func:`goal_errors`).
     Returns the flag and the errors (m, rad; 0 for components the goal does not have)."""
-    if symmetries is not None:
-        goal = goal_twin(goal, jnp.asarray(symmetries, jnp.float32), ep.gripper[-1], ep.object[-1])
-    X = relative(ep.gripper[-1], ep.object[-1])
-    d = relative(goal.relative, X)  # the final relative pose in the goal's frame
-    trn = jnp.linalg.norm(d[:2] * goal.relative_mask[:2])
-    rot = jnp.abs(d[2]) * goal.relative_mask[2]
-    ori = jnp.abs(wrap_angle(ep.object[-1, 2] - goal.orientation)) * goal.use_orientation
-    con = jnp.abs(floor.tangent() @ (ep.contact[-1] - goal.contact)) * goal.use_contact
-    ok = (trn <= tol_trn) & (rot <= tol_rot) & (ori <= tol_rot) & (con <= tol_trn)
-    return {"success": ok, "relative_trn": trn, "relative_rot": rot, "orientation": ori, "contact": con}
+    errors = goal_errors(ep.gripper[-1], ep.object[-1], ep.contact[-1], goal, floor, symmetries)
+    return {"success": _within(errors, tol_trn, tol_rot), **errors}
 
 
 def episode_summary(ep: Episode, goal: Goal, obj: ObjectModel, floor: Floor) -> dict:

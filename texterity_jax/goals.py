@@ -65,7 +65,9 @@ class GoalConfig(NamedTuple):
     turn: float
     """goal change of the relative angle (rad)."""
     slide: float = 0.0
-    """goal change of the relative position along the gripper's y axis (``RELATIVE_POSE`` only; m)."""
+    """goal change of the relative position along the gripper's y axis (``RELATIVE_POSE`` only; m). The
+    relative pose goal is the start turned by ``turn`` about the pad centre (the gripper origin, where the
+    grasp turns the object), then moved by ``slide``."""
     pivot: float = 0.0
     """goal change of the object's angle in W (``WORLD_ORIENTATION`` only; rad)."""
     shift: float = 0.0
@@ -96,7 +98,11 @@ class GoalConfig(NamedTuple):
         X = X0 + jnp.array([0.0, self.slide, self.turn], jnp.float32)
         X = X.at[2].set(wrap_angle(X[2]))
         if self.category is Category.RELATIVE_POSE:
-            return Goal.create(relative=X, relative_mask=(1.0, 1.0, 1.0))
+            # turned about the pad centre (the gripper origin), where the grasp turns the object, then slid:
+            # independent of where the object's mesh happens to put its origin
+            c, s = np.cos(self.turn), np.sin(self.turn)
+            xy = jnp.array([[c, -s], [s, c]], jnp.float32) @ X0[:2] + jnp.array([0.0, self.slide], jnp.float32)
+            return Goal.create(relative=X.at[:2].set(xy), relative_mask=(1.0, 1.0, 1.0))
         if self.category is Category.WORLD_ORIENTATION:
             return Goal.create(relative=X, relative_mask=(0.0, 0.0, 1.0), orientation=wrap_angle(o0[2] + self.pivot))
         if self.category is Category.SLIDING_CONTACT:

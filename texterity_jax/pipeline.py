@@ -24,6 +24,7 @@ from texterity_jax.objects import ObjectModel
 from texterity_jax.sharding import Devices, replicate, shard_batch, unpad
 from texterity_jax.single_shot import SingleShotModel, calibrate_temperature, log_likelihood, simulate_observations
 from texterity_jax.solver import Status
+from texterity_jax.tactile import mode_check
 from texterity_jax.tactile.reconstruct import reconstruct_mask
 from texterity_jax.tactile.registration import Imprint
 from texterity_jax.tactile.sensor import SensorModel
@@ -33,6 +34,7 @@ __all__ = [
     "prepare",
     "log_masks",
     "DiscreteEstimate",
+    "checked_evidence",
     "estimate_discrete",
     "ContinuousEstimate",
     "estimate_continuous",
@@ -95,6 +97,28 @@ def pad_logs(arrays: list[np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
     return out, valid
 
 
+def checked_evidence(
+    prep: Prepared,
+    logs: list[Log],
+    masks: list[np.ndarray],
+    evidence: list[np.ndarray],
+    modes: int = mode_check.MODES,
+    bonus: float = mode_check.BONUS,
+    max_rms: float = 3e-4,
+) -> list[np.ndarray]:
+    """Each log's ``(T, S)`` single-shot evidence with its strongest hypotheses checked by registration
+    to the ``(T, rows, cols)`` masks (``tactile.mode_check``; ``modes=0``: unchanged), frame by frame."""
+    if modes == 0:
+        return evidence
+    imprint = Imprint.create(prep.obj, prep.sensor)
+    one = lambda e, m, g: mode_check.check_modes(prep.discrete, imprint, e, m, g, modes, bonus, max_rms)  # noqa: E731
+    check = jax.jit(jax.vmap(lambda e, m, g: one(e, m, g).evidence))
+    return [
+        np.asarray(check(jnp.asarray(e), jnp.asarray(m), jnp.asarray(log.gripper_poses, jnp.float32)))
+        for log, m, e in zip(logs, masks, evidence, strict=True)
+    ]
+
+
 class DiscreteEstimate(NamedTuple):
     """Per-log result of the discrete stage (relative poses ``X = g^-1 o`` in the gripper frame).
 
@@ -117,6 +141,7 @@ def estimate_discrete(
     backend: Literal["native", "pgmax"] = "native",
     masks=None,
     devices: Devices = None,
+    check_modes: int = mode_check.MODES,
 ) -> list[DiscreteEstimate]:
     """Single-shot and discrete MAP estimates of several logs at once.
 
@@ -128,15 +153,19 @@ def estimate_discrete(
         masks: optional precomputed ``log_masks`` per log.
         devices: the native decode's batch of logs is split over these (``sharding.Devices``; default every
             local device), padded to a multiple of their number.
+        check_modes: the decode takes the evidence with this many hypotheses per frame checked by
+            registration (:func:`checked_evidence`); 0: the single-shot evidence as it is. The single-shot
+            estimate is always the raw evidence's best cell.
     """
     if backend not in ("native", "pgmax"):
         raise ValueError(f"backend: expected 'native' or 'pgmax', got {backend!r}")
     if not logs:
         raise ValueError("estimate_discrete: no logs given")
     masks = [log_masks(log) for log in logs] if masks is None else masks
-    evidence = [np.asarray(log_likelihood(prep.single_shot, jnp.asarray(m))) for m in masks]
+    raw = [np.asarray(log_likelihood(prep.single_shot, jnp.asarray(m))) for m in masks]
     poses = np.asarray(prep.grid.poses)
     t0 = time.perf_counter()
+    evidence = checked_evidence(prep, logs, masks, raw, check_modes)
     if backend == "native":
         ev, valid = pad_logs(evidence)
         gp, _ = pad_logs([np.asarray(log.gripper_poses, np.float32) for log in logs])
@@ -161,7 +190,7 @@ def estimate_discrete(
             results.append((np.asarray(r.path), np.asarray(r.confidence), float(r.score), time.perf_counter() - t1))
     return [
         DiscreteEstimate(poses[np.argmax(e, axis=1)], poses[path], path, conf, score, sec)
-        for e, (path, conf, score, sec) in zip(evidence, results, strict=True)
+        for e, (path, conf, score, sec) in zip(raw, results, strict=True)
     ]
 
 
@@ -205,8 +234,9 @@ def estimate_continuous(
         config: optional ``EstimatorConfig``.
         devices: the batch of logs is split over these (``sharding.Devices``; default every local device),
             padded to a multiple of their number.
-        smoothed: the tactile factors take the whole log's Viterbi path (``discrete.decode_batch``), as an
-            offline smoother may; ``False``: the discrete filter's MAP of each step, as online.
+        smoothed: the tactile factors take the whole log's Viterbi path (``discrete.decode_batch``, on the
+            evidence checked by registration as ``config.check_modes`` says: :func:`checked_evidence`), as
+            an offline smoother may; ``False``: the discrete filter's MAP of each step, as online.
     """
     if not logs:
         raise ValueError("estimate_continuous: no logs given")
@@ -221,10 +251,15 @@ def estimate_continuous(
         symmetries=prep.obj.symmetries,
         imprint=Imprint.create(prep.obj, prep.sensor),
     )
+    t0 = time.perf_counter()
+    if smoothed:  # the steps take the decode's path, so the decode's evidence is checked here, once
+        cfg = ctrl.config
+        evidence = checked_evidence(
+            prep, logs, masks, evidence, cfg.check_modes, cfg.check_bonus, cfg.registration_max_rms
+        )
     ev, valid = pad_logs(evidence)
     gp, _ = pad_logs([np.asarray(log.gripper_poses, np.float32) for log in logs])
     mk, _ = pad_logs([np.asarray(m, bool) for m in masks])
-    t0 = time.perf_counter()
     (gp, ev, mk, valid), n_logs = shard_batch((gp, ev, mk, valid), devices)
     ctrl, goal = replicate((ctrl, Goal.create()), devices)
     path = decode_batch(ctrl.discrete, ev, gp, valid) if smoothed else None

@@ -247,8 +247,10 @@ class DiscreteModel:
             angle_index=jnp.asarray(angle_index.reshape(-1), dtype=jnp.int32),
             rotated_hulls=jnp.asarray(rotated, dtype=jnp.float32),
             lattice=lattice,
-            floor=Floor() if floor is None else floor,
-            config=DiscreteConfig() if config is None else config,
+            # as device arrays: a Python float leaf is copied to the device at every call of a jitted step
+            # (on a GPU that copy cost more than the step's work)
+            floor=_on_device(Floor() if floor is None else floor),
+            config=_on_device(DiscreteConfig() if config is None else config),
         )
 
     @staticmethod
@@ -261,6 +263,11 @@ class DiscreteModel:
     ) -> DiscreteModel:
         """:meth:`create` from a pose grid (``.poses``, ``.neighbors``) and an object (``.hull``)."""
         return DiscreteModel.create(grid.poses, grid.neighbors, obj.hull, floor, config, dense_stencil)
+
+
+def _on_device(tree):
+    """A pytree of numbers with every leaf a float32 device array."""
+    return jax.tree.map(lambda a: jnp.asarray(a, jnp.float32), tree)
 
 
 def _pad_rows(table: np.ndarray, name: str, what: str) -> np.ndarray:

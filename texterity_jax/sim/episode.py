@@ -11,7 +11,8 @@ as the plant instead of the estimator's own friction model. Each control step ``
 3. the estimator absorbs the noisy gripper pose and the evidence and re-plans
    (``EstimatorController.step``);
 4. its first planned step, relative to the estimated gripper pose and clipped to the per-step motion
-   limits (``closed_loop.next_command``), is commanded, and MJX advances ``SceneParams.substeps``
+   limits (``closed_loop.next_command``; held while the estimate is at the goal,
+   ``closed_loop.estimate_at_goal``), is commanded, and MJX advances ``SceneParams.substeps``
    physics steps toward it (:func:`texterity_jax.sim.rollout.control_step`).
 
 Before step 0 the gripper holds still for one control step so the object, placed resting on the floor
@@ -43,7 +44,7 @@ import jax.numpy as jnp
 import numpy as np
 from mujoco import mjx
 
-from texterity_jax.closed_loop import PlantNoise, next_command, resting_start
+from texterity_jax.closed_loop import PlantNoise, estimate_at_goal, next_command, resting_start
 from texterity_jax.estimator import EstimatorController, Goal
 from texterity_jax.geometry import Floor, compose, lowest_point, relative, transform_points, wrap_angle
 from texterity_jax.metrics import nearest_twin
@@ -194,7 +195,7 @@ def _sense_and_plan(
     evidence = log_likelihood(single_shot, mask)
     g_meas = g_true + jax.random.normal(k_g, (3,)) * p.gripper_noise
     s, est = ctrl.step(s, g_meas, evidence, goal, mask=mask)
-    g_cmd = next_command(g_true, est, max_trn, max_rot)
+    g_cmd = next_command(g_true, est, max_trn, max_rot, estimate_at_goal(est, goal, ctrl.floor, ctrl.symmetries))
     record = (
         g_true,
         o_true,

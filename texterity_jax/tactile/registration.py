@@ -126,6 +126,7 @@ def register(
     cauchy_scale: float = 5e-4,
     min_rim: int = 12,
     prior_sigma: tuple[float, float, float] = (2.5e-3, 2.5e-3, 0.09),
+    coarse_scale: float | None = 2e-3,
 ) -> Registration:
     """Register an observed ``(rows, cols)`` contact mask to the imprint, from the relative pose ``X0``.
 
@@ -138,10 +139,17 @@ def register(
         min_rim: fewer rim pixels than this leave the result flagged not converged.
         prior_sigma: ``(3,)`` Gaussian prior (m, m, rad) around ``X0`` (half a grid cell): directions the rim
             does not fix (a strip whose ends the pad cuts off) stay at ``X0``.
+        coarse_scale: when given, a first pass of ``iterations`` steps with this Cauchy scale (m) and twice
+            ``prior_sigma`` brings a start up to a grid cell off into the basin of the final pass: from
+            random starts within half a cell of the true pose of the Allen key's L-shaped imprint, 0.5 mm
+            alone reached it from 40 % of them, a 2 mm pass first from 78-97 %. ``None``: one pass.
 
     Returns:
         :class:`Registration`; with no rim pixel at all ``X`` is ``X0``. Works under jit and vmap.
     """
+    if coarse_scale is not None:
+        wide = tuple(2.0 * p for p in prior_sigma)
+        X0 = register(imprint, mask, X0, iterations, coarse_scale, min_rim, wide, None).X
     weight, side = _rim(mask)
     target = side * imprint.half_pixel
     pixels = imprint.pixels

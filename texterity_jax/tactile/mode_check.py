@@ -1,0 +1,112 @@
+"""Check the single-shot evidence's strongest hypotheses against the mask by registration.
+
+The single-shot likelihood compares the mask with imprints rendered at the grid cells, 5 mm / 10 deg
+apart. An imprint that changes quickly with the pose (the Allen key's L-shaped bend) can then score
+lower at the cell nearest the true pose than at a look-alike half a turn away: the look-alike's cell
+happens to line up, the true one is half a cell off. Every frame repeats the error, so the discrete
+filter, which takes frames as independent, grows ever surer of the look-alike.
+
+Registration (``tactile.registration``) settles it: started near the true pose it fits the mask's rim to
+a fraction of a pixel, while no pose near a look-alike does. :func:`check_modes` takes the ``modes``
+strongest distinct hypotheses of one frame (of the evidence with the floor-contact term of the measured
+gripper pose, ``discrete.model.with_contact``, which rules out poses far off the floor), registers the
+mask from each, and adds ``bonus`` (log-likelihood) to the cells near every hypothesis whose rim fits
+within ``max_rms``. When none fits (a smudged frame, a pose between basins) the evidence is unchanged:
+only a good fit has the authority to re-rank. Symmetric twins fit alike and keep their tie.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+from texterity_jax.discrete.model import DiscreteModel, with_contact
+from texterity_jax.geometry import wrap_angle
+from texterity_jax.tactile.registration import Imprint, register
+
+__all__ = ["MODES", "BONUS", "ModeCheck", "check_modes"]
+
+MODES = 10
+"""Default number of hypotheses registered per frame. At the Allen key's look-alike start grasp the
+hypothesis that registers to the true pose was the 8th strongest (the nearer cells' starts missed the
+basin); 10 registrations cost about a quarter of the frame's single-shot likelihood on a CPU."""
+BONUS = 10.0
+"""Default log-likelihood bonus of a fitting hypothesis: above the 7.7 by which the look-alike outscored
+the true cell per frame, far below the evidence's spread over the grid."""
+
+_CELL = (5e-3, 5e-3, 0.1745)
+"""The scale (m, m, rad) of one grid cell: hypotheses closer than 1.5 cells on every axis are one mode,
+and the bonus falls off with the distance in cells from the registered pose."""
+
+
+class ModeCheck(NamedTuple):
+    """Result of :func:`check_modes`.
+
+    evidence: ``(S,)`` the evidence with the bonus added. X: ``(modes, 3)`` registered relative pose of each
+    hypothesis (gripper frame). rms: ``(modes,)`` rim residual (m) of each. good: ``(modes,)`` bool, the rim
+    fits within ``max_rms``. cells: ``(modes,)`` int32 cell each hypothesis started from.
+    """
+
+    evidence: jax.Array
+    X: jax.Array
+    rms: jax.Array
+    good: jax.Array
+    cells: jax.Array
+
+
+def _distinct_modes(model: DiscreteModel, score: jax.Array, modes: int) -> jax.Array:
+    """``(modes,)`` cells of the ``modes`` best ``score`` values, each at least 1.5 cells from the others on
+    some axis (greedy). Not only local maxima: at the Allen key's look-alike grasp the cell whose start
+    registered to the true pose was the shoulder of a peak whose own start missed the basin."""
+    poses = model.poses
+    cell = jnp.asarray(_CELL, poses.dtype)
+
+    def pick(left, _):
+        best = jnp.argmax(left)
+        d = jnp.abs(jnp.concatenate([poses[:, :2] - poses[best, :2], wrap_angle(poses[:, 2:] - poses[best, 2])], 1))
+        near = jnp.all(d < 1.5 * cell, axis=1)
+        return jnp.where(near, -jnp.inf, left), best
+
+    _, cells = jax.lax.scan(pick, score, None, length=modes)
+    return cells.astype(jnp.int32)
+
+
+def check_modes(
+    model: DiscreteModel,
+    imprint: Imprint,
+    evidence: jax.Array,
+    mask: jax.Array,
+    gripper_pose: jax.Array,
+    modes: int = MODES,
+    bonus: float | jax.Array = BONUS,
+    max_rms: float | jax.Array = 3e-4,
+) -> ModeCheck:
+    """Re-rank one frame's evidence by registering its strongest hypotheses to the mask.
+
+    Args:
+        model: the discrete model (its cells and floor).
+        imprint: the object's imprint on the sensor.
+        evidence: ``(S,)`` single-shot log-likelihood of the frame over the cells.
+        mask: ``(rows, cols)`` the frame's contact mask.
+        gripper_pose: ``(3,)`` measured gripper pose in W (for the floor-contact term that picks the
+            hypotheses; the returned evidence does not include it).
+        modes: static number of hypotheses registered.
+        bonus: log-likelihood added at the registered pose of each hypothesis that fits, falling off as
+            ``exp(-d^2 / 2)`` with the distance ``d`` in cells.
+        max_rms: a hypothesis fits when its rim residual is at most this (m).
+
+    Returns:
+        :class:`ModeCheck`. Works under jit and vmap.
+    """
+    cells = _distinct_modes(model, with_contact(model, evidence, gripper_pose), modes)
+    regs = jax.vmap(lambda X: register(imprint, mask, X))(model.poses[cells])
+    good = (regs.rms <= max_rms) & regs.converged
+    poses = model.poses
+    d = jnp.concatenate(
+        [poses[None, :, :2] - regs.X[:, None, :2], wrap_angle(poses[None, :, 2:] - regs.X[:, None, 2:])], axis=-1
+    ) / jnp.asarray(_CELL, poses.dtype)
+    near = jnp.exp(-0.5 * jnp.sum(d * d, axis=-1))
+    boost = jnp.max(jnp.where(good[:, None], near, 0.0), axis=0)
+    return ModeCheck(evidence + bonus * boost.astype(evidence.dtype), regs.X, regs.rms, good, cells)
