@@ -1,10 +1,10 @@
 """The estimator's estimation windows solved by our LM against GTSAM's LM on the same factor graph.
 
-The windows are the estimator's own (``EstimatorController.problems``, the estimation one, with ``future=0``:
-past steps only) with the paper's estimation factors F_gp, F_tac (Cauchy-robust, sigma scaled by the MAP
-confidence), F_cp, F_vp, F_fric, F_oc, F_cc and the estimator's default sigmas, on friction-model trajectories
-with proprioception and tactile-MAP noise. GTSAM gets them through ``texterity_jax.gtsam_bridge``: every
-factor instance a ``gtsam.CustomFactor`` whose error and Jacobians come from the same JAX residual function
+The windows are the estimator's own (``EstimatorController._problem`` with ``future=0``: past steps only)
+with the paper's estimation factors F_gp, F_tac (Cauchy-robust, sigma scaled by the MAP confidence),
+F_cp, F_vp, F_fric, F_oc, F_cc and the estimator's default sigmas, on friction-model trajectories with
+proprioception and tactile-MAP noise. GTSAM gets them through ``texterity_jax.gtsam_bridge``: every factor
+instance a ``gtsam.CustomFactor`` whose error and Jacobians come from the same JAX residual function
 (``jax.jacfwd``), the friction factor included; ``g`` and ``o`` are ``Pose2``, ``c`` and ``V`` vectors.
 
 Tangent conventions (checked in the first test): GTSAM's ``Pose2.retract(v)`` in this wheel is ``x *
@@ -106,11 +106,11 @@ def test_gtsam_pose2_chart_and_custom_factor_jacobians_match_the_solver():
         window = _windows(1)[0]
         ctrl = _controller(STEPS)
         state = measured_state(ctrl, window["g"], window["X"], window["w"])
-        problem = ctrl.problems(state, Goal.create())[0]
+        problem = ctrl._problem(state, Goal.create(), state.prior)
         keys = keys_for(state.values)
         (slots, factor), *_ = [(sl, f) for sl, f in custom_factors(problem, state.values, keys) if len(sl) == 6]
         assert [name for name, _ in slots] == ["g", "o", "c", "g", "o", "v"]  # F_fric of step 0 -> 1
-        (sigma,) = [fg.sigma[0] for fg in problem.factors if fg.residual is factors.friction and fg.num_factors]
+        (sigma,) = [fg.sigma[0] for fg in problem.factors if fg.residual is factors.friction]
         values = to_gtsam_values(state.values, keys, slots)
         jac, _ = factor.linearize(values).jacobian()  # whitened, columns in the order of the slots
         eps, col = 1e-7, 0
@@ -163,7 +163,7 @@ def test_estimation_windows_match_gtsam_levenberg_marquardt():
         ctrl = _controller(STEPS)
         for b, window in enumerate(windows):
             state = measured_state(ctrl, window["g"], window["X"], window["w"])
-            problem = ctrl.problems(state, Goal.create())[0]
+            problem = ctrl._problem(state, Goal.create(), state.prior)
             active = {fg.residual: float(np.sum(fg.active)) for fg in problem.factors}
             assert all(active.get(f, 0.0) > 0 for f in ESTIMATION_FACTORS)
 
@@ -211,7 +211,7 @@ def test_estimation_windows_match_gtsam_levenberg_marquardt():
     for window, r, ref in zip(windows, rows, refs, strict=True):
         if r["smooth"]:
             state = measured_state(ctrl, window["g"], window["X"], window["w"])
-            values, status = solve(ctrl.problems(state, Goal.create())[0], state.values, FLOAT32)
+            values, status = solve(ctrl._problem(state, Goal.create(), state.prior), state.values, FLOAT32)
             assert values["o"].dtype == jnp.float32 and int(status.status) == Status.CONVERGED
             r["float32"] = max(*pose_gaps(values["g"], ref["g"]), *pose_gaps(values["o"], ref["o"]))
     print("float32 against GTSAM, smooth windows: largest difference", max(r.get("float32", 0.0) for r in rows))

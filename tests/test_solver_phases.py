@@ -71,7 +71,7 @@ def test_two_phase_solve_conditions_the_second_problem_on_the_first():
     second, _ = _chain(n, goal_weight=1.0)
     free = np.zeros(2 * n, bool)
     free[-4:] = True  # the last two states move in the second phase
-    values, status, then_status, lin = solve_two_phase(first, second, init, (("x", n - 2), ("x", n - 1)), CONFIG)
+    values, status, then_status, lin = solve_two_phase(first, second, init, jnp.asarray(free), CONFIG)
     v1, s1 = solve(first, init, CONFIG)
     assert int(status.status) == int(s1.status) == 0 and int(then_status.status) == 0
     np.testing.assert_allclose(values["x"][:3], v1["x"][:3], atol=1e-6)  # frozen at the first solution
@@ -81,18 +81,3 @@ def test_two_phase_solve_conditions_the_second_problem_on_the_first():
     assert np.abs(np.asarray(g)[free]).max() < 1e-2 * np.abs(np.asarray(linearize(second, v1)[1])[free]).max()
     np.testing.assert_allclose(lin.h, linearize(first, v1)[2], rtol=1e-4, atol=1e-4)
     assert int(then_status.iterations) >= 1 and float(then_status.final_cost) <= float(then_status.initial_cost)
-
-
-def test_free_slots_solve_the_conditional_problem():
-    """Only the ``free`` slots move, and they reach the second problem's optimum over them: the second
-    phase of :func:`solve_two_phase` from the same start."""
-    n = 5
-    first, init = _chain(n, goal_weight=0.0)
-    second, _ = _chain(n, goal_weight=1.0)
-    v1, _ = solve(first, init, CONFIG)
-    free = (("x", n - 2), ("x", n - 1))
-    values, status, _ = solve_and_linearize(second, v1, CONFIG, free=free)
-    assert int(status.status) == 0
-    np.testing.assert_array_equal(np.asarray(values["x"][:3]), np.asarray(v1["x"][:3]))
-    two_phase, *_ = solve_two_phase(first, second, init, free, CONFIG)
-    np.testing.assert_allclose(values["x"], two_phase["x"], atol=1e-5)

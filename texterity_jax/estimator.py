@@ -18,11 +18,9 @@ every consecutive pair carries F_fric, F_cc and every slot F_oc; future pairs ca
 F_cm hinge; the last slot carries the switchable goals F_goal,go / F_goal,o / F_goal,c.
 
 Each step solves the window in two phases of one LM loop (``solver.solve_two_phase``): first with the goal
-factors off, which gives the estimate (the past slots and ``v``, unbiased by the goal), then the factors
-that touch the future slots with the goals on, over the future slots alone, which gives the plan
-conditioned on that estimate (``EstimatorController.problems``; the second phase linearises only its own
-factors and solves a system of the future slots only). (One joint solve lets a goal that the plan cannot
-reach within the horizon pull the estimate toward the goal.)
+factors off, which gives the estimate (the past slots and ``v``, unbiased by the goal), then with them on and
+only the future slots free, which gives the plan conditioned on that estimate. (One joint solve lets a
+goal that the plan cannot reach within the horizon pull the estimate toward the goal.)
 
 References: TEXterity Sec. III-C; Kim et al., "Simultaneous tactile estimation and control of extrinsic
 contact" (2023) for F_cc, F_oc, F_gp, F_motion.
@@ -30,7 +28,6 @@ contact" (2023) for F_cc, F_oc, F_gp, F_motion.
 
 from __future__ import annotations
 
-import dataclasses
 from typing import NamedTuple
 
 import jax
@@ -323,57 +320,23 @@ class EstimatorController:
         return Floor(height=self.floor_params[0], normal_angle=self.floor_params[1])
 
     # ------------------------------------------------------------------ problem
-    def problems(self, s: EstimatorState, goal: Goal) -> tuple[Problem, Problem]:
-        """The window's two problems at state ``s``, of one structure (the same factor groups, switched on
-        and off by ``active``):
-
-        - estimation: every factor but the goals (F_gp, F_tac, F_cp, F_vp, the start-up ties and the
-          marginal prior on the past slots; F_fric, F_oc, F_cc over the whole window; F_motion and F_cm on
-          the future slots), solved over every slot: the goal cannot bias the estimate;
-        - plan: the factors that touch a future slot (F_fric and F_cc from the current slot on, F_oc,
-          F_motion, F_cm) and the goals, solved over the future slots only, conditioned on the estimate.
-          The past slots' factors are off: with those slots frozen they are constants.
-        """
+    def _problem(self, s: EstimatorState, goal: Goal, prior: DensePrior) -> Problem:
         cfg = self.config
         P, F = cfg.past, cfg.future
         N = P + F
         f32 = jnp.float32
-        past, future = jnp.arange(P), jnp.arange(P, N)
+        past = jnp.arange(P)
+        pairs = jnp.arange(1, N)
         filled = s.filled.astype(f32)
-        ahead = jnp.concatenate([filled[-1:], jnp.ones(F, f32)])  # slots P-1 .. N-1
+        filled_all = jnp.concatenate([filled, jnp.ones(F, f32)])
+        hull_p = jnp.broadcast_to(self.hull, (N - 1, *self.hull.shape))
+        floor_p = jnp.broadcast_to(self.floor_params, (N - 1, 2))
         tac_sigma = cfg.sigma_tac / jnp.sqrt(jnp.maximum(s.map_weight, 1e-3))[:, None]
         registered = jnp.any(s.reg_sqrt_info != 0, axis=(1, 2)).astype(f32)
         goal_sigma = jnp.where(goal.relative_mask > 0, cfg.sigma_goal_relative, _OFF)
         last = jnp.array([N - 1])
         first = jnp.maximum(s.first_slot, 0)[None]
-
-        def friction(pairs, sigma, active):
-            m = pairs.shape[0]
-            return FactorGroup.create(
-                factors.friction,
-                [("g", pairs - 1), ("o", pairs - 1), ("c", pairs - 1), ("g", pairs), ("o", pairs), ("v", pairs * 0)],
-                (jnp.broadcast_to(self.hull, (m, *self.hull.shape)), jnp.broadcast_to(self.floor_params, (m, 2))),
-                sigma,
-                active=active,
-            )
-
-        def contact_on_object(slots, active):
-            m = slots.shape[0]
-            data = (jnp.broadcast_to(self.hull, (m, *self.hull.shape)), jnp.broadcast_to(self.floor_params, (m, 2)))
-            return FactorGroup.create(
-                factors.contact_on_object, [("o", slots), ("c", slots)], data, jnp.full(2, cfg.sigma_oc), active=active
-            )
-
-        def contact_continuity(pairs, active):
-            return FactorGroup.create(
-                factors.contact_continuity,
-                [("c", pairs - 1), ("c", pairs)],
-                (jnp.broadcast_to(self.floor_params, (pairs.shape[0], 2)),),
-                jnp.atleast_1d(cfg.sigma_cc),
-                active=active,
-            )
-
-        estimation = (
+        groups = (
             FactorGroup.create(factors.gripper_prior, [("g", past)], (s.g_measured,), cfg.sigma_gp, active=filled),
             FactorGroup.create(
                 factors.tactile,
@@ -401,9 +364,34 @@ class EstimatorController:
                 active=(s.first_slot >= 0).astype(f32)[None],
             ),
             FactorGroup.create(factors.physics_prior, [("v", jnp.array([0]))], (self.v_prior[None],), cfg.sigma_vp),
-            friction(past[1:], cfg.sigma_fric, filled[:-1] * filled[1:]),
-            contact_on_object(past, filled),
-            contact_continuity(past[1:], filled[:-1] * filled[1:]),
+            FactorGroup.create(
+                factors.friction,
+                [
+                    ("g", pairs - 1),
+                    ("o", pairs - 1),
+                    ("c", pairs - 1),
+                    ("g", pairs),
+                    ("o", pairs),
+                    ("v", jnp.zeros(N - 1, jnp.int32)),
+                ],
+                (hull_p, floor_p),
+                jnp.where((pairs < P)[:, None], cfg.sigma_fric, cfg.sigma_fric_plan),
+                active=filled_all[:-1] * filled_all[1:],
+            ),
+            FactorGroup.create(
+                factors.contact_on_object,
+                [("o", jnp.arange(N)), ("c", jnp.arange(N))],
+                (jnp.broadcast_to(self.hull, (N, *self.hull.shape)), jnp.broadcast_to(self.floor_params, (N, 2))),
+                jnp.full(2, cfg.sigma_oc),
+                active=filled_all,
+            ),
+            FactorGroup.create(
+                factors.contact_continuity,
+                [("c", pairs - 1), ("c", pairs)],
+                (floor_p,),
+                jnp.atleast_1d(cfg.sigma_cc),
+                active=filled_all[:-1] * filled_all[1:],
+            ),
             FactorGroup.create(
                 tie,
                 [
@@ -418,16 +406,12 @@ class EstimatorController:
                 jnp.full(8, cfg.sigma_tie),
                 active=1.0 - filled[:-1],
             ),
-            s.prior.factor(),
-        )
-        plan = (
-            friction(future, cfg.sigma_fric_plan, ahead[:-1]),
-            contact_on_object(future, ahead[1:]),
-            contact_continuity(future, ahead[:-1]),
-            FactorGroup.create(factors.motion, [("g", future - 1), ("g", future)], (), cfg.sigma_motion),
+            FactorGroup.create(
+                factors.motion, [("g", jnp.arange(P - 1, N - 1)), ("g", jnp.arange(P, N))], (), cfg.sigma_motion
+            ),
             FactorGroup.create(
                 factors.contact_maintenance,
-                [("g", future - 1), ("c", future - 1), ("g", future)],
+                [("g", jnp.arange(P - 1, N - 1)), ("c", jnp.arange(P - 1, N - 1)), ("g", jnp.arange(P, N))],
                 (jnp.full((F, 1), cfg.cm_epsilon, f32), jnp.broadcast_to(self.floor_params, (F, 2))),
                 jnp.atleast_1d(cfg.sigma_cm),
             ),
@@ -452,10 +436,9 @@ class EstimatorController:
                 jnp.atleast_1d(cfg.sigma_goal_contact),
                 active=goal.use_contact[None],
             ),
+            prior.factor(),
         )
-        off = lambda groups: tuple(dataclasses.replace(fg, active=jnp.zeros_like(fg.active)) for fg in groups)  # noqa: E731
-        goals = len(plan) - 3
-        return Problem(estimation + plan[:goals] + off(plan[goals:])), Problem(off(estimation) + plan)
+        return Problem(groups)
 
     # ------------------------------------------------------------------ online
     def _map(self, fstate: FilterState) -> tuple[jax.Array, jax.Array]:
@@ -522,24 +505,26 @@ class EstimatorController:
         return self.step(self.empty_state(), gripper_pose, evidence, goal, plan, mask)
 
     def _solve(self, s: EstimatorState, goal: Goal, plan: bool) -> tuple[EstimatorState, Estimate]:
-        """Estimate, then plan (``solver.solve_two_phase``, one loop): the estimation problem (the
-        estimate, its status and the linearisation for the next marginalisation), then the plan problem
-        over the future slots, conditioned on that estimate (:meth:`problems`). Solving both at once would
-        let a goal the plan cannot reach pull the estimate toward it. ``plan=False`` skips the second
-        phase (pure estimation: the plan is then the goal-free future and ``plan_status`` the
-        estimation's)."""
+        """Estimate, then plan (``solver.solve_two_phase``, one loop): the window is solved with the goal
+        factors off (the estimate, its status and the linearisation for the next marginalisation), then
+        again with them on and only the future slots free (the plan, conditioned on the estimate).
+        Solving both at once would let a goal the plan cannot reach pull the estimate toward it.
+        ``plan=False`` skips the second phase (pure estimation: the plan is then the goal-free future and
+        ``plan_status`` the estimation's)."""
         cfg = self.config
         P, N = cfg.past, cfg.past + cfg.future
+        no_goal = jax.tree.map(jnp.zeros_like, goal)
         goal = goal_twin(goal, self.symmetries, s.values["g"][P - 1], s.values["o"][P - 1])
-        estimation, planning = self.problems(s, goal)
-        select = touching(estimation, _DROP_SLOTS)
-        if plan and N > P:
-            ahead = tuple((name, i) for name in ("g", "o", "c") for i in range(P, N))
+        problem = self._problem(s, no_goal, s.prior)
+        select = touching(problem, _DROP_SLOTS)
+        if plan:
+            free = np.zeros(s.values.tangent_dim, bool)
+            free[s.values.slot_indices([(name, i) for name in ("g", "o", "c") for i in range(P, N)])] = True
             values, status, plan_status, marginal = solve_two_phase(
-                estimation, planning, s.values, ahead, cfg.lm, select
+                problem, self._problem(s, goal, s.prior), s.values, jnp.asarray(free), cfg.lm, select
             )
         else:
-            values, status, marginal = solve_and_linearize(estimation, s.values, cfg.lm, select)
+            values, status, marginal = solve_and_linearize(problem, s.values, cfg.lm, select)
             plan_status = status
         s = s._replace(values=values, status=status, marginal=marginal)
         g, o = values["g"][P - 1], values["o"][P - 1]

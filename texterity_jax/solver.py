@@ -411,12 +411,6 @@ def _group_terms(fg: FactorGroup, values: Values) -> tuple[jax.Array, ...]:
     return jnp.sum(cost_m), cost_m, cols, blocks, grads
 
 
-def _no_terms(fg: FactorGroup, values: Values) -> tuple[jax.Array, ...]:
-    """What :func:`_group_terms` returns for a group whose instances are all off (zeros, same shapes)."""
-    shapes = jax.eval_shape(_group_terms, fg, values)
-    return tuple(jnp.zeros(a.shape, a.dtype) for a in shapes)
-
-
 class Linearization(NamedTuple):
     """Gauss-Newton normal equations of (a selection of) a problem's factors at some values."""
 
@@ -446,13 +440,7 @@ def _normal_equations(
         )
 
     for k, fg in enumerate(problem.factors):
-        if fg.num_factors == 0:
-            continue
-        # a group switched off entirely (e.g. the other phase's factors of a two-phase solve) is not
-        # linearised: a conditional, which a CPU skips (under vmap both sides run and nothing is lost)
-        c, cost_m, cols, blocks, grads = jax.lax.cond(
-            jnp.any(fg.active != 0), functools.partial(_group_terms, fg), functools.partial(_no_terms, fg), values
-        )
+        c, cost_m, cols, blocks, grads = _group_terms(fg, values)
         full = add(full, c, cols, blocks, grads)
         if part is not None:
             w = jnp.asarray(select[k], dtype)
@@ -520,13 +508,13 @@ def solve(problem: Problem, init: Values, config: LMConfig | None = None) -> tup
     return values, status
 
 
-@functools.partial(jax.jit, static_argnames=("free",))
+@jax.jit
 def solve_and_linearize(
     problem: Problem,
     init: Values,
     config: LMConfig | None = None,
     select: tuple[jax.Array, ...] | None = None,
-    free: tuple[Slot, ...] | None = None,
+    free: jax.Array | None = None,
 ) -> tuple[Values, SolveStatus, Linearization]:
     """:func:`solve`, also returning the normal equations at the returned values (no extra linearisation:
     the solver's own last accepted one).
@@ -536,9 +524,8 @@ def solve_and_linearize(
         select: optional ``(M,)`` weight per factor group (e.g. :func:`touching`); the returned
             :class:`Linearization` then holds only the selected instances (their ``active`` times the
             weight), as :func:`marginalize_linearized` needs. ``None``: every factor.
-        free: optional static slots that move (the others keep their ``init`` values: the problem is
-            solved conditioned on them, and each damped system is solved over the free slots' tangent
-            entries alone). ``None``: all free.
+        free: optional ``(D,)`` bool over the tangent vector: only these entries move (the others keep
+            their ``init`` values: the problem is solved conditioned on them). ``None``: all free.
 
     Returns:
         ``(values, status, linearization)``; the linearisation of a solve that failed at its initial
@@ -547,28 +534,25 @@ def solve_and_linearize(
     return _solve(problem, init, config, select, free)
 
 
-@functools.partial(jax.jit, static_argnames=("then_free", "free"))
+@jax.jit
 def solve_two_phase(
     problem: Problem,
     then: Problem,
     init: Values,
-    then_free: tuple[Slot, ...],
+    then_free: jax.Array,
     config: LMConfig | None = None,
     select: tuple[jax.Array, ...] | None = None,
-    free: tuple[Slot, ...] | None = None,
 ) -> tuple[Values, SolveStatus, SolveStatus, Linearization]:
-    """:func:`solve_and_linearize` of ``problem`` (only the static slots ``free`` moving; ``None``: all),
-    then, from its solution, of ``then`` (a problem of the same structure: other data, sigmas or
-    ``active``) with only the static slots ``then_free`` moving, in one ``lax.while_loop`` (one
-    linearisation site: compiles like a single solve). A factor group whose instances are all off in a
-    phase is not linearised in it, so each phase costs what its own factors cost.
+    """:func:`solve_and_linearize` of ``problem``, then, from its solution, of ``then`` (a problem of
+    the same structure: other data, sigmas or ``active``) with only the ``(D,)`` bool ``then_free``
+    entries free, in one ``lax.while_loop`` (one linearisation site: compiles like a single solve).
 
     Returns:
         ``(values, status, then_status, linearization)``: the second phase's values, both phases'
         statuses, and the first phase's linearisation at its solution (``select`` as in
         :func:`solve_and_linearize`).
     """
-    return _solve(problem, init, config, select, free, (then, then_free))
+    return _solve(problem, init, config, select, None, (then, then_free))
 
 
 def _solve(
@@ -576,25 +560,20 @@ def _solve(
     init: Values,
     config: LMConfig | None,
     select: tuple[jax.Array, ...] | None,
-    free: tuple[Slot, ...] | None,
-    then: tuple[Problem, tuple[Slot, ...]] | None = None,
+    free: jax.Array | None,
+    then: tuple[Problem, jax.Array] | None = None,
 ):
-    """The LM loop over the static slots ``free`` (``None``: all); with ``then = (problem2, free2)`` a
-    second phase follows in the same loop (one linearisation site for both): once the first phase stops,
-    LM restarts from its values on ``problem2`` (same structure) with only the slots ``free2`` free.
-    Returns ``(values, status, lin)`` or, with ``then``, ``(values, status, status2, lin)`` (``lin``: the
-    first phase's)."""
+    """The LM loop; with ``then = (problem2, free2)`` a second phase follows in the same loop (one
+    linearisation site for both): once the first phase stops, LM restarts from its values on
+    ``problem2`` (same structure) with only ``free2`` free. Returns ``(values, status, lin)`` or, with
+    ``then``, ``(values, status, status2, lin)`` (``lin``: the first phase's)."""
     config = LMConfig() if config is None else config
     dtype = jnp.result_type(float)
     dim = init.tangent_dim
     sqrt_eps = float(np.sqrt(np.finfo(dtype).eps))
-    # static tangent indices of the free entries per phase (None: all), and the same as (D,) masks
-    free_idx = [None if free is None else init.slot_indices(free)]
+    free_first = free
     if then is not None:
-        free_idx.append(init.slot_indices(then[1]))
-    free_idx = [None if idx is not None and len(idx) == dim else idx for idx in free_idx]
-    masks = [np.ones(dim, bool) if idx is None else np.isin(np.arange(dim), idx) for idx in free_idx]
-    if then is not None:
+        all_free = jnp.ones(dim, bool) if free is None else free
         if select is None:  # the first phase's whole linearisation is handed back
             select = tuple(jnp.ones(fg.num_factors, dtype) for fg in problem.factors)
 
@@ -608,11 +587,11 @@ def _solve(
         return ~done if then is None else ~(done & (s.phase == 1))
 
     def body(s: _LMState) -> _LMState:
-        prob, second = problem, jnp.asarray(False)
+        prob, free = problem, free_first
         if then is not None:
             second = s.phase == 1
             prob = jax.tree.map(lambda a, b: jnp.where(second, b, a), problem, then[0])
-        free = jnp.asarray(masks[0]) if then is None else jnp.where(second, masks[1], masks[0])
+            free = jnp.where(second, then[1], all_free)
         first = s.evaluations == 0
         lin_c, selected_c = _normal_equations(prob, s.candidate, select)
         cost_c, g_c, h_c = lin_c
@@ -643,26 +622,22 @@ def _solve(
         small_decrease = accept & ((gain <= config.cost_rtol * s.cost) | (cost_c <= config.cost_atol))
         step_bound = config.step_tol * (_max_abs(s.values) + config.step_tol)
         small_step = s.delta_ok & (jnp.max(jnp.abs(s.delta)) <= step_bound)
-        g_free = jnp.where(free, g, 0.0)
+        g_free = g if free is None else jnp.where(free, g, 0.0)
         converged = (jnp.max(jnp.abs(g_free)) <= config.grad_tol) | (~first & (small_decrease | small_step))
         failed = jnp.where(first, ~finite, lam > config.lambda_max)
         status = jnp.where(converged & ~failed, Status.CONVERGED, jnp.where(failed, Status.FAILED, _RUNNING))
 
-        def damped_step(idx):
-            """The damped system over the tangent entries ``idx`` (static; None: all); frozen ones get 0."""
-            h_f, g_f = (h, g) if idx is None else (h[np.ix_(idx, idx)], g[idx])
+        def damped_step(_):
+            h_f, g_f = h, g
+            if free is not None:  # frozen entries: identity rows, zero gradient, so their step is zero
+                h_f = jnp.where(free[:, None] & free[None, :], h, 0.0) + jnp.diag(jnp.where(free, 0.0, 1.0))
+                g_f = jnp.where(free, g, 0.0)
             damping = lam * jnp.maximum(jnp.diagonal(h_f), config.min_diagonal)
-            step = -cho_solve(cho_factor(h_f + jnp.diag(damping), lower=True), g_f)
-            return step if idx is None else jnp.zeros(dim, dtype).at[idx].set(step)
-
-        def phase_step(_):
-            if then is None:
-                return damped_step(free_idx[0])
-            return jax.lax.cond(second, lambda: damped_step(free_idx[1]), lambda: damped_step(free_idx[0]))
+            return -cho_solve(cho_factor(h_f + jnp.diag(damping), lower=True), g_f)
 
         # No step after the last evaluation (under vmap both branches run, and nothing is lost).
         more = (status == _RUNNING) & (s.evaluations < config.max_iterations)
-        delta = jax.lax.cond(more, phase_step, jnp.zeros_like, g)
+        delta = jax.lax.cond(more, damped_step, jnp.zeros_like, g)
         # A failed Cholesky (NaN step) is a rejected step: evaluate the current values again, which cannot
         # lower the cost, so the damping grows.
         delta_ok = jnp.all(jnp.isfinite(delta))
