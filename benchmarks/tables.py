@@ -236,11 +236,15 @@ def estimator_rows(res: Results) -> list[tuple[str, Callable[[dict], str | None]
 
         def fixed_lag(d):
             g = d["gtsam"]
+            if g is None:  # no GTSAM where this ran (the GPU machine)
+                return None
             ours, theirs = g["ours_estimation_step"]["median_ms"], g["gtsam_fixed_lag"]["median_ms"]
             return f"{fmt_ms(ours)} vs {fmt_ms(theirs)} ({fmt_ratio(g.get('ratio_fixed_lag', theirs / ours))})"
 
         def batch_lm(d):
             g = d["gtsam"]
+            if g is None:
+                return None
             ours, theirs = g["ours_batch_lm"]["median_ms"], g["gtsam_batch_lm"]["median_ms"]
             return f"{fmt_ms(ours)} vs {fmt_ms(theirs)} ({fmt_ratio(g.get('ratio_batch_lm', theirs / ours))})"
 

@@ -7,6 +7,7 @@ stages then run batched over logs (padded to a common length).
 
 from __future__ import annotations
 
+import functools
 import time
 from typing import Literal, NamedTuple
 
@@ -111,12 +112,28 @@ def checked_evidence(
     if modes == 0:
         return evidence
     imprint = Imprint.create(prep.obj, prep.sensor)
-    one = lambda e, m, g: mode_check.check_modes(prep.discrete, imprint, e, m, g, modes, bonus, max_rms)  # noqa: E731
-    check = jax.jit(jax.vmap(lambda e, m, g: one(e, m, g).evidence))
     return [
-        np.asarray(check(jnp.asarray(e), jnp.asarray(m), jnp.asarray(log.gripper_poses, jnp.float32)))
+        np.asarray(
+            _check_frames(
+                prep.discrete,
+                imprint,
+                jnp.asarray(e),
+                jnp.asarray(m),
+                jnp.asarray(log.gripper_poses, jnp.float32),
+                modes,
+                bonus,
+                max_rms,
+            )
+        )
         for log, m, e in zip(logs, masks, evidence, strict=True)
     ]
+
+
+@functools.partial(jax.jit, static_argnames=("modes",))
+def _check_frames(discrete, imprint, evidence, masks, gripper_poses, modes, bonus, max_rms):
+    """:func:`mode_check.check_modes` over a log's ``(T, ...)`` frames (one compilation per shape)."""
+    one = lambda e, m, g: mode_check.check_modes(discrete, imprint, e, m, g, modes, bonus, max_rms).evidence  # noqa: E731
+    return jax.vmap(one)(evidence, masks, gripper_poses)
 
 
 class DiscreteEstimate(NamedTuple):
