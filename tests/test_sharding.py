@@ -141,16 +141,18 @@ def _discrete_problem():
 
 def case_discrete(counts: list[int]) -> dict:
     """``pipeline.estimate_discrete`` (native batched Viterbi) of 5 logs; count 0: the unsharded decode
-    (``discrete.decode_batch`` on the padded arrays, as the pipeline called it before sharding)."""
+    (``discrete.decode_batch`` on the padded arrays of the checked evidence, as the pipeline called it
+    before sharding)."""
     from texterity_jax.discrete import decode_batch
-    from texterity_jax.pipeline import estimate_discrete, pad_logs
+    from texterity_jax.pipeline import checked_evidence, estimate_discrete, pad_logs
     from texterity_jax.single_shot import log_likelihood
 
     prep, logs, masks = _discrete_problem()
     out = {}
     for n in counts:
         if n == 0:
-            ev, valid = pad_logs([np.asarray(log_likelihood(prep.single_shot, jnp.asarray(m))) for m in masks])
+            raw = [np.asarray(log_likelihood(prep.single_shot, jnp.asarray(m))) for m in masks]
+            ev, valid = pad_logs(checked_evidence(prep, logs, masks, raw))
             gp, _ = pad_logs([np.asarray(log.gripper_poses, np.float32) for log in logs])
             res = decode_batch(prep.discrete, jnp.asarray(ev), jnp.asarray(gp), jnp.asarray(valid))
             steps = [len(m) for m in masks]
