@@ -41,7 +41,7 @@ from texterity_jax.discrete.viterbi import FilterState
 from texterity_jax.discrete.viterbi import filter_step as discrete_step
 from texterity_jax.discrete.viterbi import init as discrete_init
 from texterity_jax.friction import FrictionParams
-from texterity_jax.geometry import Floor, between, compose, lowest_point, relative, wrap_angle
+from texterity_jax.geometry import Floor, between, compose, lowest_point, pose_offset, relative, wrap_angle
 from texterity_jax.metrics import nearest_twin
 from texterity_jax.solver import (
     DensePrior,
@@ -121,7 +121,7 @@ class EstimatorConfig:
     sigma_vp: jax.Array = jdc.field(default_factory=lambda: jnp.array([0.5, 0.5]))
     sigma_motion: jax.Array = jdc.field(default_factory=lambda: jnp.array([2e-3, 2e-3, 0.03]))
     registration_weight: jax.Array | float = 0.25
-    registration_max_rms: jax.Array | float = 3e-4
+    registration_max_rms: jax.Array | float = mode_check.MAX_RMS
     check_modes: jdc.Static[int] = mode_check.MODES
     check_bonus: jax.Array | float = mode_check.BONUS
     cm_epsilon: jax.Array | float = 3e-5
@@ -461,8 +461,7 @@ class EstimatorController:
         logits = jnp.where(first, fstate.log_msg[nbrs], -jnp.inf)
         w = jax.nn.softmax(logits)
         X = self.discrete.poses[nbrs]
-        offset = jnp.concatenate([X[:, :2] - X_best[:2], wrap_angle(X[:, 2:] - X_best[2])], axis=1)
-        return X_best + w @ offset
+        return X_best + w @ pose_offset(X, X_best)
 
     def empty_state(self) -> EstimatorState:
         """The state before the first measurement (``count == 0``): :meth:`step` then starts the episode."""

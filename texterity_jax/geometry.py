@@ -22,6 +22,7 @@ __all__ = [
     "between",
     "transform_points",
     "wrap_angle",
+    "pose_offset",
     "lowest_point",
 ]
 
@@ -78,6 +79,12 @@ def transform_points(pose: jax.Array, points: jax.Array) -> jax.Array:
 def wrap_angle(theta: jax.Array) -> jax.Array:
     """Wrap angles into [-pi, pi)."""
     return (theta + jnp.pi) % (2 * jnp.pi) - jnp.pi
+
+
+def pose_offset(a: jax.Array, b: jax.Array) -> jax.Array:
+    """Coordinate-wise ``a - b`` of ``(..., 3)`` poses ``[x, y, theta]`` (broadcasting), the angle wrapped:
+    the offset of grid cells or nearby poses in their common frame (not the SE(2) ``between``)."""
+    return jnp.concatenate([a[..., :2] - b[..., :2], wrap_angle(a[..., 2:] - b[..., 2:])], axis=-1)
 
 
 @jdc.pytree_dataclass

@@ -26,7 +26,7 @@ import numpy as np
 from texterity_jax.closed_loop import Episode, PlantNoise, perturbed_params, resting_start, run_batch
 from texterity_jax.estimator import EstimatorConfig, EstimatorController, Goal
 from texterity_jax.friction import FrictionParams
-from texterity_jax.geometry import Floor, wrap_angle
+from texterity_jax.geometry import Floor, compose, wrap_angle
 from texterity_jax.objects import ObjectModel
 from texterity_jax.pipeline import Prepared
 from texterity_jax.tactile.registration import Imprint
@@ -100,9 +100,8 @@ class GoalConfig(NamedTuple):
         if self.category is Category.RELATIVE_POSE:
             # turned about the pad centre (the gripper origin), where the grasp turns the object, then slid:
             # independent of where the object's mesh happens to put its origin
-            c, s = np.cos(self.turn), np.sin(self.turn)
-            xy = jnp.array([[c, -s], [s, c]], jnp.float32) @ X0[:2] + jnp.array([0.0, self.slide], jnp.float32)
-            return Goal.create(relative=X.at[:2].set(xy), relative_mask=(1.0, 1.0, 1.0))
+            moved = compose(jnp.array([0.0, self.slide, self.turn], jnp.float32), X0)
+            return Goal.create(relative=moved, relative_mask=(1.0, 1.0, 1.0))
         if self.category is Category.WORLD_ORIENTATION:
             return Goal.create(relative=X, relative_mask=(0.0, 0.0, 1.0), orientation=wrap_angle(o0[2] + self.pivot))
         if self.category is Category.SLIDING_CONTACT:

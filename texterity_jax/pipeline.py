@@ -105,7 +105,7 @@ def checked_evidence(
     evidence: list[np.ndarray],
     modes: int = mode_check.MODES,
     bonus: float = mode_check.BONUS,
-    max_rms: float = 3e-4,
+    max_rms: float = mode_check.MAX_RMS,
 ) -> list[np.ndarray]:
     """Each log's ``(T, S)`` single-shot evidence with its strongest hypotheses checked by registration
     to the ``(T, rows, cols)`` masks (``tactile.mode_check``; ``modes=0``: unchanged), frame by frame."""

@@ -21,12 +21,13 @@ from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from texterity_jax.discrete.model import DiscreteModel, with_contact
-from texterity_jax.geometry import wrap_angle
+from texterity_jax.geometry import pose_offset
 from texterity_jax.tactile.registration import Imprint, register
 
-__all__ = ["MODES", "BONUS", "ModeCheck", "check_modes"]
+__all__ = ["MODES", "BONUS", "MAX_RMS", "ModeCheck", "check_modes"]
 
 MODES = 10
 """Default number of hypotheses registered per frame. At the Allen key's look-alike start grasp the
@@ -36,7 +37,10 @@ BONUS = 10.0
 """Default log-likelihood bonus of a fitting hypothesis: above the 7.7 by which the look-alike outscored
 the true cell per frame, far below the evidence's spread over the grid."""
 
-_CELL = (5e-3, 5e-3, 0.1745)
+MAX_RMS = 3e-4
+"""Default rim residual (m) under which a hypothesis fits (``EstimatorConfig.registration_max_rms``'s)."""
+
+_CELL = (5e-3, 5e-3, float(np.deg2rad(10.0)))
 """The scale (m, m, rad) of one grid cell: hypotheses closer than 1.5 cells on every axis are one mode,
 and the bonus falls off with the distance in cells from the registered pose."""
 
@@ -65,8 +69,7 @@ def _distinct_modes(model: DiscreteModel, score: jax.Array, modes: int) -> jax.A
 
     def pick(left, _):
         best = jnp.argmax(left)
-        d = jnp.abs(jnp.concatenate([poses[:, :2] - poses[best, :2], wrap_angle(poses[:, 2:] - poses[best, 2])], 1))
-        near = jnp.all(d < 1.5 * cell, axis=1)
+        near = jnp.all(jnp.abs(pose_offset(poses, poses[best])) < 1.5 * cell, axis=1)
         return jnp.where(near, -jnp.inf, left), best
 
     _, cells = jax.lax.scan(pick, score, None, length=modes)
@@ -81,7 +84,7 @@ def check_modes(
     gripper_pose: jax.Array,
     modes: int = MODES,
     bonus: float | jax.Array = BONUS,
-    max_rms: float | jax.Array = 3e-4,
+    max_rms: float | jax.Array = MAX_RMS,
 ) -> ModeCheck:
     """Re-rank one frame's evidence by registering its strongest hypotheses to the mask.
 
@@ -104,9 +107,7 @@ def check_modes(
     regs = jax.vmap(lambda X: register(imprint, mask, X))(model.poses[cells])
     good = (regs.rms <= max_rms) & regs.converged
     poses = model.poses
-    d = jnp.concatenate(
-        [poses[None, :, :2] - regs.X[:, None, :2], wrap_angle(poses[None, :, 2:] - regs.X[:, None, 2:])], axis=-1
-    ) / jnp.asarray(_CELL, poses.dtype)
+    d = pose_offset(poses[None], regs.X[:, None]) / jnp.asarray(_CELL, poses.dtype)
     near = jnp.exp(-0.5 * jnp.sum(d * d, axis=-1))
     boost = jnp.max(jnp.where(good[:, None], near, 0.0), axis=0)
     return ModeCheck(evidence + bonus * boost.astype(evidence.dtype), regs.X, regs.rms, good, cells)
