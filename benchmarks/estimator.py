@@ -20,7 +20,7 @@ relative pose plus noise):
   after 6 iterations or a relative cost decrease below 1e-5 (the estimator's settings), with
   Marquardt's diagonal damping.
 
-    python benchmarks/estimator.py            # full: batches of 100 and 1,000 windows
+    python benchmarks/estimator.py            # full: batches of 100 and 1,000 windows (and 10,000 on a GPU)
     python benchmarks/estimator.py --quick    # batch of 64 (1,000 on a GPU), shorter logs
 
 Writes ``benchmarks/results/estimator.json`` (``estimator_gpu.json`` on a GPU).
@@ -316,7 +316,7 @@ def main() -> None:
     parser.add_argument("--quick", action="store_true", help="batch of 64 on a CPU (1,000 on a GPU), shorter logs")
     args = parser.parse_args()
     gpu = jax.default_backend() == "gpu"
-    batches = ([1000] if gpu else [64]) if args.quick else [100, 1000]
+    batches = ([1000] if gpu else [64]) if args.quick else [100, 1000] + ([10000] if gpu else [])
     steps = 40 if args.quick else 60
     model = lattice_model()
     logs = make_logs(max(batches), steps)

@@ -100,6 +100,9 @@ class EstimatorConfig:
         cm_epsilon: the F_cm margin: the plan pushes the contact at least this far into the floor per step.
             Every step of push slides the object along the grasp, so it is small (0.03 mm; 0.2 mm shoved
             the object 12 mm up the grasp in 60 steps).
+        sigma_goal_contact: F_goal,c. A sixteenth of the 2 mm contact tolerance (about the weight the goal's
+            angle gets against its 3 deg): at 0.5 mm the plan settled 2.1 mm short of a 5 mm slide on
+            the pin, the relative-angle goal winning the trade.
         lm: solver settings (each of the two phases of a step gets ``max_iterations``). Six: each step
             warm-starts from the last, so the receding horizon needs no full convergence per step; on the
             friction-model closed loop (aux, stud, pin goals, 2 seeds x 80 steps) 6 iterations reached
@@ -128,7 +131,7 @@ class EstimatorConfig:
     sigma_cm: jax.Array | float = 2e-4
     sigma_goal_relative: jax.Array = jdc.field(default_factory=lambda: jnp.array([5e-4, 5e-4, 5e-3]))
     sigma_goal_orientation: jax.Array | float = 5e-3
-    sigma_goal_contact: jax.Array | float = 5e-4
+    sigma_goal_contact: jax.Array | float = 1.25e-4
     sigma_tie: jax.Array | float = 1e-3
     lm: LMConfig = jdc.field(default_factory=lambda: LMConfig(max_iterations=6, cost_rtol=1e-5))
 
