@@ -100,9 +100,9 @@ class EstimatorConfig:
         cm_epsilon: the F_cm margin: the plan pushes the contact at least this far into the floor per step.
             Every step of push slides the object along the grasp, so it is small (0.03 mm; 0.2 mm shoved
             the object 12 mm up the grasp in 60 steps).
-        sigma_goal_contact: F_goal,c. A sixteenth of the 2 mm contact tolerance (about the weight the goal's
-            angle gets against its 3 deg): at 0.5 mm the plan settled 2.1 mm short of a 5 mm slide on
-            the pin, the relative-angle goal winning the trade.
+        sigma_goal_contact: F_goal,c: a sixteenth of the 2 mm contact tolerance (the goal angle's sigma is a
+            tenth of its 3 deg). At 0.5 mm, a quarter, the plan settled 2.1 mm short of a 5 mm slide on the
+            pin: the relative-angle goal won the trade.
         lm: solver settings (each of the two phases of a step gets ``max_iterations``). Six: each step
             warm-starts from the last, so the receding horizon needs no full convergence per step; on the
             friction-model closed loop (aux, stud, pin goals, 2 seeds x 80 steps) 6 iterations reached
