@@ -190,7 +190,7 @@ def time_batched(ctrl, goal, logs, model, batch: int) -> dict:
 def estimation_problem(ctrl0: EstimatorController, g, X) -> tuple[Problem, object]:
     """The estimation factors of a window of measured steps (``ctrl0`` has no future slots)."""
     state = measured_state(ctrl0, g, X)
-    problem = ctrl0._problem(state, Goal.create(), state.prior)
+    problem = ctrl0.window_problem(state)
     return Problem(tuple(fg for fg in problem.factors if fg.residual in ESTIMATION_FACTORS)), state.values
 
 

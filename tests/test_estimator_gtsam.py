@@ -1,6 +1,6 @@
 """The estimator's estimation windows solved by our LM against GTSAM's LM on the same factor graph.
 
-The windows are the estimator's own (``EstimatorController._problem`` with ``future=0``: past steps only)
+The windows are the estimator's own (``EstimatorController.window_problem`` with ``future=0``: past steps only)
 with the paper's estimation factors F_gp, F_tac (Cauchy-robust, sigma scaled by the MAP confidence),
 F_cp, F_vp, F_fric, F_oc, F_cc and the estimator's default sigmas, on friction-model trajectories with
 proprioception and tactile-MAP noise. GTSAM gets them through ``texterity_jax.gtsam_bridge``: every factor
@@ -29,7 +29,7 @@ from test_friction import HULL
 
 from texterity_jax import factors
 from texterity_jax import friction as fr
-from texterity_jax.estimator import EstimatorConfig, EstimatorController, Goal
+from texterity_jax.estimator import EstimatorConfig, EstimatorController
 from texterity_jax.factors import ESTIMATION_FACTORS
 from texterity_jax.geometry import Floor, between, transform_points
 from texterity_jax.gtsam_bridge import custom_factors, from_gtsam_values, keys_for, to_gtsam, to_gtsam_values
@@ -106,7 +106,7 @@ def test_gtsam_pose2_chart_and_custom_factor_jacobians_match_the_solver():
         window = _windows(1)[0]
         ctrl = _controller(STEPS)
         state = measured_state(ctrl, window["g"], window["X"], window["w"])
-        problem = ctrl._problem(state, Goal.create(), state.prior)
+        problem = ctrl.window_problem(state)
         keys = keys_for(state.values)
         (slots, factor), *_ = [(sl, f) for sl, f in custom_factors(problem, state.values, keys) if len(sl) == 6]
         assert [name for name, _ in slots] == ["g", "o", "c", "g", "o", "v"]  # F_fric of step 0 -> 1
@@ -163,7 +163,7 @@ def test_estimation_windows_match_gtsam_levenberg_marquardt():
         ctrl = _controller(STEPS)
         for b, window in enumerate(windows):
             state = measured_state(ctrl, window["g"], window["X"], window["w"])
-            problem = ctrl._problem(state, Goal.create(), state.prior)
+            problem = ctrl.window_problem(state)
             active = {fg.residual: float(np.sum(fg.active)) for fg in problem.factors}
             assert all(active.get(f, 0.0) > 0 for f in ESTIMATION_FACTORS)
 
@@ -211,7 +211,7 @@ def test_estimation_windows_match_gtsam_levenberg_marquardt():
     for window, r, ref in zip(windows, rows, refs, strict=True):
         if r["smooth"]:
             state = measured_state(ctrl, window["g"], window["X"], window["w"])
-            values, status = solve(ctrl._problem(state, Goal.create(), state.prior), state.values, FLOAT32)
+            values, status = solve(ctrl.window_problem(state), state.values, FLOAT32)
             assert values["o"].dtype == jnp.float32 and int(status.status) == Status.CONVERGED
             r["float32"] = max(*pose_gaps(values["g"], ref["g"]), *pose_gaps(values["o"], ref["o"]))
     print("float32 against GTSAM, smooth windows: largest difference", max(r.get("float32", 0.0) for r in rows))

@@ -8,7 +8,7 @@ grid cells, the discrete model's cells are copies of those MAPs (``estimation_he
 filter's MAP at step ``t`` is ``X_map[t]``, its confidence the one asked for; checked below).
 
 The full batch is the estimator's own problem over all 200 past slots plus the same 10 future slots
-(``EstimatorController._problem`` with ``past=200``, the online run's MAPs and confidences), so both sides
+(``EstimatorController.window_problem`` with ``past=200``, the online run's MAPs and confidences), so both sides
 have the same factors. Without marginalisation (the dropped states simply forgotten) the last window
 would solve the factors of its own 20 steps and nothing else: the same problem with only the last 20
 slots measured (the estimator's right-aligned start-up layout: unmeasured slots are tied to their
@@ -119,7 +119,7 @@ def test_sliding_window_with_marginalisation_matches_the_full_batch():
 
     full_ctrl = dataclasses.replace(ctrl, config=dataclasses.replace(ctrl.config, past=T))
     batch = measured_state(full_ctrl, g_meas, X_map, weights)
-    full, status = solve(full_ctrl._problem(batch, GOAL, batch.prior), batch.values, FULL_LM)
+    full, status = solve(full_ctrl.window_problem(batch), batch.values, FULL_LM)
     assert int(status.status) == Status.CONVERGED
 
     marginalised = _gaps(final.values, 0, full, T - P, P)
@@ -130,7 +130,7 @@ def test_sliding_window_with_marginalisation_matches_the_full_batch():
     forget = measured_state(full_ctrl, g_meas, X_map, weights, filled=filled, first_contact=False)
     src = np.concatenate([np.zeros(T - P, int), np.arange(P + ctrl.config.future)])
     warm = forget.values.set(**{k: final.values[k][src] for k in ("g", "o", "c")}, v=final.values["v"])
-    forgot, status = solve(full_ctrl._problem(forget, GOAL, forget.prior), warm, FULL_LM)
+    forgot, status = solve(full_ctrl.window_problem(forget), warm, FULL_LM)
     assert int(status.status) == Status.CONVERGED
     forgotten = _gaps(forgot, T - P, full, T - P, P)
 

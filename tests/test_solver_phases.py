@@ -1,4 +1,4 @@
-"""The solver's hand-back linearisation and two-phase solve against direct computations."""
+"""The solver's hand-back linearisation and conditioned (partly frozen) solve against direct computations."""
 
 import jax.numpy as jnp
 import numpy as np
@@ -13,7 +13,6 @@ from texterity_jax.solver import (
     marginalize_linearized,
     solve,
     solve_and_linearize,
-    solve_two_phase,
     touching,
 )
 
@@ -65,19 +64,20 @@ def test_handed_back_linearisation_is_that_of_the_solution():
     np.testing.assert_allclose(ours.sqrt_info.T @ ours.offset, ref.sqrt_info.T @ ref.offset, atol=1e-3)
 
 
-def test_two_phase_solve_conditions_the_second_problem_on_the_first():
+def test_a_solve_with_frozen_entries_is_conditioned_on_them():
     n = 5
     first, init = _chain(n, goal_weight=0.0)
     second, _ = _chain(n, goal_weight=1.0)
     free = np.zeros(2 * n, bool)
-    free[-4:] = True  # the last two states move in the second phase
-    values, status, then_status, lin = solve_two_phase(first, second, init, jnp.asarray(free), CONFIG)
+    free[-4:] = True  # only the last two states move
     v1, s1 = solve(first, init, CONFIG)
-    assert int(status.status) == int(s1.status) == 0 and int(then_status.status) == 0
-    np.testing.assert_allclose(values["x"][:3], v1["x"][:3], atol=1e-6)  # frozen at the first solution
+    values, status, _ = solve_and_linearize(second, v1, CONFIG, free=jnp.asarray(free))
+    assert int(s1.status) == 0 and int(status.status) == 0
+    np.testing.assert_allclose(values["x"][:3], v1["x"][:3], atol=1e-7)  # the frozen ones kept their values
     assert np.abs(np.asarray(values["x"][3:] - v1["x"][3:])).max() > 0.1  # the anchor moved the free ones
-    # the second phase is the optimum of the second problem over the free states alone: zero gradient there
+    # the optimum of the second problem over the free states alone: zero gradient there, not elsewhere
     _, g, _ = linearize(second, values)
-    assert np.abs(np.asarray(g)[free]).max() < 1e-2 * np.abs(np.asarray(linearize(second, v1)[1])[free]).max()
-    np.testing.assert_allclose(lin.h, linearize(first, v1)[2], rtol=1e-4, atol=1e-4)
-    assert int(then_status.iterations) >= 1 and float(then_status.final_cost) <= float(then_status.initial_cost)
+    g0 = np.abs(np.asarray(linearize(second, v1)[1])[free]).max()
+    assert np.abs(np.asarray(g)[free]).max() < 1e-2 * g0
+    assert np.abs(np.asarray(g)[~free]).max() > 1e-2 * g0
+    assert int(status.iterations) >= 1 and float(status.final_cost) <= float(status.initial_cost)

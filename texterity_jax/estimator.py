@@ -17,10 +17,13 @@ marginalised and stays one factor of every window);
 every consecutive pair carries F_fric, F_cc and every slot F_oc; future pairs carry F_motion and the
 F_cm hinge; the last slot carries the switchable goals F_goal,go / F_goal,o / F_goal,c.
 
-Each step solves the window in two phases of one LM loop (``solver.solve_two_phase``): first with the goal
-factors off, which gives the estimate (the past slots and ``v``, unbiased by the goal), then with them on and
-only the future slots free, which gives the plan conditioned on that estimate. (One joint solve lets a
-goal that the plan cannot reach within the horizon pull the estimate toward the goal.)
+Each step solves two problems: the whole window without the goal (:meth:`EstimatorController.window_problem`),
+whose past slots and ``v`` are the estimate, then the plan (:meth:`EstimatorController.plan_window`: the
+current slot held at the estimate, the planned slots free, the goals on), conditioned on that estimate.
+(One joint solve lets a goal that the plan cannot reach within the horizon pull the estimate toward the
+goal.) The goal-free future stays in the estimation problem: estimated over the past slots alone (or with
+one planned step), the plans of the Allen key's relative-pose goal lifted the object off the floor on the
+friction-model closed loop (0/3 seeds instead of 3/3).
 
 References: TEXterity Sec. III-C; Kim et al., "Simultaneous tactile estimation and control of extrinsic
 contact" (2023) for F_cc, F_oc, F_gp, F_motion.
@@ -53,7 +56,6 @@ from texterity_jax.solver import (
     Values,
     marginalize_linearized,
     solve_and_linearize,
-    solve_two_phase,
     touching,
 )
 from texterity_jax.tactile import mode_check
@@ -103,8 +105,8 @@ class EstimatorConfig:
         sigma_goal_contact: F_goal,c: a sixteenth of the 2 mm contact tolerance (the goal angle's sigma is a
             tenth of its 3 deg). At 0.5 mm, a quarter, the plan settled 2.1 mm short of a 5 mm slide on the
             pin: the relative-angle goal won the trade.
-        lm: solver settings (each of the two phases of a step gets ``max_iterations``). Six: each step
-            warm-starts from the last, so the receding horizon needs no full convergence per step; on the
+        lm: solver settings (the estimation and the planning solve of a step each get ``max_iterations``).
+            Six: each step warm-starts from the last, so the receding horizon needs no full convergence per step; on the
             friction-model closed loop (aux, stud, pin goals, 2 seeds x 80 steps) 6 iterations reached
             every goal that 15 did, with the same estimation error, in about half the time (4 missed one).
     """
@@ -323,7 +325,12 @@ class EstimatorController:
         return Floor(height=self.floor_params[0], normal_angle=self.floor_params[1])
 
     # ------------------------------------------------------------------ problem
-    def _problem(self, s: EstimatorState, goal: Goal, prior: DensePrior) -> Problem:
+    def window_problem(self, s: EstimatorState) -> Problem:
+        """The goal-free problem of the whole window, whose solution is the estimate: over the ``N`` slots
+        and ``v``, F_gp, F_tac (MAP and registered), F_cp, F_vp on the measured slots, F_fric, F_oc, F_cc
+        through the window, the ties of unfilled slots, F_motion and the F_cm hinge on the planned steps and
+        the marginal prior ``s.prior``. The planned slots carry no goal here: they are the free-running
+        continuation (the module doc says why they stay)."""
         cfg = self.config
         P, F = cfg.past, cfg.future
         N = P + F
@@ -332,12 +339,8 @@ class EstimatorController:
         pairs = jnp.arange(1, N)
         filled = s.filled.astype(f32)
         filled_all = jnp.concatenate([filled, jnp.ones(F, f32)])
-        hull_p = jnp.broadcast_to(self.hull, (N - 1, *self.hull.shape))
-        floor_p = jnp.broadcast_to(self.floor_params, (N - 1, 2))
         tac_sigma = cfg.sigma_tac / jnp.sqrt(jnp.maximum(s.map_weight, 1e-3))[:, None]
         registered = jnp.any(s.reg_sqrt_info != 0, axis=(1, 2)).astype(f32)
-        goal_sigma = jnp.where(goal.relative_mask > 0, cfg.sigma_goal_relative, _OFF)
-        last = jnp.array([N - 1])
         first = jnp.maximum(s.first_slot, 0)[None]
         groups = (
             FactorGroup.create(factors.gripper_prior, [("g", past)], (s.g_measured,), cfg.sigma_gp, active=filled),
@@ -367,62 +370,101 @@ class EstimatorController:
                 active=(s.first_slot >= 0).astype(f32)[None],
             ),
             FactorGroup.create(factors.physics_prior, [("v", jnp.array([0]))], (self.v_prior[None],), cfg.sigma_vp),
-            FactorGroup.create(
-                factors.friction,
-                [
-                    ("g", pairs - 1),
-                    ("o", pairs - 1),
-                    ("c", pairs - 1),
-                    ("g", pairs),
-                    ("o", pairs),
-                    ("v", jnp.zeros(N - 1, jnp.int32)),
-                ],
-                (hull_p, floor_p),
-                jnp.where((pairs < P)[:, None], cfg.sigma_fric, cfg.sigma_fric_plan),
-                active=filled_all[:-1] * filled_all[1:],
-            ),
-            FactorGroup.create(
-                factors.contact_on_object,
-                [("o", jnp.arange(N)), ("c", jnp.arange(N))],
-                (jnp.broadcast_to(self.hull, (N, *self.hull.shape)), jnp.broadcast_to(self.floor_params, (N, 2))),
-                jnp.full(2, cfg.sigma_oc),
-                active=filled_all,
-            ),
-            FactorGroup.create(
-                factors.contact_continuity,
-                [("c", pairs - 1), ("c", pairs)],
-                (floor_p,),
-                jnp.atleast_1d(cfg.sigma_cc),
-                active=filled_all[:-1] * filled_all[1:],
-            ),
+            self._friction(pairs, jnp.where((pairs < P)[:, None], cfg.sigma_fric, cfg.sigma_fric_plan), filled_all),
+            self._contact_on_object(jnp.arange(N), filled_all),
+            self._contact_continuity(pairs, filled_all),
             FactorGroup.create(
                 tie,
-                [
-                    ("g", past[:-1]),
-                    ("o", past[:-1]),
-                    ("c", past[:-1]),
-                    ("g", past[1:]),
-                    ("o", past[1:]),
-                    ("c", past[1:]),
-                ],
+                [(name, past[:-1]) for name in ("g", "o", "c")] + [(name, past[1:]) for name in ("g", "o", "c")],
                 (),
                 jnp.full(8, cfg.sigma_tie),
                 active=1.0 - filled[:-1],
             ),
-            FactorGroup.create(
-                factors.motion, [("g", jnp.arange(P - 1, N - 1)), ("g", jnp.arange(P, N))], (), cfg.sigma_motion
-            ),
+            *self._control(P - 1),
+            s.prior.factor(),
+        )
+        return Problem(groups)
+
+    def plan_window(self, values: Values, goal: Goal) -> tuple[Problem, Values, np.ndarray]:
+        """The planning problem, conditioned on the estimate: the slots ``P-1 .. N-1`` of the window's
+        ``values`` (local ``0 .. F``; the current slot and ``v`` held) with F_fric, F_oc, F_cc of the planned
+        steps, F_motion, the F_cm hinge and the goals on the last slot. Returns ``(problem, values, free)``,
+        ``free`` the static ``(8 (F + 1) + 2,)`` bool of the tangent entries that move (the planned slots)."""
+        cfg = self.config
+        F = cfg.future
+        planned = jnp.arange(1, F + 1)
+        se2 = {name: values[name][cfg.past - 1 :] for name in ("g", "o")}
+        local = Values.create(se2=se2, euclidean={"c": values["c"][cfg.past - 1 :], "v": values["v"]})
+        free = np.zeros(local.tangent_dim, bool)
+        free[local.slot_indices([(name, i) for name in ("g", "o", "c") for i in range(1, F + 1)])] = True
+        on = jnp.ones(F + 1, jnp.float32)
+        groups = (
+            self._friction(planned, cfg.sigma_fric_plan, on),
+            self._contact_on_object(planned, on[1:]),
+            self._contact_continuity(planned, on),
+            *self._control(0, goal),
+        )
+        return Problem(groups), local, free
+
+    def _friction(self, to: jax.Array, sigma: jax.Array, filled: jax.Array) -> FactorGroup:
+        """F_fric from each slot ``to - 1`` to ``to`` (``(M,)`` slots), on where both ends are ``filled``
+        (``(N,)`` over the slots of the window at hand)."""
+        m = to.shape[0]
+        return FactorGroup.create(
+            factors.friction,
+            [("g", to - 1), ("o", to - 1), ("c", to - 1), ("g", to), ("o", to), ("v", jnp.zeros(m, jnp.int32))],
+            (jnp.broadcast_to(self.hull, (m, *self.hull.shape)), jnp.broadcast_to(self.floor_params, (m, 2))),
+            sigma,
+            active=filled[to - 1] * filled[to],
+        )
+
+    def _contact_on_object(self, slots: jax.Array, active: jax.Array) -> FactorGroup:
+        """F_oc at each of the ``(M,)`` slots, ``active`` ``(M,)``."""
+        m = slots.shape[0]
+        return FactorGroup.create(
+            factors.contact_on_object,
+            [("o", slots), ("c", slots)],
+            (jnp.broadcast_to(self.hull, (m, *self.hull.shape)), jnp.broadcast_to(self.floor_params, (m, 2))),
+            jnp.full(2, self.config.sigma_oc),
+            active=active,
+        )
+
+    def _contact_continuity(self, to: jax.Array, filled: jax.Array) -> FactorGroup:
+        """F_cc from each slot ``to - 1`` to ``to``, on where both ends are ``filled`` (as :meth:`_friction`)."""
+        return FactorGroup.create(
+            factors.contact_continuity,
+            [("c", to - 1), ("c", to)],
+            (jnp.broadcast_to(self.floor_params, (to.shape[0], 2)),),
+            jnp.atleast_1d(self.config.sigma_cc),
+            active=filled[to - 1] * filled[to],
+        )
+
+    def _control(self, current: int, goal: Goal | None = None) -> tuple[FactorGroup, ...]:
+        """F_motion and the F_cm hinge on the ``F`` planned steps after slot ``current`` and, given a
+        ``goal``, F_goal,go / F_goal,o / F_goal,c on the last of them."""
+        cfg = self.config
+        F = cfg.future
+        f32 = jnp.float32
+        steps = current + jnp.arange(F)
+        groups = (
+            FactorGroup.create(factors.motion, [("g", steps), ("g", steps + 1)], (), cfg.sigma_motion),
             FactorGroup.create(
                 factors.contact_maintenance,
-                [("g", jnp.arange(P - 1, N - 1)), ("c", jnp.arange(P - 1, N - 1)), ("g", jnp.arange(P, N))],
+                [("g", steps), ("c", steps), ("g", steps + 1)],
                 (jnp.full((F, 1), cfg.cm_epsilon, f32), jnp.broadcast_to(self.floor_params, (F, 2))),
                 jnp.atleast_1d(cfg.sigma_cm),
             ),
+        )
+        if goal is None:
+            return groups
+        last = jnp.array([current + F])
+        return (
+            *groups,
             FactorGroup.create(
                 factors.goal_relative,
                 [("g", last), ("o", last)],
                 (goal.relative[None],),
-                goal_sigma,
+                jnp.where(goal.relative_mask > 0, cfg.sigma_goal_relative, _OFF),
                 active=(goal.relative_mask.sum() > 0).astype(f32)[None],
             ),
             FactorGroup.create(
@@ -439,9 +481,7 @@ class EstimatorController:
                 jnp.atleast_1d(cfg.sigma_goal_contact),
                 active=goal.use_contact[None],
             ),
-            prior.factor(),
         )
-        return Problem(groups)
 
     # ------------------------------------------------------------------ online
     def _map(self, fstate: FilterState) -> tuple[jax.Array, jax.Array]:
@@ -507,27 +547,22 @@ class EstimatorController:
         return self.step(self.empty_state(), gripper_pose, evidence, goal, plan, mask)
 
     def _solve(self, s: EstimatorState, goal: Goal, plan: bool) -> tuple[EstimatorState, Estimate]:
-        """Estimate, then plan (``solver.solve_two_phase``, one loop): the window is solved with the goal
-        factors off (the estimate, its status and the linearisation for the next marginalisation), then
-        again with them on and only the future slots free (the plan, conditioned on the estimate).
-        Solving both at once would let a goal the plan cannot reach pull the estimate toward it.
-        ``plan=False`` skips the second phase (pure estimation: the plan is then the goal-free future and
+        """Estimate, then plan: LM on :meth:`window_problem` (the estimate, its status and the linearisation
+        for the next marginalisation), then on :meth:`plan_window` from the window's free-running future,
+        conditioned on the estimate. Apart, so a goal the plan cannot reach within the horizon does not
+        pull the estimate toward it, and the plan's normal equations have only the planned slots' unknowns.
+        ``plan=False`` skips the second (pure estimation: the plan is then the goal-free future and
         ``plan_status`` the estimation's)."""
         cfg = self.config
-        P, N = cfg.past, cfg.past + cfg.future
-        no_goal = jax.tree.map(jnp.zeros_like, goal)
+        P = cfg.past
         goal = goal_twin(goal, self.symmetries, s.values["g"][P - 1], s.values["o"][P - 1])
-        problem = self._problem(s, no_goal, s.prior)
-        select = touching(problem, _DROP_SLOTS)
-        if plan:
-            free = np.zeros(s.values.tangent_dim, bool)
-            free[s.values.slot_indices([(name, i) for name in ("g", "o", "c") for i in range(P, N)])] = True
-            values, status, plan_status, marginal = solve_two_phase(
-                problem, self._problem(s, goal, s.prior), s.values, jnp.asarray(free), cfg.lm, select
-            )
-        else:
-            values, status, marginal = solve_and_linearize(problem, s.values, cfg.lm, select)
-            plan_status = status
+        problem = self.window_problem(s)
+        values, status, marginal = solve_and_linearize(problem, s.values, cfg.lm, touching(problem, _DROP_SLOTS))
+        plan_status = status
+        if plan and cfg.future > 0:
+            plan_problem, plan_init, free = self.plan_window(values, goal)
+            future, plan_status, _ = solve_and_linearize(plan_problem, plan_init, cfg.lm, free=jnp.asarray(free))
+            values = values.set(**{name: values[name].at[P:].set(future[name][1:]) for name in ("g", "o", "c")})
         s = s._replace(values=values, status=status, marginal=marginal)
         g, o = values["g"][P - 1], values["o"][P - 1]
         X_disc, _ = self._map(s.discrete)

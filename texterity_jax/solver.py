@@ -71,7 +71,6 @@ __all__ = [
     "linearize",
     "solve",
     "solve_and_linearize",
-    "solve_two_phase",
     "touching",
     "marginalize",
     "marginalize_linearized",
@@ -476,9 +475,7 @@ class _LMState(NamedTuple):
     nu: jax.Array
     evaluations: jax.Array  # body calls so far; iterations = evaluations - 1
     status: jax.Array
-    selected: Linearization | None  # the selected factors' normal equations at ``values`` (first phase)
-    phase: jax.Array  # 0, or 1 in the second phase of a two-phase solve
-    first_status: SolveStatus | None  # the first phase's record, in a two-phase solve
+    selected: Linearization | None  # the selected factors' normal equations at ``values``
 
 
 @jax.jit
@@ -534,48 +531,18 @@ def solve_and_linearize(
     return _solve(problem, init, config, select, free)
 
 
-@jax.jit
-def solve_two_phase(
-    problem: Problem,
-    then: Problem,
-    init: Values,
-    then_free: jax.Array,
-    config: LMConfig | None = None,
-    select: tuple[jax.Array, ...] | None = None,
-) -> tuple[Values, SolveStatus, SolveStatus, Linearization]:
-    """:func:`solve_and_linearize` of ``problem``, then, from its solution, of ``then`` (a problem of
-    the same structure: other data, sigmas or ``active``) with only the ``(D,)`` bool ``then_free``
-    entries free, in one ``lax.while_loop`` (one linearisation site: compiles like a single solve).
-
-    Returns:
-        ``(values, status, then_status, linearization)``: the second phase's values, both phases'
-        statuses, and the first phase's linearisation at its solution (``select`` as in
-        :func:`solve_and_linearize`).
-    """
-    return _solve(problem, init, config, select, None, (then, then_free))
-
-
 def _solve(
     problem: Problem,
     init: Values,
     config: LMConfig | None,
     select: tuple[jax.Array, ...] | None,
     free: jax.Array | None,
-    then: tuple[Problem, jax.Array] | None = None,
 ):
-    """The LM loop; with ``then = (problem2, free2)`` a second phase follows in the same loop (one
-    linearisation site for both): once the first phase stops, LM restarts from its values on
-    ``problem2`` (same structure) with only ``free2`` free. Returns ``(values, status, lin)`` or, with
-    ``then``, ``(values, status, status2, lin)`` (``lin``: the first phase's)."""
+    """The LM loop of :func:`solve` and :func:`solve_and_linearize`; returns ``(values, status, lin)``."""
     config = LMConfig() if config is None else config
     dtype = jnp.result_type(float)
     dim = init.tangent_dim
     sqrt_eps = float(np.sqrt(np.finfo(dtype).eps))
-    free_first = free
-    if then is not None:
-        all_free = jnp.ones(dim, bool) if free is None else free
-        if select is None:  # the first phase's whole linearisation is handed back
-            select = tuple(jnp.ones(fg.num_factors, dtype) for fg in problem.factors)
 
     def stopped(status, evaluations):
         return (status != _RUNNING) | (evaluations > config.max_iterations)
@@ -583,17 +550,11 @@ def _solve(
     # One linearisation site (the candidate's, in the loop body) keeps the compiled program small: the
     # first body call evaluates ``init`` itself and always takes it.
     def cond(s: _LMState) -> jax.Array:
-        done = stopped(s.status, s.evaluations)
-        return ~done if then is None else ~(done & (s.phase == 1))
+        return ~stopped(s.status, s.evaluations)
 
     def body(s: _LMState) -> _LMState:
-        prob, free = problem, free_first
-        if then is not None:
-            second = s.phase == 1
-            prob = jax.tree.map(lambda a, b: jnp.where(second, b, a), problem, then[0])
-            free = jnp.where(second, then[1], all_free)
         first = s.evaluations == 0
-        lin_c, selected_c = _normal_equations(prob, s.candidate, select)
+        lin_c, selected_c = _normal_equations(problem, s.candidate, select)
         cost_c, g_c, h_c = lin_c
         finite = jnp.isfinite(cost_c) & jnp.all(jnp.isfinite(g_c))  # a non-finite J in an active row reaches g
         scale = jnp.maximum(jnp.diagonal(s.h), config.min_diagonal)
@@ -616,8 +577,7 @@ def _solve(
         cost = jnp.where(take, cost_c, s.cost)
         g = jnp.where(take, g_c, s.g)
         h = jnp.where(take, h_c, s.h)
-        keep_first = take if then is None else take & (s.phase == 0)
-        selected = jax.tree.map(lambda a, b: jnp.where(keep_first, a, b), selected_c, s.selected)
+        selected = jax.tree.map(lambda a, b: jnp.where(take, a, b), selected_c, s.selected)
 
         small_decrease = accept & ((gain <= config.cost_rtol * s.cost) | (cost_c <= config.cost_atol))
         step_bound = config.step_tol * (_max_abs(s.values) + config.step_tol)
@@ -642,7 +602,7 @@ def _solve(
         # lower the cost, so the damping grows.
         delta_ok = jnp.all(jnp.isfinite(delta))
         delta = jnp.where(delta_ok, delta, 0.0)
-        out = _LMState(
+        return _LMState(
             values=values,
             cost=cost,
             g=g,
@@ -656,27 +616,7 @@ def _solve(
             evaluations=s.evaluations + 1,
             status=status.astype(jnp.int32),
             selected=selected,
-            phase=s.phase,
-            first_status=s.first_status,
         )
-        if then is None:
-            return out
-        # the first phase has stopped: record it and restart LM from its values on the second problem
-        switch = (s.phase == 0) & stopped(out.status, out.evaluations)
-        restart = out._replace(
-            candidate=values,
-            delta=jnp.zeros_like(delta),
-            delta_ok=jnp.asarray(True),
-            cost=jnp.asarray(jnp.inf, dtype),
-            initial_cost=jnp.asarray(jnp.nan, dtype),
-            lam=jnp.asarray(config.lambda_init, dtype),
-            nu=jnp.asarray(2.0, dtype),
-            evaluations=jnp.zeros((), jnp.int32),
-            status=jnp.asarray(_RUNNING, jnp.int32),
-            phase=jnp.ones((), jnp.int32),
-            first_status=_summary(out),
-        )
-        return jax.tree.map(lambda a, b: jnp.where(switch, a, b), restart, out)
 
     state = _LMState(
         values=init,
@@ -694,17 +634,10 @@ def _solve(
         selected=None
         if select is None
         else Linearization(jnp.zeros((), dtype), jnp.zeros(dim, dtype), jnp.zeros((dim, dim), dtype)),
-        phase=jnp.zeros((), jnp.int32),
-        first_status=None,
     )
-    if then is not None:
-        zero = jnp.zeros((), dtype)
-        state = state._replace(first_status=SolveStatus(jnp.int32(0), jnp.int32(0), zero, zero, zero, zero))
     state = jax.lax.while_loop(cond, body, state)
-    if then is None:
-        lin = Linearization(state.cost, state.g, state.h) if select is None else state.selected
-        return state.values, _summary(state), lin
-    return state.values, state.first_status, _summary(state), state.selected
+    lin = Linearization(state.cost, state.g, state.h) if select is None else state.selected
+    return state.values, _summary(state), lin
 
 
 def _summary(state: _LMState) -> SolveStatus:
