@@ -17,11 +17,12 @@ relative pose plus noise):
   20-step lag (it relinearises every factor of the window and marginalises the dropped step at each
   update) against our estimation-only step, and a batch ``LevenbergMarquardtOptimizer`` on a 20-step
   window against our ``solve`` on the same window from the same initial values. Both optimisers stop
-  after 6 iterations or a relative cost decrease below 1e-5 (the estimator's settings), with
+  after 6 iterations or a relative cost decrease below 1e-3 (the estimation solve's settings), with
   Marquardt's diagonal damping.
 
     python benchmarks/estimator.py            # full: batches of 100 and 1,000 windows (and 10,000 on a GPU)
     python benchmarks/estimator.py --quick    # batch of 64 (1,000 on a GPU), shorter logs
+    python benchmarks/estimator.py --batches 1000 10000    # other batch sizes
 
 Writes ``benchmarks/results/estimator.json`` (``estimator_gpu.json`` on a GPU).
 """
@@ -59,7 +60,7 @@ MAP_NOISE = np.array([2.5e-3, 2.5e-3, 0.08])
 EVIDENCE_SIGMA = np.array([5e-3, 5e-3, np.deg2rad(10.0)])
 PAST, FUTURE = 20, 10
 LM = EstimatorConfig().lm
-"""The estimator's LM settings (6 iterations, relative cost decrease 1e-5)."""
+"""The estimator's LM settings of its estimation solve (6 iterations, relative cost decrease 1e-3)."""
 
 
 def make_logs(n_logs: int, steps: int, seed: int = 0) -> dict:
@@ -314,9 +315,11 @@ def time_gtsam(model, logs, n_windows: int) -> dict:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--quick", action="store_true", help="batch of 64 on a CPU (1,000 on a GPU), shorter logs")
+    parser.add_argument("--batches", type=int, nargs="+", help="the vmapped batch sizes (instead of the defaults)")
     args = parser.parse_args()
     gpu = jax.default_backend() == "gpu"
     batches = ([1000] if gpu else [64]) if args.quick else [100, 1000] + ([10000] if gpu else [])
+    batches = args.batches or batches
     steps = 40 if args.quick else 60
     model = lattice_model()
     logs = make_logs(max(batches), steps)

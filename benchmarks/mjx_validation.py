@@ -64,12 +64,14 @@ PAPER_TABLE_II = {"aux": (10, 9), "pin": (6, 3), "stud": (7, 5), "usb": (7, 6)}
 
 
 def l_bracket(folder: Path) -> Path:
-    """An L-bracket (32 x 6 mm arm, 6 x 18 mm leg, 5 mm thick) as a millimetre STL in ``folder``."""
-    arm = trimesh.creation.box(extents=(32.0, 6.0, 5.0))
-    arm.apply_translation((0.0, -6.0, 0.0))
-    leg = trimesh.creation.box(extents=(6.0, 18.0, 5.0))
-    leg.apply_translation((-13.0, 0.0, 0.0))
-    mesh = trimesh.boolean.union([arm, leg])
+    """An L-bracket (32 x 6 mm arm, 6 x 18 mm leg, 5 mm thick) as a millimetre STL in ``folder``: its L
+    outline extruded by hand (a boolean union of two boxes would need a mesh-boolean backend)."""
+    outline = np.array([[-16.0, -9.0], [16.0, -9.0], [16.0, -3.0], [-10.0, -3.0], [-10.0, 9.0], [-16.0, 9.0]])
+    n = len(outline)
+    vertices = np.concatenate([np.c_[outline, np.full(n, -2.5)], np.c_[outline, np.full(n, 2.5)]])
+    cap = np.array([[0, 1, 2], [0, 2, 3], [0, 3, 5], [3, 4, 5]])  # the L's outline is counter-clockwise
+    sides = [[i, (i + 1) % n, (i + 1) % n + n] for i in range(n)] + [[i, (i + 1) % n + n, i + n] for i in range(n)]
+    mesh = trimesh.Trimesh(vertices, np.concatenate([cap[:, ::-1], cap + n, sides]))
     path = folder / "l_bracket.stl"
     mesh.export(path)
     return path

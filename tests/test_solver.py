@@ -385,6 +385,25 @@ def test_status_converged_max_iterations_and_failed(graph):
     np.testing.assert_array_equal(np.asarray(values["x"]), bad.astype(np.float32))
 
 
+def linear_residual(x, a, b):
+    return (a @ x - b)[None]
+
+
+def test_a_step_predicted_to_gain_under_the_tolerance_is_not_evaluated():
+    rng = np.random.default_rng(5)
+    a = rng.normal(size=(30, 3))
+    b = a @ np.array([0.5, -1.0, 2.0]) + rng.normal(0.0, 0.1, 30)
+    problem = Problem((FactorGroup.create(linear_residual, [("x", np.zeros(30, int))], (a, b), [0.1]),))
+    init = Values.create(euclidean={"x": np.zeros((1, 3))})
+    # one (barely damped) Gauss-Newton step solves a linear problem; the next one is predicted to gain
+    # about lambda^2 = 1e-8 of the first (~1e-4), under 1e-5 of the cost (~15): the solve ends without it
+    values, status = solve(problem, init, LMConfig(cost_rtol=1e-5))
+    assert int(status.status) == Status.CONVERGED and int(status.iterations) == 1
+    np.testing.assert_allclose(values["x"][0], np.linalg.lstsq(a, b, rcond=None)[0], atol=1e-3)
+    _, status = solve(problem, init, LMConfig(cost_rtol=0.0, max_iterations=5))
+    assert int(status.iterations) > 1  # no tolerance: the next step is taken
+
+
 def test_inactive_factor_is_the_same_as_no_factor(graph, graph_reference):
     """``active = 0`` removes an instance exactly, even one whose data is NaN; an active NaN fails cleanly."""
     n_pairs = len(graph["pairs"])

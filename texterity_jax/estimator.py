@@ -105,10 +105,14 @@ class EstimatorConfig:
         sigma_goal_contact: F_goal,c: a sixteenth of the 2 mm contact tolerance (the goal angle's sigma is a
             tenth of its 3 deg). At 0.5 mm, a quarter, the plan settled 2.1 mm short of a 5 mm slide on the
             pin: the relative-angle goal won the trade.
-        lm: solver settings (the estimation and the planning solve of a step each get ``max_iterations``).
-            Six: each step warm-starts from the last, so the receding horizon needs no full convergence per step; on the
-            friction-model closed loop (aux, stud, pin goals, 2 seeds x 80 steps) 6 iterations reached
-            every goal that 15 did, with the same estimation error, in about half the time (4 missed one).
+        lm: the estimation solve's settings. Six iterations: each step warm-starts from the last, so the
+            receding horizon needs no full convergence per step (on the friction-model closed loop, aux, stud
+            and pin goals, 2 seeds x 80 steps, 6 reached every goal that 15 did, with the same estimation
+            error). A relative decrease of 1e-3 ends it: past the second iteration the steps of a full
+            window gain 1e-4 .. 5e-4 of the cost or are rejected, and at 1e-5 93 % of the updates on the
+            estimator benchmark's logs ran all 6.
+        plan_lm: the planning solve's settings. It keeps the tight 1e-5: at 1e-3 the plans of the
+            sliding-contact goals stopped short (2 of 12 reached instead of 11 of 12).
     """
 
     past: jdc.Static[int] = 20
@@ -135,7 +139,8 @@ class EstimatorConfig:
     sigma_goal_orientation: jax.Array | float = 5e-3
     sigma_goal_contact: jax.Array | float = 1.25e-4
     sigma_tie: jax.Array | float = 1e-3
-    lm: LMConfig = jdc.field(default_factory=lambda: LMConfig(max_iterations=6, cost_rtol=1e-5))
+    lm: LMConfig = jdc.field(default_factory=lambda: LMConfig(max_iterations=6, cost_rtol=1e-3))
+    plan_lm: LMConfig = jdc.field(default_factory=lambda: LMConfig(max_iterations=6, cost_rtol=1e-5))
 
 
 @jdc.pytree_dataclass
@@ -201,6 +206,10 @@ class EstimatorState(NamedTuple):
     marginal: Linearization
     """normal equations ``(D,)``, ``(D, D)`` of the factors touching slot 0 at ``values``, from the last
     solve's final linearisation: the next slide marginalises slot 0 from them without linearising again."""
+    continuation: dict[str, jax.Array]
+    """the planned slots of the last estimation solve, ``g (F, 3)``, ``o (F, 3)``, ``c (F, 2)``: the
+    goal-free future, from which the next estimation solve starts its planned slots (``values`` holds the
+    plan there)."""
 
 
 class Estimate(NamedTuple):
@@ -537,6 +546,7 @@ class EstimatorController:
             count=jnp.int32(0),
             status=zero_status,
             marginal=Linearization(jnp.float32(0), jnp.zeros(D), jnp.zeros((D, D))),
+            continuation={name: values[name][P:] for name in ("g", "o", "c")},
         )
 
     def init(
@@ -548,8 +558,9 @@ class EstimatorController:
 
     def _solve(self, s: EstimatorState, goal: Goal, plan: bool) -> tuple[EstimatorState, Estimate]:
         """Estimate, then plan: LM on :meth:`window_problem` (the estimate, its status and the linearisation
-        for the next marginalisation), then on :meth:`plan_window` from the window's free-running future,
-        conditioned on the estimate. Apart, so a goal the plan cannot reach within the horizon does not
+        for the next marginalisation), then on :meth:`plan_window`, conditioned on the estimate. Each
+        starts its planned slots where its own last solve left them, slid by a step (``s.continuation`` and
+        the last plan). Apart, so a goal the plan cannot reach within the horizon does not
         pull the estimate toward it, and the plan's normal equations have only the planned slots' unknowns.
         ``plan=False`` skips the second (pure estimation: the plan is then the goal-free future and
         ``plan_status`` the estimation's)."""
@@ -557,13 +568,16 @@ class EstimatorController:
         P = cfg.past
         goal = goal_twin(goal, self.symmetries, s.values["g"][P - 1], s.values["o"][P - 1])
         problem = self.window_problem(s)
-        values, status, marginal = solve_and_linearize(problem, s.values, cfg.lm, touching(problem, _DROP_SLOTS))
+        init = s.values.set(**{name: s.values[name].at[P:].set(s.continuation[name]) for name in ("g", "o", "c")})
+        values, status, marginal = solve_and_linearize(problem, init, cfg.lm, touching(problem, _DROP_SLOTS))
+        continuation = {name: values[name][P:] for name in ("g", "o", "c")}
         plan_status = status
         if plan and cfg.future > 0:
-            plan_problem, plan_init, free = self.plan_window(values, goal)
-            future, plan_status, _ = solve_and_linearize(plan_problem, plan_init, cfg.lm, free=jnp.asarray(free))
+            last_plan = {name: values[name].at[P:].set(s.values[name][P:]) for name in ("g", "o", "c")}
+            plan_problem, plan_init, free = self.plan_window(values.set(**last_plan), goal)
+            future, plan_status, _ = solve_and_linearize(plan_problem, plan_init, cfg.plan_lm, free=jnp.asarray(free))
             values = values.set(**{name: values[name].at[P:].set(future[name][1:]) for name in ("g", "o", "c")})
-        s = s._replace(values=values, status=status, marginal=marginal)
+        s = s._replace(values=values, status=status, marginal=marginal, continuation=continuation)
         g, o = values["g"][P - 1], values["o"][P - 1]
         X_disc, _ = self._map(s.discrete)
         est = Estimate(
@@ -661,5 +675,6 @@ class EstimatorController:
             count=s.count + 1,
             status=s.status,
             marginal=s.marginal,
+            continuation={name: start(s.continuation[name], values[name][P]) for name in ("g", "o", "c")},
         )
         return self._solve(s, goal, plan)

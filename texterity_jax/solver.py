@@ -306,10 +306,11 @@ class LMConfig:
 
     Attributes:
         max_iterations: cap on iterations (one damped solve + one candidate evaluation each).
-        cost_rtol: converged when an accepted step lowers the cost by less than ``cost_rtol * cost``
-            (in float32, values much below 1e-7 are under the rounding of the cost: ``step_tol`` then
-            ends the solve). Robust losses converge linearly, so tighten this for them when accuracy
-            matters more than iterations.
+        cost_rtol: converged when an accepted step lowers the cost by less than ``cost_rtol * cost``, or
+            when the next step's predicted decrease is below that (it is then not evaluated). In float32,
+            values much below 1e-7 are under the rounding of the cost: ``step_tol`` then ends the solve.
+            Robust losses converge linearly, so tighten this for them when accuracy matters more than
+            iterations.
         cost_atol: converged when an accepted step reaches a cost below this.
         grad_tol: converged when ``max |g|`` of the gradient at the current values is below this.
         step_tol: converged when a computed step (accepted or not) has
@@ -470,6 +471,7 @@ class _LMState(NamedTuple):
     candidate: Values  # the values the next body call evaluates
     delta: jax.Array  # the step that made ``candidate`` (zero for the initial values)
     delta_ok: jax.Array  # False when the Cholesky of that step failed (``candidate`` = ``values``)
+    predicted: jax.Array  # the decrease the damped quadratic model predicts for ``delta``
     initial_cost: jax.Array
     lam: jax.Array
     nu: jax.Array
@@ -557,8 +559,7 @@ def _solve(
         lin_c, selected_c = _normal_equations(problem, s.candidate, select)
         cost_c, g_c, h_c = lin_c
         finite = jnp.isfinite(cost_c) & jnp.all(jnp.isfinite(g_c))  # a non-finite J in an active row reaches g
-        scale = jnp.maximum(jnp.diagonal(s.h), config.min_diagonal)
-        predicted = 0.5 * jnp.dot(s.delta, s.lam * scale * s.delta - s.g)
+        predicted = s.predicted
         # Near the optimum the cost difference drowns in rounding (in float32 the cost of a pose window
         # carries a relative error ~1e-5..1e-4); there the decrease is measured by the trapezoid rule on
         # the directional derivatives at both ends, -(g + g_c) . delta / 2: exact for a quadratic and free
@@ -602,6 +603,11 @@ def _solve(
         # lower the cost, so the damping grows.
         delta_ok = jnp.all(jnp.isfinite(delta))
         delta = jnp.where(delta_ok, delta, 0.0)
+        predicted = 0.5 * jnp.dot(delta, lam * jnp.maximum(jnp.diagonal(h), config.min_diagonal) * delta - g)
+        # A step whose predicted decrease is under the tolerance would end the solve once taken: stop before it.
+        negligible = more & delta_ok & (predicted <= config.cost_rtol * cost)
+        status = jnp.where(negligible, Status.CONVERGED, status)
+        delta = jnp.where(negligible, 0.0, delta)
         return _LMState(
             values=values,
             cost=cost,
@@ -610,6 +616,7 @@ def _solve(
             candidate=values.retract(delta),
             delta=delta,
             delta_ok=delta_ok,
+            predicted=predicted,
             initial_cost=jnp.where(first, cost_c, s.initial_cost),
             lam=lam,
             nu=nu,
@@ -626,6 +633,7 @@ def _solve(
         candidate=init,
         delta=jnp.zeros(dim, dtype),
         delta_ok=jnp.asarray(True),
+        predicted=jnp.zeros((), dtype),
         initial_cost=jnp.asarray(jnp.nan, dtype),
         lam=jnp.asarray(config.lambda_init, dtype),
         nu=jnp.asarray(2.0, dtype),
