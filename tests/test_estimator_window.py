@@ -40,7 +40,7 @@ from estimation_helpers import PRIOR, TRUTH, map_model, measured_state, noisy_me
 from test_friction import HULL
 
 from texterity_jax import friction as fr
-from texterity_jax.estimator import EstimatorController, Goal
+from texterity_jax.estimator import OFFLINE_LM, EstimatorConfig, EstimatorController, Goal
 from texterity_jax.geometry import Floor, compose, lowest_point, relative
 from texterity_jax.solver import LMConfig, Status, solve
 
@@ -108,7 +108,8 @@ def test_sliding_window_with_marginalisation_matches_the_full_batch():
     g_meas, X_map = g_meas.astype(np.float32), X_map.astype(np.float32)
     confidence = np.where(np.arange(T) >= T - 30, 0.1, 1.0)
     model, evidence = map_model(X_map, HULL, Floor(), confidence)
-    ctrl = EstimatorController.create(model, HULL, Floor(), PRIOR)
+    # the offline solver settings: the window converged at each step, so what is left is the marginalisation's
+    ctrl = EstimatorController.create(model, HULL, Floor(), PRIOR, EstimatorConfig(lm=OFFLINE_LM))
     P = ctrl.config.past
 
     final, (maps, weights, statuses) = run_online(ctrl, g_meas, evidence)

@@ -63,6 +63,7 @@ from texterity_jax.tactile.registration import Imprint, register
 
 __all__ = [
     "EstimatorConfig",
+    "OFFLINE_LM",
     "Goal",
     "EstimatorController",
     "EstimatorState",
@@ -72,6 +73,11 @@ __all__ = [
     "goal_twin",
 ]
 
+OFFLINE_LM = LMConfig(max_iterations=6, cost_rtol=1e-5)
+"""The estimation solve's settings for offline estimation, which has no deadline (``EstimatorConfig(lm=
+OFFLINE_LM)``, the default of ``pipeline.estimate_continuous``): the tight 1e-5 of the plan. With the online
+default (1e-3) the last window of a 200-step log ended 0.08 mm / 0.25 deg from the full batch, with this 0.05 mm /
+0.14 deg (``tests/test_estimator_window.py``)."""
 _OFF = 1e6
 """Sigma of a switched-off goal component (its residual then weighs nothing)."""
 _TWIN_LENGTH = 0.02
@@ -206,10 +212,6 @@ class EstimatorState(NamedTuple):
     marginal: Linearization
     """normal equations ``(D,)``, ``(D, D)`` of the factors touching slot 0 at ``values``, from the last
     solve's final linearisation: the next slide marginalises slot 0 from them without linearising again."""
-    continuation: dict[str, jax.Array]
-    """the planned slots of the last estimation solve, ``g (F, 3)``, ``o (F, 3)``, ``c (F, 2)``: the
-    goal-free future, from which the next estimation solve starts its planned slots (``values`` holds the
-    plan there)."""
 
 
 class Estimate(NamedTuple):
@@ -546,7 +548,6 @@ class EstimatorController:
             count=jnp.int32(0),
             status=zero_status,
             marginal=Linearization(jnp.float32(0), jnp.zeros(D), jnp.zeros((D, D))),
-            continuation={name: values[name][P:] for name in ("g", "o", "c")},
         )
 
     def init(
@@ -558,26 +559,24 @@ class EstimatorController:
 
     def _solve(self, s: EstimatorState, goal: Goal, plan: bool) -> tuple[EstimatorState, Estimate]:
         """Estimate, then plan: LM on :meth:`window_problem` (the estimate, its status and the linearisation
-        for the next marginalisation), then on :meth:`plan_window`, conditioned on the estimate. Each
-        starts its planned slots where its own last solve left them, slid by a step (``s.continuation`` and
-        the last plan). Apart, so a goal the plan cannot reach within the horizon does not
-        pull the estimate toward it, and the plan's normal equations have only the planned slots' unknowns.
-        ``plan=False`` skips the second (pure estimation: the plan is then the goal-free future and
-        ``plan_status`` the estimation's)."""
+        for the next marginalisation), then on :meth:`plan_window`, conditioned on the estimate. Apart, so a
+        goal the plan cannot reach within the horizon does not pull the estimate toward it, and the plan's
+        normal equations have only the planned slots' unknowns. Both start their planned slots at the last
+        plan, slid by a step (started from the estimation's goal-free future, the plan of a sliding-contact
+        goal never built up its push). ``plan=False`` skips the second (pure estimation: the plan is then
+        the goal-free future and ``plan_status`` the estimation's)."""
         cfg = self.config
         P = cfg.past
         goal = goal_twin(goal, self.symmetries, s.values["g"][P - 1], s.values["o"][P - 1])
         problem = self.window_problem(s)
-        init = s.values.set(**{name: s.values[name].at[P:].set(s.continuation[name]) for name in ("g", "o", "c")})
-        values, status, marginal = solve_and_linearize(problem, init, cfg.lm, touching(problem, _DROP_SLOTS))
-        continuation = {name: values[name][P:] for name in ("g", "o", "c")}
+        values, status, marginal = solve_and_linearize(problem, s.values, cfg.lm, touching(problem, _DROP_SLOTS))
         plan_status = status
         if plan and cfg.future > 0:
             last_plan = {name: values[name].at[P:].set(s.values[name][P:]) for name in ("g", "o", "c")}
             plan_problem, plan_init, free = self.plan_window(values.set(**last_plan), goal)
             future, plan_status, _ = solve_and_linearize(plan_problem, plan_init, cfg.plan_lm, free=jnp.asarray(free))
             values = values.set(**{name: values[name].at[P:].set(future[name][1:]) for name in ("g", "o", "c")})
-        s = s._replace(values=values, status=status, marginal=marginal, continuation=continuation)
+        s = s._replace(values=values, status=status, marginal=marginal)
         g, o = values["g"][P - 1], values["o"][P - 1]
         X_disc, _ = self._map(s.discrete)
         est = Estimate(
@@ -675,6 +674,5 @@ class EstimatorController:
             count=s.count + 1,
             status=s.status,
             marginal=s.marginal,
-            continuation={name: start(s.continuation[name], values[name][P]) for name in ("g", "o", "c")},
         )
         return self._solve(s, goal, plan)

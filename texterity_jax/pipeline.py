@@ -16,7 +16,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from texterity_jax.discrete import DiscreteConfig, DiscreteModel, decode_batch
-from texterity_jax.estimator import EstimatorController, Goal
+from texterity_jax.estimator import OFFLINE_LM, EstimatorConfig, EstimatorController, Goal
 from texterity_jax.friction import DEFAULT_PRIOR, FrictionParams
 from texterity_jax.geometry import Floor
 from texterity_jax.grid import PoseGrid
@@ -248,7 +248,8 @@ def estimate_continuous(
         logs: the logs.
         prior: prior on the friction parameters (default ``friction.DEFAULT_PRIOR``).
         masks: optional precomputed ``log_masks`` per log.
-        config: optional ``EstimatorConfig``.
+        config: optional ``EstimatorConfig`` (default: the defaults with the offline solver settings
+            ``estimator.OFFLINE_LM``).
         devices: the batch of logs is split over these (``sharding.Devices``; default every local device),
             padded to a multiple of their number.
         smoothed: the tactile factors take the whole log's Viterbi path (``discrete.decode_batch``, on the
@@ -264,7 +265,7 @@ def estimate_continuous(
         prep.obj.hull,
         prep.floor,
         DEFAULT_PRIOR if prior is None else prior,
-        config,
+        EstimatorConfig(lm=OFFLINE_LM) if config is None else config,
         symmetries=prep.obj.symmetries,
         imprint=Imprint.create(prep.obj, prep.sensor),
     )
