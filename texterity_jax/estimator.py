@@ -117,8 +117,9 @@ class EstimatorConfig:
             error). A relative decrease of 1e-3 ends it: past the second iteration the steps of a full
             window gain 1e-4 .. 5e-4 of the cost or are rejected, and at 1e-5 93 % of the updates on the
             estimator benchmark's logs ran all 6.
-        plan_lm: the planning solve's settings. It keeps the tight 1e-5: at 1e-3 the plans of the
-            sliding-contact goals stopped short (2 of 12 reached instead of 11 of 12).
+        plan_lm: the planning solve's settings: the 1e-5 that the closed loop was validated with. The looser
+            1e-3 was only tried together with a plan started from the goal-free future, which lost the
+            sliding-contact goals on its own, so what 1e-3 does to the plan is not known.
     """
 
     past: jdc.Static[int] = 20
