@@ -412,7 +412,7 @@ class EstimatorController:
         on = jnp.ones(F + 1, jnp.float32)
         groups = (
             self._friction(planned, cfg.sigma_fric_plan, on),
-            self._contact_on_object(planned, on[1:]),
+            self._contact_on_object(planned, on),
             self._contact_continuity(planned, on),
             *self._control(0, goal),
         )
@@ -430,15 +430,15 @@ class EstimatorController:
             active=filled[to - 1] * filled[to],
         )
 
-    def _contact_on_object(self, slots: jax.Array, active: jax.Array) -> FactorGroup:
-        """F_oc at each of the ``(M,)`` slots, ``active`` ``(M,)``."""
+    def _contact_on_object(self, slots: jax.Array, filled: jax.Array) -> FactorGroup:
+        """F_oc at each of the ``(M,)`` slots, on where the slot is ``filled`` (as :meth:`_friction`)."""
         m = slots.shape[0]
         return FactorGroup.create(
             factors.contact_on_object,
             [("o", slots), ("c", slots)],
             (jnp.broadcast_to(self.hull, (m, *self.hull.shape)), jnp.broadcast_to(self.floor_params, (m, 2))),
             jnp.full(2, self.config.sigma_oc),
-            active=active,
+            active=filled[slots],
         )
 
     def _contact_continuity(self, to: jax.Array, filled: jax.Array) -> FactorGroup:

@@ -588,12 +588,13 @@ def _solve(
         failed = jnp.where(first, ~finite, lam > config.lambda_max)
         status = jnp.where(converged & ~failed, Status.CONVERGED, jnp.where(failed, Status.FAILED, _RUNNING))
 
+        damping = lam * jnp.maximum(jnp.diagonal(h), config.min_diagonal)
+
         def damped_step(_):
             h_f, g_f = h, g
             if free is not None:  # frozen entries: identity rows, zero gradient, so their step is zero
                 h_f = jnp.where(free[:, None] & free[None, :], h, 0.0) + jnp.diag(jnp.where(free, 0.0, 1.0))
                 g_f = jnp.where(free, g, 0.0)
-            damping = lam * jnp.maximum(jnp.diagonal(h_f), config.min_diagonal)
             return -cho_solve(cho_factor(h_f + jnp.diag(damping), lower=True), g_f)
 
         # No step after the last evaluation (under vmap both branches run, and nothing is lost).
@@ -603,7 +604,7 @@ def _solve(
         # lower the cost, so the damping grows.
         delta_ok = jnp.all(jnp.isfinite(delta))
         delta = jnp.where(delta_ok, delta, 0.0)
-        predicted = 0.5 * jnp.dot(delta, lam * jnp.maximum(jnp.diagonal(h), config.min_diagonal) * delta - g)
+        predicted = 0.5 * jnp.dot(delta, damping * delta - g)
         # A step whose predicted decrease is under the tolerance would end the solve once taken: stop before it.
         negligible = more & delta_ok & (predicted <= config.cost_rtol * cost)
         status = jnp.where(negligible, Status.CONVERGED, status)
