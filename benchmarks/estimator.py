@@ -162,10 +162,13 @@ def measured_state(ctrl: EstimatorController, g, X):
     )
 
 
+_batched_measured_state = jax.jit(jax.vmap(measured_state, in_axes=(None, 0, 0)))
+
+
 def time_batched(ctrl, goal, logs, model, batch: int) -> dict:
     """One vmapped ``step`` of ``batch`` independent full windows (each absorbs its next measurement)."""
-    states = [measured_state(ctrl, logs["g"][b, :PAST], logs["X_noisy"][b, :PAST]) for b in range(batch)]
-    s = jax.tree.map(lambda *a: jnp.stack(a), *states)
+    g, X = jnp.asarray(logs["g"][:batch, :PAST]), jnp.asarray(logs["X_noisy"][:batch, :PAST])
+    s = _batched_measured_state(ctrl, g, X)
     evidence = [evidence_for(model, logs["X_noisy"][:batch, t]) for t in range(PAST, PAST + 5)]
     out = iter(range(5))
     iterations = []
