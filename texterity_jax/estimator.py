@@ -44,7 +44,18 @@ from texterity_jax.discrete.viterbi import FilterState
 from texterity_jax.discrete.viterbi import filter_step as discrete_step
 from texterity_jax.discrete.viterbi import init as discrete_init
 from texterity_jax.friction import FrictionParams
-from texterity_jax.geometry import Floor, between, compose, lowest_point, pose_offset, relative, wrap_angle
+from texterity_jax.friction import step as friction_step
+from texterity_jax.geometry import (
+    Floor,
+    between,
+    compose,
+    lowest_point,
+    pose_offset,
+    relative,
+    to_se2,
+    to_xyt,
+    wrap_angle,
+)
 from texterity_jax.metrics import nearest_twin
 from texterity_jax.solver import (
     DensePrior,
@@ -73,15 +84,21 @@ __all__ = [
     "goal_twin",
 ]
 
-OFFLINE_LM = LMConfig(max_iterations=6, cost_rtol=1e-5)
+OFFLINE_LM = LMConfig(max_iterations=12, cost_rtol=1e-5)
 """The estimation solve's settings for offline estimation, which has no deadline (``EstimatorConfig(lm=
-OFFLINE_LM)``, the default of ``pipeline.estimate_continuous``): the tight 1e-5 of the plan. With the online
-default (1e-3) the last window of a 200-step log ended 0.08 mm / 0.25 deg from the full batch, with this 0.05 mm /
-0.14 deg (``tests/test_estimator_window.py``)."""
+OFFLINE_LM)``, the default of ``pipeline.estimate_continuous``): up to 12 iterations and the tight 1e-5 of the
+plan. The last window of a 200-step log then ends 0.05 mm / 0.16 deg from the full batch
+(``tests/test_estimator_window.py``, tolerance 0.2 mm / 0.2 deg); capped at 6 iterations 0.08 mm / 0.23 deg, at 8
+0.09 mm / 0.26 deg, at 20 with 1e-6 0.05 mm / 0.16 deg."""
 _OFF = 1e6
 """Sigma of a switched-off goal component (its residual then weighs nothing)."""
 _TWIN_LENGTH = 0.02
 """Object length (m) in the normalized error by which a symmetric twin is picked: 1 rad counts like 1 cm."""
+
+
+def _slide(a: jax.Array) -> jax.Array:
+    """``(N, ...)`` window slots moved one slot toward the past, the last repeated."""
+    return jnp.concatenate([a[1:], a[-1:]])
 
 
 @jdc.pytree_dataclass
@@ -518,6 +535,36 @@ class EstimatorController:
         X = self.discrete.poses[nbrs]
         return X_best + w @ pose_offset(X, X_best)
 
+    def _warm_start(self, values: Values, gripper_pose: jax.Array) -> Values:
+        """The last solution slid by a step, as the next solve's start. The new current slot ``P-1``: the
+        measured gripper pose, the object pose that the friction model predicts for it from the last current
+        slot at the estimated ``v``, and that pose's lowest point as the contact (F_oc's). The planned slots
+        follow the last plan, carried rigidly by the new slot's corrections (the gripper's
+        ``g_meas g_pred^-1``; the object's ``o_new o_pred^-1``, the contact with it), so their steps keep the
+        plan's relative motions. Where the gripper went where it was planned to, this is the last solution
+        slid; where it did not (a log recorded without this plan), the solve does not start from an object
+        pose predicted for a gripper pose that never happened."""
+        P = self.config.past
+        g, o, c = (_slide(values[name]) for name in ("g", "o", "c"))
+        pred = friction_step(
+            values["g"][P - 1],
+            values["o"][P - 1],
+            values["c"][P - 1],
+            gripper_pose,
+            FrictionParams.from_log(values["v"][0]),
+            self.hull,
+            self.floor,
+        )
+        carry_g = to_se2(gripper_pose) @ to_se2(g[P - 1]).inverse()
+        carry_o = to_se2(pred.o_next) @ to_se2(o[P - 1]).inverse()
+        contact = lowest_point(pred.o_next, self.hull, self.floor)[1]
+        future = slice(P, None)
+        return values.set(
+            g=g.at[future].set(to_xyt(carry_g @ to_se2(g[future]))).at[P - 1].set(gripper_pose),
+            o=o.at[future].set(to_xyt(carry_o @ to_se2(o[future]))).at[P - 1].set(pred.o_next),
+            c=c.at[future].set(jax.vmap(carry_o.apply)(c[future])).at[P - 1].set(contact),
+        )
+
     def empty_state(self) -> EstimatorState:
         """The state before the first measurement (``count == 0``): :meth:`step` then starts the episode."""
         cfg = self.config
@@ -622,7 +669,6 @@ class EstimatorController:
             lambda: marginalize_linearized(s.marginal, s.values, _DROP_SLOTS, _KEEP_SLOTS).with_slots(_PRIOR_SLOTS),
             lambda: s.prior,
         )
-        roll = lambda a: jnp.concatenate([a[1:], a[-1:]])  # noqa: E731
         fresh = s.count == 0
         if mask is not None and self.imprint is not None and cfg.check_modes > 0 and discrete_estimate is None:
             evidence = mode_check.check_modes(
@@ -640,8 +686,8 @@ class EstimatorController:
             lambda: discrete_init(self.discrete, evidence, gripper_pose),
             lambda: discrete_step(self.discrete, s.discrete, evidence, gripper_pose),
         )
-        v = s.values
-        X_pred = relative(v["g"][P], v["o"][P])  # the last solve's prediction of this step
+        v = self._warm_start(s.values, gripper_pose)
+        X_pred = relative(gripper_pose, v["o"][P - 1])  # the model's prediction of this step
         if discrete_estimate is None:
             X_ref, (_, conf) = self._refined_map(fstate), self._map(fstate)
         else:
@@ -656,19 +702,17 @@ class EstimatorController:
             reg_sqrt_info = jnp.where(ok, upper, 0.0)
         o_new = compose(gripper_pose, X_reg)
         c_new = lowest_point(o_new, self.hull, self.floor)[1]
-        start = lambda a, x: jnp.where(fresh, jnp.broadcast_to(x, a.shape), roll(a))  # noqa: E731
-        values = v.set(
-            g=start(v["g"], gripper_pose).at[P - 1].set(gripper_pose), o=start(v["o"], o_new), c=start(v["c"], c_new)
-        )
+        start = lambda a, x: jnp.where(fresh, jnp.broadcast_to(x, a.shape), a)  # noqa: E731
+        values = v.set(g=start(v["g"], gripper_pose), o=start(v["o"], o_new), c=start(v["c"], c_new))
         use_map = (s.count % cfg.discrete_every) == 0
         s = EstimatorState(
             values=values,
-            g_measured=roll(s.g_measured).at[P - 1].set(gripper_pose),
-            X_map=roll(s.X_map).at[P - 1].set(X_map),
-            map_weight=roll(s.map_weight).at[P - 1].set(jnp.where(use_map, conf, 0.0)),
-            X_reg=roll(s.X_reg).at[P - 1].set(X_reg),
-            reg_sqrt_info=roll(s.reg_sqrt_info).at[P - 1].set(reg_sqrt_info),
-            filled=roll(s.filled).at[P - 1].set(True),
+            g_measured=_slide(s.g_measured).at[P - 1].set(gripper_pose),
+            X_map=_slide(s.X_map).at[P - 1].set(X_map),
+            map_weight=_slide(s.map_weight).at[P - 1].set(jnp.where(use_map, conf, 0.0)),
+            X_reg=_slide(s.X_reg).at[P - 1].set(X_reg),
+            reg_sqrt_info=_slide(s.reg_sqrt_info).at[P - 1].set(reg_sqrt_info),
+            filled=_slide(s.filled).at[P - 1].set(True),
             first_slot=jnp.where(s.first_slot >= 0, s.first_slot - 1, -1).astype(jnp.int32),
             prior=prior,
             discrete=fstate,
