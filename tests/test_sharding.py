@@ -179,6 +179,7 @@ def case_continuous(counts: list[int]) -> dict:
         est = estimate_continuous(prep, logs, masks=masks, devices=n)
         for field in ("relative", "params", "iterations", "final_cost"):
             out[f"{n}/{field}"] = np.concatenate([getattr(e, field) for e in est])
+        out[f"{n}/half_turn"] = np.array([e.half_turn for e in est])
     return out
 
 
@@ -322,7 +323,7 @@ def test_mjx_rollouts_over_4_devices_match_one_device_batch(tmp_path):
 def test_continuous_estimates_over_4_and_3_devices_equal_one_device(tmp_path):
     """5 logs over 4 and 3 devices: the same LM iterations, estimates within 1e-6 (measured: identical)."""
     ref, sharded = _results("continuous", tmp_path, [4, 3], timeout=900, host_devices=8)
-    _compare(ref, sharded, [4, 3], exact=("iterations",), atol=1e-6)
+    _compare(ref, sharded, [4, 3], exact=("iterations", "half_turn"), atol=1e-6)
 
 
 @pytest.mark.slow  # three closed-loop compilations (~2 min each on a loaded 2-core CPU), two processes

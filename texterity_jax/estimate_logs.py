@@ -70,6 +70,7 @@ def estimate_files(paths, *, stage: str = "discrete", backend: str = "native", o
                 stages["continuous"] = cont.relative
                 entry["continuous"] = cont.relative.tolist()
                 entry["friction"] = {"ratio": float(cont.params[-1, 0]), "mu": float(cont.params[-1, 1])}
+                entry["half_turn"] = cont.half_turn
                 entry["solver"] = {
                     "converged_share": float(cont.converged.mean()),
                     "mean_iterations": float(cont.iterations.mean()),

@@ -8,7 +8,9 @@ step ``t``; slots ``past .. N-1`` are the plan ``t+1 .. t+future``. The window i
 start of an episode the slots before the first step are *unfilled* and only tie themselves to their
 successor. Each step the window slides by one: the oldest state is marginalised (Schur complement,
 ``solver.marginalize``) into a Gaussian prior on the next-oldest state and ``v``, then the new
-measurement fills slot ``past-1`` and the plan shifts forward, warm-starting the solve.
+measurement fills slot ``past-1`` and the plan shifts forward, warm-starting the solve
+(:meth:`EstimatorController._warm_start`: the new slot's object pose is the friction model's prediction for
+the measured gripper pose, so a gripper that did not follow the plan does not start the solve off it).
 
 Factors (``factors.py``): past slots carry F_gp (proprioception), F_tac (the discrete filter's MAP every
 ``discrete_every`` steps, Cauchy-robust, its sigma scaled by ``1/sqrt(confidence)``), F_cp (floor prior on
@@ -65,6 +67,7 @@ from texterity_jax.solver import (
     Problem,
     SolveStatus,
     Values,
+    full_precision,
     marginalize_linearized,
     solve_and_linearize,
     touching,
@@ -640,6 +643,7 @@ class EstimatorController:
         )
         return s, est
 
+    @full_precision
     def step(
         self,
         s: EstimatorState,

@@ -18,7 +18,7 @@ import numpy as np
 from texterity_jax.discrete import DiscreteConfig, DiscreteModel, decode_batch
 from texterity_jax.estimator import OFFLINE_LM, EstimatorConfig, EstimatorController, Goal
 from texterity_jax.friction import DEFAULT_PRIOR, FrictionParams
-from texterity_jax.geometry import Floor
+from texterity_jax.geometry import Floor, wrap_angle
 from texterity_jax.grid import PoseGrid
 from texterity_jax.logs import Log
 from texterity_jax.objects import ObjectModel
@@ -41,6 +41,9 @@ __all__ = [
     "estimate_continuous",
     "pad_logs",
 ]
+
+_EXCLUDED = -1e6
+"""Log-likelihood of an excluded cell: finite (the decode's normalisations stay finite), far below any frame's."""
 
 
 class Prepared(NamedTuple):
@@ -217,7 +220,9 @@ class ContinuousEstimate(NamedTuple):
     relative: ``(T, 3)`` the estimator's relative pose at the newest step of its window after each step.
     object: ``(T, 3)`` estimated object pose in W. contact: ``(T, 2)`` estimated contact point in W.
     params: ``(T, 2)`` estimated ``[F_max/M_max, mu]``. iterations / converged: ``(T,)`` per solve.
-    final_cost: ``(T,)`` the solves' final costs. seconds: wall time of this log's share of the batch.
+    final_cost: ``(T,)`` the solves' final costs. seconds: wall time of this log's share of the batch (both
+    runs of the half-turn check included). half_turn: the estimate comes from the decode of the other half-turn
+    (:func:`estimate_continuous`'s ``half_turn_check``).
     """
 
     relative: np.ndarray
@@ -228,6 +233,7 @@ class ContinuousEstimate(NamedTuple):
     converged: np.ndarray
     final_cost: np.ndarray
     seconds: float
+    half_turn: bool = False
 
 
 def estimate_continuous(
@@ -238,6 +244,7 @@ def estimate_continuous(
     config=None,
     devices: Devices = None,
     smoothed: bool = True,
+    half_turn_check: bool = True,
 ) -> list[ContinuousEstimate]:
     """The full pipeline's last stage on several logs at once: the estimator-controller run over each log
     with every goal off (estimation only), one ``lax.scan`` per log, ``vmap`` over logs (padded steps leave
@@ -255,6 +262,11 @@ def estimate_continuous(
         smoothed: the tactile factors take the whole log's Viterbi path (``discrete.decode_batch``, on the
             evidence checked by registration as ``config.check_modes`` says: :func:`checked_evidence`), as
             an offline smoother may; ``False``: the discrete filter's MAP of each step, as online.
+        half_turn_check: with ``smoothed``, for an object without a half-turn symmetry: also decode the best
+            path whose every step lies over a quarter turn from the MAP path's (:func:`_other_half_turn`), run
+            the estimator on it too, and keep, per log, the run that explains the log better
+            (:func:`_half_turn_wins`). The sensed part of a grasp often looks the same turned by half a turn,
+            and the twin's other end reaches the floor as well; the friction model's fit tells them apart.
     """
     if not logs:
         raise ValueError("estimate_continuous: no logs given")
@@ -282,6 +294,14 @@ def estimate_continuous(
     ctrl, goal = replicate((ctrl, Goal.create()), devices)
     path = decode_batch(ctrl.discrete, ev, gp, valid) if smoothed else None
     out = _run_estimator(ctrl, goal, gp, ev, mk, valid, path)
+    flipped = np.zeros(len(logs), bool)
+    if smoothed and half_turn_check and not _has_half_turn(prep.obj):
+        other = decode_batch(ctrl.discrete, _other_half_turn(ctrl.discrete, ev, path.path), gp, valid)
+        out_other = _run_estimator(ctrl, goal, gp, ev, mk, valid, other)
+        costs = out[-1].final_cost, out_other[-1].final_cost
+        wins = _half_turn_wins(path.score, costs[0], other.score, costs[1], valid, ctrl.config.past)
+        out = jax.tree.map(lambda a, b: jnp.where(wins.reshape(-1, *[1] * (a.ndim - 1)), b, a), out, out_other)
+        flipped = np.asarray(unpad(wins, n_logs))
     relative, obj, contact, params, status = jax.tree.map(np.asarray, unpad(out, n_logs))
     per = (time.perf_counter() - t0) / len(logs)
     results = []
@@ -297,9 +317,33 @@ def estimate_continuous(
                 converged=status.status[b, :n] == Status.CONVERGED,
                 final_cost=status.final_cost[b, :n],
                 seconds=per,
+                half_turn=bool(flipped[b]),
             )
         )
     return results
+
+
+def _has_half_turn(obj: ObjectModel) -> bool:
+    """Whether one of the object's symmetries turns it by half a turn (its twin then is the object itself)."""
+    return bool(np.any(np.abs(np.abs(np.asarray(wrap_angle(obj.symmetries[:, 2]))) - np.pi) < 0.1))
+
+
+@jax.jit
+def _other_half_turn(discrete: DiscreteModel, evidence: jax.Array, cells: jax.Array) -> jax.Array:
+    """``(B, T, S)`` evidence with every cell within a quarter turn of the step's MAP cell (``(B, T)``
+    ``cells``) excluded (log-likelihood ``_EXCLUDED``): its decode is the best path of the other half-turn."""
+    theta = discrete.poses[:, 2]
+    near = jnp.abs(wrap_angle(theta - theta[cells][..., None])) <= jnp.pi / 2
+    return jnp.where(near, _EXCLUDED, evidence)
+
+
+def _half_turn_wins(score, cost, score_other, cost_other, valid, past: int) -> jax.Array:
+    """``(B,)`` bool: the other half-turn explains the log better. Each run is rated by its decode's log
+    probability (``(B,)`` ``score``) less the sum of its windows' final costs (``(B, T)``: negative
+    log-likelihoods of the friction model, proprioception and tactile factors) over the valid steps, divided
+    by ``past`` since each step's factors are counted in up to ``past`` windows."""
+    total = lambda s, c: s - jnp.sum(jnp.where(valid, c, 0.0), axis=1) / past  # noqa: E731
+    return total(score_other, cost_other) > total(score, cost)
 
 
 @jax.jit

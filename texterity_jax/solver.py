@@ -75,6 +75,7 @@ __all__ = [
     "marginalize",
     "marginalize_linearized",
     "covariance",
+    "full_precision",
 ]
 
 SE2 = "se2"
@@ -353,6 +354,19 @@ class SolveStatus:
     gradient_norm: jax.Array
 
 
+def full_precision(fn: Callable) -> Callable:
+    """``fn`` traced with full float32 matmuls (``jax.default_matmul_precision("highest")``; no effect on a
+    CPU). The GPU default, TF32, keeps 10 of float32's 23 mantissa bits (relative error ~1e-3), coarser than
+    the tolerances of the residuals, Jacobians and normal equations it would multiply."""
+
+    @functools.wraps(fn)
+    def traced(*args, **kwargs):
+        with jax.default_matmul_precision("highest"):
+            return fn(*args, **kwargs)
+
+    return traced
+
+
 def _robust(loss: str | None, k: jax.Array, s: jax.Array) -> tuple[jax.Array, jax.Array]:
     """``(rho, w)`` for squared whitened norms ``s = e^2``: the loss ``rho(e)`` and IRLS weight ``rho'(e)/e``."""
     if loss is None:
@@ -423,6 +437,7 @@ class Linearization(NamedTuple):
 
 
 @jax.jit
+@full_precision
 def _normal_equations(
     problem: Problem, values: Values, select: tuple[jax.Array, ...] | None = None
 ) -> tuple[Linearization, Linearization | None]:
@@ -449,6 +464,7 @@ def _normal_equations(
 
 
 @jax.jit
+@full_precision
 def linearize(problem: Problem, values: Values) -> tuple[jax.Array, jax.Array, jax.Array]:
     """Cost and Gauss-Newton normal equations at ``values``.
 
@@ -533,6 +549,7 @@ def solve_and_linearize(
     return _solve(problem, init, config, select, free)
 
 
+@full_precision
 def _solve(
     problem: Problem,
     init: Values,
@@ -765,6 +782,7 @@ def touching(problem: Problem, drop: Sequence[Slot]) -> tuple[jax.Array, ...]:
 
 
 @functools.partial(jax.jit, static_argnames=("drop", "keep"))
+@full_precision
 def marginalize(problem: Problem, values: Values, drop: tuple[Slot, ...], keep: tuple[Slot, ...]) -> DensePrior:
     """Eliminate the ``drop`` slots into a :class:`DensePrior` on the ``keep`` slots.
 
@@ -792,6 +810,7 @@ def marginalize(problem: Problem, values: Values, drop: tuple[Slot, ...], keep: 
     return marginalize_linearized(lin, values, drop, keep)
 
 
+@full_precision
 def marginalize_linearized(
     lin: Linearization, values: Values, drop: Sequence[Slot], keep: Sequence[Slot]
 ) -> DensePrior:
@@ -824,6 +843,7 @@ def marginalize_linearized(
 
 
 @functools.partial(jax.jit, static_argnames=("slots",))
+@full_precision
 def covariance(problem: Problem, values: Values, slots: tuple[Slot, ...]) -> jax.Array:
     """``(P, P)`` marginal covariance of ``slots`` in tangent coordinates: the block of ``H^-1`` at
     ``values`` (Laplace approximation; right-perturbation tangent, so an SE(2) slot's covariance is in its

@@ -146,7 +146,9 @@ def estimation_report(
         (``normalized_error`` / ``translation_error_mm`` / ``rotation_error_deg``, each ``{stage: value}``),
         the per-step mean normalized error ``series`` ``{stage: [T]}`` (logs of equal length), the number
         of ``logs`` and of ``steps`` in all, the estimators' wall ``seconds`` per log, the continuous solver's
-        ``converged_share`` and ``per_log`` start poses and errors; ``per_log`` holds, per log, the
+        ``converged_share``, the share of logs whose continuous estimate took the other half-turn
+        (``half_turn_share``, ``pipeline.estimate_continuous``) and ``per_log`` start poses, errors and
+        ``half_turn``; ``per_log`` holds, per log, the
         estimates ``{stage: (T, 3)}``, the truth ``(T, 3)`` (relative poses, gripper frame) and the errors.
     """
     if not logs or any(not log.has_ground_truth for log in logs):
@@ -167,7 +169,11 @@ def estimation_report(
     report["steps"] = int(sum(len(p["truth"]) for p in per_log))
     report["seconds_per_log"] = {"discrete": float(disc[0].seconds), "continuous": float(cont[0].seconds)}
     report["continuous_converged_share"] = float(np.mean([c.converged.mean() for c in cont]))
-    report["per_log"] = [{"start": p["truth"][0].tolist(), "errors": p["summary"]} for p in per_log]
+    report["per_log"] = [
+        {"start": p["truth"][0].tolist(), "errors": p["summary"], "half_turn": c.half_turn}
+        for p, c in zip(per_log, cont, strict=True)
+    ]
+    report["half_turn_share"] = float(np.mean([c.half_turn for c in cont]))
     return report, per_log
 
 
