@@ -249,16 +249,16 @@ def estimator_rows(res: Results) -> list[tuple[str, Callable[[dict], str | None]
             return f"{fmt_ms(ours)} vs {fmt_ms(theirs)} ({fmt_ratio(g.get('ratio_batch_lm', theirs / ours))})"
 
         def vmapped(d):
-            return slashed(f"{b['windows_per_s']:.3g}" for b in d["batched_step"]) + " windows/s"
+            rates = slashed(f"{b['windows_per_s']:.3g}" for b in d["batched_step"])
+            return f"{rates} windows/s (batches of {' / '.join(fmt_int(b['batch']) for b in d['batched_step'])})"
 
         factors = est.get("gtsam", {}).get("factors_per_window")
         graph = f"estimation graph ({factors} factors)" if factors else "estimation graph"
-        batches = " / ".join(fmt_int(b["batch"]) for b in est.get("batched_step", []))
         rows += [
             ("continuous update (`EstimatorController.step`, receding horizon)", step, "estimator"),
             (f"continuous update, {graph}: ours vs GTSAM `BatchFixedLagSmoother`", fixed_lag, "estimator"),
             (f"full batch, {graph}: our LM `solve` vs GTSAM LM", batch_lm, "estimator"),
-            (f"vmapped `EstimatorController.step`, {batches} windows", vmapped, "estimator"),
+            ("vmapped `EstimatorController.step`, one update of a batch of windows", vmapped, "estimator"),
         ]
     micro = res.get("solver_micro") or res.get("solver_micro", gpu=True)
     if micro is not None:
