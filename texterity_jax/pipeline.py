@@ -233,7 +233,7 @@ class ContinuousEstimate(NamedTuple):
     converged: np.ndarray
     final_cost: np.ndarray
     seconds: float
-    half_turn: bool = False
+    half_turn: bool
 
 
 def estimate_continuous(
