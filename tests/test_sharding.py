@@ -321,9 +321,13 @@ def test_mjx_rollouts_over_4_devices_match_one_device_batch(tmp_path):
 
 @pytest.mark.slow  # the vmapped LM estimator compiles for 1-2 min per device count on a 2-core CPU
 def test_continuous_estimates_over_4_and_3_devices_equal_one_device(tmp_path):
-    """5 logs over 4 and 3 devices: the same LM iterations, estimates within 1e-6 (measured: identical)."""
+    """5 logs over 4 and 3 devices: the same LM iterations and half-turn choices; relative poses within 1e-6
+    (m, rad), ``F_max/M_max`` (~100) and the window costs within float32 round-off of the per-device batch
+    size (measured: 2e-4 in ``F_max/M_max``, 2e-6 relative; identical before the estimator's friction-model
+    warm start)."""
     ref, sharded = _results("continuous", tmp_path, [4, 3], timeout=900, host_devices=8)
-    _compare(ref, sharded, [4, 3], exact=("iterations", "half_turn"), atol=1e-6)
+    tol = {"relative": 1e-6, "params": 1e-3, "final_cost": 1e-3}
+    _compare(ref, sharded, [4, 3], exact=("iterations", "half_turn"), atol=tol)
 
 
 @pytest.mark.slow  # three closed-loop compilations (~2 min each on a loaded 2-core CPU), two processes
