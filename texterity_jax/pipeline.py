@@ -298,8 +298,8 @@ def estimate_continuous(
     if smoothed and half_turn_check and not _has_half_turn(prep.obj):
         other = decode_batch(ctrl.discrete, _other_half_turn(ctrl.discrete, ev, path.path), gp, valid)
         out_other = _run_estimator(ctrl, goal, gp, ev, mk, valid, other)
-        costs = out[-1].final_cost, out_other[-1].final_cost
-        wins = _half_turn_wins(path.score, costs[0], other.score, costs[1], valid, ctrl.config.past)
+        cost, cost_other = out[-1].final_cost, out_other[-1].final_cost
+        wins = _half_turn_wins(path.score, cost, other.score, cost_other, valid, ctrl.config.past)
         out = jax.tree.map(lambda a, b: jnp.where(wins.reshape(-1, *[1] * (a.ndim - 1)), b, a), out, out_other)
         flipped = np.asarray(unpad(wins, n_logs))
     relative, obj, contact, params, status = jax.tree.map(np.asarray, unpad(out, n_logs))

@@ -437,13 +437,13 @@ class Linearization(NamedTuple):
 
 
 @jax.jit
-@full_precision
 def _normal_equations(
     problem: Problem, values: Values, select: tuple[jax.Array, ...] | None = None
 ) -> tuple[Linearization, Linearization | None]:
     """The whole problem's normal equations and, when ``select`` is given (one ``(M,)`` weight per group,
     multiplying ``active``), those of the selected instances, from one linearisation of every group.
-    Jitted, so the solver's loop and :func:`marginalize` share one trace."""
+    Jitted, so the solver's loop and :func:`marginalize` share one trace (both are :func:`full_precision`, as
+    its every caller must be to share it)."""
     dim = values.tangent_dim
     dtype = jnp.result_type(float)
     empty = lambda: Linearization(jnp.zeros((), dtype), jnp.zeros(dim, dtype), jnp.zeros((dim, dim), dtype))  # noqa: E731
