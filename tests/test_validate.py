@@ -182,10 +182,9 @@ def test_validate_writes_summary_and_plots(validated):
 @pytest.mark.slow
 def test_closed_loop_mjx_episode_moves_toward_the_goal():
     """A regrasp goal (turn in the grasp by 8-15 deg) on the nominal MJX plant: after 30 steps the true
-    relative angle is closer to the goal than at the start, the object is pressed on the floor while the
-    episode starts, and every estimate is finite. (The controller's tuning is in progress: it loses the
-    floor contact for some steps, 43 % of them here, and gets part of the way: 11.7 -> 8.7 deg measured
-    with an earlier start selection.)"""
+    relative angle has closed at least half the gap to the goal, the object stays pressed on the floor on
+    most steps (all of the first five), and every estimate is finite. Measured: 11.8 -> 2.9 deg, on the
+    floor on 30 of 30 steps; with F_cm's sigma at 0.2 mm, as before, 11.8 -> 11.6 deg and 3 of 30."""
     obj, sensor = ObjectModel.builtin("aux"), SensorModel.create()
     scene = build_scene(obj)
     prep = prepare(obj, sensor, scene.params.floor, key=jax.random.PRNGKey(0))
@@ -199,6 +198,7 @@ def test_closed_loop_mjx_episode_moves_toward_the_goal():
     start = abs(float(X[0, 2] - goal.relative[2]))
     end = float(goal_reached(ep, goal, prep.floor)["relative_rot"])
     assert start > 7 * DEG
-    assert end < 0.85 * start
+    assert end < 0.5 * start
     assert np.asarray(ep.in_contact)[:5].all()
+    assert np.mean(np.asarray(ep.in_contact)) >= 0.8
     assert np.isfinite(np.asarray(ep.estimate)).all()
