@@ -7,7 +7,7 @@ Its tactile input is the MAP of the discrete filter; to feed it the log's MAPs (
 grid cells, the discrete model's cells are copies of those MAPs (``estimation_helpers.map_model``: the
 filter's MAP at step ``t`` is ``X_map[t]``, its confidence the one asked for; checked below).
 
-The full batch is the estimator's own problem over all 200 past slots plus the same 10 future slots
+The full batch is the estimator's own estimation problem over all 200 past slots
 (``EstimatorController.window_problem`` with ``past=200``, the online run's MAPs and confidences), so both sides
 have the same factors. Without marginalisation (the dropped states simply forgotten) the last window
 would solve the factors of its own 20 steps and nothing else: the same problem with only the last 20
@@ -120,7 +120,7 @@ def test_sliding_window_with_marginalisation_matches_the_full_batch():
 
     full_ctrl = dataclasses.replace(ctrl, config=dataclasses.replace(ctrl.config, past=T))
     batch = measured_state(full_ctrl, g_meas, X_map, weights)
-    full, status = solve(full_ctrl.window_problem(batch), batch.values, FULL_LM)
+    full, status = solve(full_ctrl.window_problem(batch), full_ctrl.estimation_values(batch.values), FULL_LM)
     assert int(status.status) == Status.CONVERGED
 
     marginalised = _gaps(final.values, 0, full, T - P, P)
@@ -129,8 +129,10 @@ def test_sliding_window_with_marginalisation_matches_the_full_batch():
     # final window; solved with the same compiled program as the full batch.
     filled = np.arange(T) >= T - P
     forget = measured_state(full_ctrl, g_meas, X_map, weights, filled=filled, first_contact=False)
-    src = np.concatenate([np.zeros(T - P, int), np.arange(P + ctrl.config.future)])
-    warm = forget.values.set(**{k: final.values[k][src] for k in ("g", "o", "c")}, v=final.values["v"])
+    src = np.concatenate([np.zeros(T - P, int), np.arange(P)])
+    warm = full_ctrl.estimation_values(forget.values).set(
+        **{k: final.values[k][src] for k in ("g", "o", "c")}, v=final.values["v"]
+    )
     forgot, status = solve(full_ctrl.window_problem(forget), warm, FULL_LM)
     assert int(status.status) == Status.CONVERGED
     forgotten = _gaps(forgot, T - P, full, T - P, P)

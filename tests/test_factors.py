@@ -52,3 +52,23 @@ def test_contact_maintenance_carries_the_contact_with_a_gripper_rotation():
     expected = max(0.0, carried[1] + 3e-5)
     assert expected > 0  # this turn lifts the contact
     assert _cm(g_prev, c, g_prev + [0.0, 0.0, dtheta]) == pytest.approx(expected, abs=2e-7)
+
+
+@pytest.mark.parametrize(
+    ("height", "angle", "contact", "expected"),
+    [
+        (0.0, None, [0.004, 2e-4], 2e-4),  # 0.2 mm above the level floor
+        (0.0, None, [0.004, -3e-4], 0.0),  # below it (the real floor is lower): not penalised
+        (1e-3, None, [0.0, 1.5e-3], 5e-4),  # a floor raised by 1 mm
+        (0.0, np.pi / 2 - 0.1, [0.01, 0.0], 0.01 * np.sin(0.1)),  # tilted by 0.1 rad: normal (sin 0.1, cos 0.1)
+        (0.0, np.pi / 2 + 0.1, [0.01, 0.0], -0.01 * np.sin(0.1)),  # tilted the other way: below it
+    ],
+)
+def test_contact_on_floor_is_the_height_above_the_floor_or_zero(height, angle, contact, expected):
+    """F_floor by hand: the contact's signed distance along the floor normal ``(cos a, sin a)`` above the
+    floor line at ``height``, clipped at zero."""
+    angle = Floor().normal_angle if angle is None else angle
+    assert np.isclose(Floor().normal_angle, np.pi / 2)  # the level floor's normal points up (+y)
+    r = factors.contact_on_floor(jnp.asarray(contact, jnp.float32), jnp.array([height, angle], jnp.float32))
+    assert r.shape == (1,)
+    assert float(r[0]) == pytest.approx(max(0.0, expected), abs=2e-8)

@@ -15,17 +15,22 @@ the measured gripper pose, so a gripper that did not follow the plan does not st
 Factors (``factors.py``): past slots carry F_gp (proprioception), F_tac (the discrete filter's MAP every
 ``discrete_every`` steps, Cauchy-robust, its sigma scaled by ``1/sqrt(confidence)``), F_cp (floor prior on
 the episode's first contact), F_vp (prior on ``V``; it touches no dropped state, so it is never
-marginalised and stays one factor of every window);
-every consecutive pair carries F_fric, F_cc and every slot F_oc; future pairs carry F_motion and the
-F_cm hinge; the last slot carries the switchable goals F_goal,go / F_goal,o / F_goal,c.
+marginalised and stays one factor of every window); every consecutive pair carries F_fric, F_cc and every
+slot F_oc; the current slot carries the F_floor hinge (its contact not above the known floor). Future pairs
+carry F_fric, F_cc, F_oc, F_motion and the F_cm hinge; the last slot carries the switchable goals
+F_goal,go / F_goal,o / F_goal,c.
 
-Each step solves two problems: the whole window without the goal (:meth:`EstimatorController.window_problem`),
-whose past slots and ``v`` are the estimate, then the plan (:meth:`EstimatorController.plan_window`: the
-current slot held at the estimate, the planned slots free, the goals on), conditioned on that estimate.
-(One joint solve lets a goal that the plan cannot reach within the horizon pull the estimate toward the
-goal.) The goal-free future stays in the estimation problem: estimated over the past slots alone (or with
-one planned step), the plans of the Allen key's relative-pose goal lifted the object off the floor on the
-friction-model closed loop (0/3 seeds instead of 3/3).
+Each step solves two problems: the estimation problem over the past slots and ``v``
+(:meth:`EstimatorController.window_problem`), whose solution is the estimate, then the plan
+(:meth:`EstimatorController.plan_window`: the current slot held at the estimate, the planned slots free,
+the goals on), conditioned on that estimate. (One joint solve lets a goal that the plan cannot reach within
+the horizon pull the estimate toward the goal.) Until this version the estimation problem also held the
+goal-free future (F_fric, F_motion and the F_cm hinge on the planned steps): its solve ran 4.9 instead of
+3.4 iterations, each on 242 instead of 162 unknowns. That future's F_cm hinge also kept the current contact
+from floating above the known floor. Without it (F_cp holds only the first contact, at 1 mm), the estimate
+of an Allen key held still at its goal drifted 0.9 mm up the grasp in 12 steps, and the plan then pushed the
+key off the goal (friction-model closed loop, relative-pose goal: 0/3 seeds). F_floor on the current slot
+keeps that anchor (3/3).
 
 References: TEXterity Sec. III-C; Kim et al., "Simultaneous tactile estimation and control of extrinsic
 contact" (2023) for F_cc, F_oc, F_gp, F_motion.
@@ -363,20 +368,26 @@ class EstimatorController:
         return Floor(height=self.floor_params[0], normal_angle=self.floor_params[1])
 
     # ------------------------------------------------------------------ problem
+    def estimation_values(self, values: Values) -> Values:
+        """The measured slots ``0 .. past-1`` and ``v`` of a window's ``values``: the unknowns of
+        :meth:`window_problem`."""
+        P = self.config.past
+        return Values.create(
+            se2={name: values[name][:P] for name in ("g", "o")}, euclidean={"c": values["c"][:P], "v": values["v"]}
+        )
+
     def window_problem(self, s: EstimatorState) -> Problem:
-        """The goal-free problem of the whole window, whose solution is the estimate: over the ``N`` slots
-        and ``v``, F_gp, F_tac (MAP and registered), F_cp, F_vp on the measured slots, F_fric, F_oc, F_cc
-        through the window, the ties of unfilled slots, F_motion and the F_cm hinge on the planned steps and
-        the marginal prior ``s.prior``. The planned slots carry no goal here: they are the free-running
-        continuation (the module doc says why they stay)."""
+        """The estimation problem of the window, whose solution is the estimate: over the ``past`` measured
+        slots and ``v`` (:meth:`estimation_values`), F_gp, F_tac (MAP and registered), F_cp, F_vp, F_fric,
+        F_oc, F_cc, the ties of unfilled slots, the F_floor hinge on the current slot's contact (sigma
+        ``sigma_cm``) and the marginal prior ``s.prior``. No planned slot and no
+        control factor: the plan is solved after it, conditioned on it (:meth:`plan_window`)."""
         cfg = self.config
-        P, F = cfg.past, cfg.future
-        N = P + F
+        P = cfg.past
         f32 = jnp.float32
         past = jnp.arange(P)
-        pairs = jnp.arange(1, N)
+        pairs = jnp.arange(1, P)
         filled = s.filled.astype(f32)
-        filled_all = jnp.concatenate([filled, jnp.ones(F, f32)])
         tac_sigma = cfg.sigma_tac / jnp.sqrt(jnp.maximum(s.map_weight, 1e-3))[:, None]
         registered = jnp.any(s.reg_sqrt_info != 0, axis=(1, 2)).astype(f32)
         first = jnp.maximum(s.first_slot, 0)[None]
@@ -408,9 +419,9 @@ class EstimatorController:
                 active=(s.first_slot >= 0).astype(f32)[None],
             ),
             FactorGroup.create(factors.physics_prior, [("v", jnp.array([0]))], (self.v_prior[None],), cfg.sigma_vp),
-            self._friction(pairs, jnp.where((pairs < P)[:, None], cfg.sigma_fric, cfg.sigma_fric_plan), filled_all),
-            self._contact_on_object(jnp.arange(N), filled_all),
-            self._contact_continuity(pairs, filled_all),
+            self._friction(pairs, cfg.sigma_fric, filled),
+            self._contact_on_object(past, filled),
+            self._contact_continuity(pairs, filled),
             FactorGroup.create(
                 tie,
                 [(name, past[:-1]) for name in ("g", "o", "c")] + [(name, past[1:]) for name in ("g", "o", "c")],
@@ -418,7 +429,13 @@ class EstimatorController:
                 jnp.full(8, cfg.sigma_tie),
                 active=1.0 - filled[:-1],
             ),
-            *self._control(P - 1),
+            FactorGroup.create(
+                factors.contact_on_floor,
+                [("c", past[-1:])],
+                (self.floor_params[None],),
+                jnp.atleast_1d(cfg.sigma_cm),
+                active=filled[-1:],
+            ),
             s.prior.factor(),
         )
         return Problem(groups)
@@ -477,14 +494,15 @@ class EstimatorController:
             active=filled[to - 1] * filled[to],
         )
 
-    def _control(self, current: int, goal: Goal | None = None) -> tuple[FactorGroup, ...]:
-        """F_motion and the F_cm hinge on the ``F`` planned steps after slot ``current`` and, given a
-        ``goal``, F_goal,go / F_goal,o / F_goal,c on the last of them."""
+    def _control(self, current: int, goal: Goal) -> tuple[FactorGroup, ...]:
+        """F_motion and the F_cm hinge on the ``F`` planned steps after slot ``current``, F_goal,go /
+        F_goal,o / F_goal,c on the last of them."""
         cfg = self.config
         F = cfg.future
         f32 = jnp.float32
         steps = current + jnp.arange(F)
-        groups = (
+        last = jnp.array([current + F])
+        return (
             FactorGroup.create(factors.motion, [("g", steps), ("g", steps + 1)], (), cfg.sigma_motion),
             FactorGroup.create(
                 factors.contact_maintenance,
@@ -492,12 +510,6 @@ class EstimatorController:
                 (jnp.full((F, 1), cfg.cm_epsilon, f32), jnp.broadcast_to(self.floor_params, (F, 2))),
                 jnp.atleast_1d(cfg.sigma_cm),
             ),
-        )
-        if goal is None:
-            return groups
-        last = jnp.array([current + F])
-        return (
-            *groups,
             FactorGroup.create(
                 factors.goal_relative,
                 [("g", last), ("o", last)],
@@ -590,7 +602,7 @@ class EstimatorController:
             lambda_final=jnp.float32(0),
             gradient_norm=jnp.float32(0),
         )
-        D = values.tangent_dim
+        D = self.estimation_values(values).tangent_dim
         return EstimatorState(
             values=values,
             g_measured=jnp.zeros((P, 3)),
@@ -617,20 +629,21 @@ class EstimatorController:
     def _solve(self, s: EstimatorState, goal: Goal, plan: bool) -> tuple[EstimatorState, Estimate]:
         """Estimate, then plan: LM on :meth:`window_problem` (the estimate, its status and the linearisation
         for the next marginalisation), then on :meth:`plan_window`, conditioned on the estimate. Apart, so a
-        goal the plan cannot reach within the horizon does not pull the estimate toward it, and the plan's
-        normal equations have only the planned slots' unknowns. Both start their planned slots at the last
-        plan, slid by a step (started from the estimation's goal-free future, the plan of a sliding-contact
-        goal never built up its push). ``plan=False`` skips the second (pure estimation: the plan is then
-        the goal-free future and ``plan_status`` the estimation's)."""
+        goal the plan cannot reach within the horizon does not pull the estimate toward it, and each solve
+        has only its own slots' unknowns. The plan starts at the last plan, slid by a step
+        (:meth:`_warm_start`). ``plan=False`` skips the second (pure estimation: the plan is then that slid
+        last plan and ``plan_status`` the estimation's)."""
         cfg = self.config
         P = cfg.past
         goal = goal_twin(goal, self.symmetries, s.values["g"][P - 1], s.values["o"][P - 1])
         problem = self.window_problem(s)
-        values, status, marginal = solve_and_linearize(problem, s.values, cfg.lm, touching(problem, _DROP_SLOTS))
+        past, status, marginal = solve_and_linearize(
+            problem, self.estimation_values(s.values), cfg.lm, touching(problem, _DROP_SLOTS)
+        )
+        values = s.values.set(v=past["v"], **{name: s.values[name].at[:P].set(past[name]) for name in ("g", "o", "c")})
         plan_status = status
         if plan and cfg.future > 0:
-            last_plan = {name: values[name].at[P:].set(s.values[name][P:]) for name in ("g", "o", "c")}
-            plan_problem, plan_init, free = self.plan_window(values.set(**last_plan), goal)
+            plan_problem, plan_init, free = self.plan_window(values, goal)
             future, plan_status, _ = solve_and_linearize(plan_problem, plan_init, cfg.plan_lm, free=jnp.asarray(free))
             values = values.set(**{name: values[name].at[P:].set(future[name][1:]) for name in ("g", "o", "c")})
         s = s._replace(values=values, status=status, marginal=marginal)
@@ -676,7 +689,9 @@ class EstimatorController:
         full = s.filled[0]
         prior = jax.lax.cond(
             full,
-            lambda: marginalize_linearized(s.marginal, s.values, _DROP_SLOTS, _KEEP_SLOTS).with_slots(_PRIOR_SLOTS),
+            lambda: marginalize_linearized(
+                s.marginal, self.estimation_values(s.values), _DROP_SLOTS, _KEEP_SLOTS
+            ).with_slots(_PRIOR_SLOTS),
             lambda: s.prior,
         )
         fresh = s.count == 0

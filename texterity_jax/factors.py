@@ -8,8 +8,8 @@ a variable), physics parameters ``v = [log(F_max/M_max), log(mu)]`` (``(2,)``, l
 Pose residuals are tangent vectors ``log(a^-1 b)`` in jaxlie order ``[vx, vy, omega]``. ``floor`` data is
 ``(2,)`` ``[height, normal_angle]``.
 
-Estimation: F_gp, F_tac, F_cp, F_vp, F_fric, F_oc, F_cc. Control: F_motion, F_cm, F_goal,go, F_goal,o,
-F_goal,c.
+Estimation: F_gp, F_tac, F_cp, F_vp, F_fric, F_oc, F_cc and the F_floor hinge. Control: F_motion, F_cm,
+F_goal,go, F_goal,o, F_goal,c.
 """
 
 from __future__ import annotations
@@ -27,6 +27,7 @@ __all__ = [
     "tactile",
     "tactile_registered",
     "contact_prior",
+    "contact_on_floor",
     "physics_prior",
     "friction",
     "contact_on_object",
@@ -63,6 +64,13 @@ def tactile_registered(g: jax.Array, o: jax.Array, X_reg: jax.Array, sqrt_info: 
 def contact_prior(c: jax.Array, floor: jax.Array) -> jax.Array:
     """F_cp (1,): the first contact on the prior floor line (its height along the normal)."""
     return _floor(floor).signed_distance(c)[None]
+
+
+def contact_on_floor(c: jax.Array, floor: jax.Array) -> jax.Array:
+    """F_floor (1,): hinge ``max(0, d)`` on the contact's height ``d`` above the known floor: the gripper
+    presses the object onto the floor, so a contact estimated above it is pulled back down (one-sided: a
+    floor lower than the prior is not penalised)."""
+    return jnp.maximum(0.0, _floor(floor).signed_distance(c))[None]
 
 
 def physics_prior(v: jax.Array, v_prior: jax.Array) -> jax.Array:
