@@ -183,8 +183,9 @@ def test_validate_writes_summary_and_plots(validated):
 def test_closed_loop_mjx_episode_moves_toward_the_goal():
     """A regrasp goal (turn in the grasp by 8-15 deg) on the nominal MJX plant: after 30 steps the true
     relative angle has closed at least half the gap to the goal, the object stays pressed on the floor on
-    most steps (all of the first five), and every estimate is finite. Measured: 11.8 -> 2.9 deg, on the
-    floor on 30 of 30 steps; with F_cm's sigma at 0.2 mm, as before, 11.8 -> 11.6 deg and 3 of 30."""
+    most steps (all of the first five), and every estimate is finite. Measured: 11.8 -> 0.4 deg, on the
+    floor on 29 of 30 steps; with F_cm's sigma at 0.2 mm and the whole window estimated, as before, 11.8 ->
+    11.6 deg and 3 of 30."""
     obj, sensor = ObjectModel.builtin("aux"), SensorModel.create()
     scene = build_scene(obj)
     prep = prepare(obj, sensor, scene.params.floor, key=jax.random.PRNGKey(0))

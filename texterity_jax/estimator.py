@@ -136,9 +136,10 @@ class EstimatorConfig:
         sigma_cm: F_cm's sigma (m). On the MJX plant, where lifting the gripper lifts the object off the
             floor, the 0.2 mm it had before let the plan trade a lift of a few hundredths of a millimetre per
             step for the goal (the estimate then explains the lift as the object sliding down the grasp).
-            An aux regrasp kept the floor contact on 3 of 30 steps and turned 0.2 of its 11.8 deg; at 5e-5
-            it kept it on all 30 and ended 2.9 deg from the goal (at 1e-4: 28 of 30, 0.8 deg). On the
-            friction-model closed loop 5e-5 reached 52 of the 54 goals, 1e-4 50, 2e-4 53.
+            With the whole window estimated (until this version), an aux regrasp kept the floor contact on 3
+            of 30 steps and turned 0.2 of its 11.8 deg; at 5e-5 it kept it on all 30 and ended 2.9 deg from
+            the goal (at 1e-4: 28 of 30, 0.8 deg), and the friction-model closed loop reached 52 of the 54
+            goals at 5e-5, 50 at 1e-4, 53 at 2e-4. With the past slots estimated alone: 29 of 30, 0.4 deg.
         sigma_goal_contact: F_goal,c: a sixteenth of the 2 mm contact tolerance (the goal angle's sigma is a
             tenth of its 3 deg). At 0.5 mm, a quarter, the plan settled 2.1 mm short of a 5 mm slide on the
             pin: the relative-angle goal won the trade.
