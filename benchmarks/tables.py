@@ -232,7 +232,8 @@ def estimator_rows(res: Results) -> list[tuple[str, Callable[[dict], str | None]
 
         def step(d):
             s = d["online_step"]
-            return f"{fmt_ms(s['median_ms'])} median ({s['iterations_median']:g} LM iterations)"
+            its = s["iterations_median"]
+            return f"{fmt_ms(s['median_ms'])} median ({its:g} LM iteration{'' if its == 1 else 's'})"
 
         def fixed_lag(d):
             g = d["gtsam"]
