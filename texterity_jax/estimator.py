@@ -381,8 +381,8 @@ class EstimatorController:
         """The estimation problem of the window, whose solution is the estimate: over the ``past`` measured
         slots and ``v`` (:meth:`estimation_values`), F_gp, F_tac (MAP and registered), F_cp, F_vp, F_fric,
         F_oc, F_cc, the ties of unfilled slots, the F_floor hinge on the current slot's contact (sigma
-        ``sigma_cm``) and the marginal prior ``s.prior``. No planned slot and no
-        control factor: the plan is solved after it, conditioned on it (:meth:`plan_window`)."""
+        ``sigma_cm``) and the marginal prior ``s.prior``. No planned slot and no control factor: the plan is
+        solved after it, conditioned on it (:meth:`plan_window`)."""
         cfg = self.config
         P = cfg.past
         f32 = jnp.float32

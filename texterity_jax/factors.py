@@ -150,4 +150,5 @@ ESTIMATION_FACTORS = (
     contact_continuity,
 )
 """The paper's factors of a measured window (F_gp, F_tac, F_cp, F_vp, F_fric, F_oc, F_cc): the estimation
-problem that is compared with GTSAM."""
+graph of the GTSAM benchmark. The estimator's window adds the F_floor hinge on its current contact
+(:func:`contact_on_floor`), one scalar factor; the GTSAM tests solve that whole window on both sides."""
