@@ -95,9 +95,10 @@ __all__ = [
 OFFLINE_LM = LMConfig(max_iterations=12, cost_rtol=1e-5)
 """The estimation solve's settings for offline estimation, which has no deadline (``EstimatorConfig(lm=
 OFFLINE_LM)``, the default of ``pipeline.estimate_continuous``): up to 12 iterations and the tight 1e-5 of the
-plan. The last window of a 200-step log then ends 0.05 mm / 0.16 deg from the full batch
-(``tests/test_estimator_window.py``, tolerance 0.2 mm / 0.2 deg); capped at 6 iterations 0.08 mm / 0.23 deg, at 8
-0.09 mm / 0.26 deg, at 20 with 1e-6 0.05 mm / 0.16 deg."""
+plan. The last window of a 200-step log then ends 0.06 mm / 0.08 deg from the full batch
+(``tests/test_estimator_window.py``, tolerance 0.2 mm / 0.2 deg). Measured with the whole window estimated (the
+estimation problem held the planned slots until this version): 0.05 mm / 0.16 deg; capped at 6 iterations
+0.08 mm / 0.23 deg, at 8 0.09 mm / 0.26 deg, at 20 with 1e-6 0.05 mm / 0.16 deg."""
 _OFF = 1e6
 """Sigma of a switched-off goal component (its residual then weighs nothing)."""
 _TWIN_LENGTH = 0.02
