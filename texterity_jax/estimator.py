@@ -105,6 +105,13 @@ _TWIN_LENGTH = 0.02
 """Object length (m) in the normalized error by which a symmetric twin is picked: 1 rad counts like 1 cm."""
 
 
+def _window_slots(values: Values, slots: slice) -> Values:
+    """The ``slots`` of a window's ``g``, ``o``, ``c`` with its ``v``: a sub-window's values."""
+    return Values.create(
+        se2={name: values[name][slots] for name in ("g", "o")}, euclidean={"c": values["c"][slots], "v": values["v"]}
+    )
+
+
 def _slide(a: jax.Array) -> jax.Array:
     """``(N, ...)`` window slots moved one slot toward the past, the last repeated."""
     return jnp.concatenate([a[1:], a[-1:]])
@@ -373,10 +380,7 @@ class EstimatorController:
     def estimation_values(self, values: Values) -> Values:
         """The measured slots ``0 .. past-1`` and ``v`` of a window's ``values``: the unknowns of
         :meth:`window_problem`."""
-        P = self.config.past
-        return Values.create(
-            se2={name: values[name][:P] for name in ("g", "o")}, euclidean={"c": values["c"][:P], "v": values["v"]}
-        )
+        return _window_slots(values, slice(None, self.config.past))
 
     def window_problem(self, s: EstimatorState) -> Problem:
         """The estimation problem of the window, whose solution is the estimate: over the ``past`` measured
@@ -450,8 +454,7 @@ class EstimatorController:
         cfg = self.config
         F = cfg.future
         planned = jnp.arange(1, F + 1)
-        se2 = {name: values[name][cfg.past - 1 :] for name in ("g", "o")}
-        local = Values.create(se2=se2, euclidean={"c": values["c"][cfg.past - 1 :], "v": values["v"]})
+        local = _window_slots(values, slice(cfg.past - 1, None))
         free = np.zeros(local.tangent_dim, bool)
         free[local.slot_indices([(name, i) for name in ("g", "o", "c") for i in range(1, F + 1)])] = True
         on = jnp.ones(F + 1, jnp.float32)
