@@ -10,6 +10,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from texterity_jax import factors
 from texterity_jax import friction as fr
 from texterity_jax.geometry import Floor, lowest_point, relative, to_se2, transform_points
 
@@ -290,6 +291,35 @@ def test_contact_switches_to_the_lowest_vertex():
     dist = jax.vmap(lambda p: lowest_point(p, hull, floor)[0])(roll.object)
     assert float(jnp.min(dist)) > -1e-6
     np.testing.assert_allclose(floor.signed_distance(roll.contact[1:]), 0.0, atol=1e-6)
+
+
+def _face_on_floor(height_of_2: float) -> jnp.ndarray:
+    """The hexagon's pose with its face from vertex 1 to vertex 2 on the floor, vertex 1 at the origin and
+    vertex 2 tilted to ``height_of_2`` (m; first order in the tilt)."""
+    face = np.arctan2(*(HULL[2] - HULL[1])[::-1])
+    theta = -face + height_of_2 / np.linalg.norm(HULL[2] - HULL[1])
+    p1 = _rot(theta) @ HULL[1]
+    return jnp.array([-p1[0], -p1[1], theta])
+
+
+def test_a_face_on_the_floor_keeps_its_contact_vertex():
+    """A face lying on the floor with the contact at one end: tilting it by a few micrometres either way
+    moves neither the step's prediction nor F_oc's vertex (with the plain lowest vertex both jumped to the
+    face's other end, 2.5 cm away, and the prediction by 0.013 rad); a tilt beyond ``CONTACT_BAND`` does
+    move F_oc's vertex."""
+    hull, floor, c = jnp.asarray(HULL), Floor(), jnp.zeros(2)
+    g0, g1 = jnp.array([0.0, 0.02, 0.0]), jnp.array([3e-4, 0.0198, 0.01])
+    floor_params = jnp.array([floor.height, floor.normal_angle])
+    pred = {}
+    for dh in (-2e-6, 2e-6):
+        o = _face_on_floor(dh)
+        pred[dh] = fr.step(g0, o, c, g1, fr.FrictionParams(150.0, 0.5), hull, floor).o_next
+        assert np.linalg.norm(factors.contact_on_object(o, c, hull, floor_params)) < 1e-6
+    np.testing.assert_allclose(pred[-2e-6], pred[2e-6], atol=1e-5)
+    o = _face_on_floor(-2 * fr.CONTACT_BAND)
+    np.testing.assert_allclose(
+        factors.contact_on_object(o, c, hull, floor_params), c - transform_points(o, hull)[2], atol=1e-7
+    )
 
 
 # ---------------------------------------------------------------------------------------------------

@@ -17,9 +17,9 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
-from texterity_jax.friction import FrictionParams
+from texterity_jax.friction import CONTACT_BAND, FrictionParams
 from texterity_jax.friction import step as friction_step
-from texterity_jax.geometry import Floor, between, lowest_point, relative, to_se2, wrap_angle
+from texterity_jax.geometry import Floor, between, contact_vertex, relative, to_se2, transform_points, wrap_angle
 
 __all__ = [
     "gripper_prior",
@@ -97,8 +97,11 @@ def friction(
 
 
 def contact_on_object(o: jax.Array, c: jax.Array, hull: jax.Array, floor: jax.Array) -> jax.Array:
-    """F_oc (2,): the contact point is the object's lowest point (``c - p_low(o)`` in W)."""
-    return c - lowest_point(o, hull, _floor(floor))[1]
+    """F_oc (2,): the contact point is the object's lowest point (``c - p_low(o)`` in W); of a face on the
+    floor, the end vertex nearest ``c`` (:data:`CONTACT_BAND`)."""
+    floor = _floor(floor)
+    points = transform_points(o, hull)
+    return c - points[contact_vertex(points, floor.signed_distance(points), c, CONTACT_BAND)]
 
 
 def contact_continuity(c_prev: jax.Array, c: jax.Array, floor: jax.Array) -> jax.Array:

@@ -80,7 +80,7 @@ import numpy as np
 import optax
 from jax import lax
 
-from texterity_jax.geometry import Floor, to_se2, to_xyt, transform_points
+from texterity_jax.geometry import Floor, contact_vertex, to_se2, to_xyt, transform_points
 
 __all__ = [
     "Mode",
@@ -102,6 +102,12 @@ __all__ = [
 SWITCH_TOL = 1e-6
 """Contact switching (m): the contact moves to a new lowest hull vertex once it is this much lower than the
 contact's own vertex."""
+
+CONTACT_BAND = 1e-4
+"""The contact's vertex (m): of the hull vertices within this of the lowest, the one nearest the contact point
+(``geometry.contact_vertex``; F_oc's too). With a face (nearly) on the floor, a band of ``SWITCH_TOL`` let a
+contact point or a pose a micrometre off move the vertex to the face's other end, so the step's prediction
+(and F_oc) jumped by the face's length and every step of an estimation solve near it was rejected."""
 
 CONSISTENCY_RTOL = 1e-4
 """Slack of the mode tests, relative to the size of the needed slip displacement ``|u|_1``: covers
@@ -204,8 +210,8 @@ def _switch_contact(o_prev, c_prev, o_next, moved, loaded, hull, floor: Floor):
     """Contact switching after a step -> ``(o_next, c_next, switched)``.
 
     Vertex against vertex (robust to a contact point and a pose a little off each other, as in noisy
-    estimates): the contact's vertex ``P`` (the lowest vertex before the step; of a face lying on the
-    floor, the end nearest ``c_prev``) against the lowest vertex after the step. When that is lower by
+    estimates): the contact's vertex ``P`` (before the step, of the vertices within ``CONTACT_BAND`` of the
+    lowest, the one nearest ``c_prev``) against the lowest vertex after the step. When that is lower by
     more than ``SWITCH_TOL`` a hull face has reached the floor, and the point contact cannot carry its
     second contact. A loaded object is turned about ``P`` until the first vertex on the sinking side is
     level with ``P`` (the face lies on the floor; relative to ``P``, so noise in ``o_prev`` moves both
@@ -213,10 +219,7 @@ def _switch_contact(o_prev, c_prev, o_next, moved, loaded, hull, floor: Floor):
     """
     n, t = floor.normal(), floor.tangent()
     before = transform_points(o_prev, hull)
-    height = floor.signed_distance(before)
-    lowest = height <= jnp.min(height) + SWITCH_TOL  # usually one vertex; both ends of a face on the floor
-    offsets = before - c_prev
-    old = jnp.argmin(jnp.where(lowest, offsets[:, 0] ** 2 + offsets[:, 1] ** 2, jnp.inf))
+    old = contact_vertex(before, floor.signed_distance(before), c_prev, CONTACT_BAND)
     vertices = transform_points(o_next, hull)
     dist = floor.signed_distance(vertices)
     low = jnp.argmin(dist)

@@ -24,6 +24,7 @@ __all__ = [
     "wrap_angle",
     "pose_offset",
     "lowest_point",
+    "contact_vertex",
 ]
 
 
@@ -134,3 +135,25 @@ def lowest_point(o: jax.Array, hull: jax.Array, floor: Floor) -> tuple[jax.Array
     d = floor.signed_distance(pts)
     i = jnp.argmin(d)
     return d[i], pts[i]
+
+
+def contact_vertex(points: jax.Array, heights: jax.Array, near: jax.Array, band: jax.Array | float) -> jax.Array:
+    """Index of the hull vertex that carries a contact: of the vertices within ``band`` (m) of the lowest,
+    the one nearest ``near``.
+
+    With a face (nearly) on the floor, several vertices are (nearly) lowest and the plain lowest one jumps
+    between them under any rotation; this keeps the contact where it is until another vertex is lower by
+    more than ``band``.
+
+    Args:
+        points: ``(K, 2)`` hull vertices in W.
+        heights: ``(K,)`` their signed distances above the floor (m).
+        near: ``(2,)`` the contact point in W.
+        band: height band (m).
+
+    Returns:
+        ``()`` int32 vertex index.
+    """
+    offsets = points - near
+    candidate = heights <= jnp.min(heights) + band
+    return jnp.argmin(jnp.where(candidate, offsets[:, 0] ** 2 + offsets[:, 1] ** 2, jnp.inf))
