@@ -754,7 +754,7 @@ def fit_friction(
             vertex at least ``face_len`` (m) from the lowest one within ``face_tol`` (m) of its height);
             ``None`` counts every valid step. There the point contact holds only through the geometric
             projection of ``StepResult.switched``, not through friction, and pose noise of 1 mm / 1 deg
-            biased the fitted ratio by 5-30 % on the built-in objects when such steps counted.
+            biased the fitted ratio by 9-31 % on the built-in objects when such steps counted.
 
     Raises:
         ValueError: a non-positive or non-finite prior, or no step left to count.
