@@ -7,7 +7,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from hypothesis import given, settings
+from hypothesis import example, given, settings
 from hypothesis import strategies as st
 
 from texterity_jax import factors
@@ -161,6 +161,12 @@ param_args = st.tuples(st.floats(50.0, 300.0), st.floats(0.2, 1.0))
 
 @settings(max_examples=100, deadline=None)
 @given(config_args, param_args)
+# stick 5e-4 outside its cone (force ratio 0.2001, mu = 0.2), once accepted by the slack over the consistent slide
+@example(
+    (1.6213128065256504, [0.05, 0.05, 0.34765625, 0.05078125, 1.0, 0.0546875], 0.23484344440543375, -2.07421875)
+    + (0.0009956740695101982, 0.0, 1.5, 0.0, 0.0),
+    (200.0, 0.2),
+)
 def test_step_matches_reference_and_physics(cfg, prm):
     """On random grasps and steps (float64): the chosen mode is consistent, the solution is the reference
     3x3 solve, and the physics holds (contact kinematics, friction cone, limit surface, no moment)."""

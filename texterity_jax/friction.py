@@ -111,7 +111,9 @@ contact point or a pose a micrometre off move the vertex to the face's other end
 
 CONSISTENCY_RTOL = 1e-4
 """Slack of the mode tests, relative to the size of the needed slip displacement ``|u|_1``: covers
-rounding on the boundaries between modes, where neighbouring solutions agree."""
+rounding on the boundaries between modes, where neighbouring solutions agree. Used only where no mode is
+consistent without it: stick accepted just outside its cone (force ratio 0.2001 against mu = 0.2) turned the
+object 1e-4 rad away from the slide that was consistent."""
 
 
 class Mode(enum.IntEnum):
@@ -289,30 +291,31 @@ def step(
     # Stick: A p = u by Sherman-Morrison, accepted inside the cone |F_T| <= mu F_N.
     k = ratio_sq * (mt * ut + mn * un) / (1.0 + ratio_sq * (mt**2 + mn**2))
     pt_stick, pn_stick = ut - k * mt, un - k * mn
-    stick_ok = jnp.abs(pt_stick) <= mu * pn_stick + tol
 
     def edge(sigma: float):
-        """Sliding edge beta = sigma mu: kappa A e = u + s t with e = (sigma mu, 1) -> kappa, s, ok."""
+        """Sliding edge beta = sigma mu: kappa A e = u + s t with e = (sigma mu, 1) -> kappa, s, solvable."""
         et = sigma * mu
         m_e = mt * et + mn
         ae_t, ae_n = et + ratio_sq * mt * m_e, 1.0 + ratio_sq * mn * m_e
         solvable = jnp.abs(ae_n) > jnp.finfo(dtype).eps
         kappa = un / jnp.where(solvable, ae_n, 1.0)
-        s = kappa * ae_t - ut
-        return kappa, s, solvable & (kappa >= -tol) & (sigma * s <= tol)
+        return kappa, kappa * ae_t - ut, solvable
 
-    kappa_neg, s_neg, neg_ok = edge(1.0)  # F_T = +mu F_N: the contact slides toward -t
-    kappa_pos, s_pos, pos_ok = edge(-1.0)
+    kappa_neg, s_neg, neg_solvable = edge(1.0)  # F_T = +mu F_N: the contact slides toward -t
+    kappa_pos, s_pos, pos_solvable = edge(-1.0)
 
-    mode = jnp.where(
-        un < 0,
-        Mode.SEPARATE,
-        jnp.where(
-            stick_ok,
-            Mode.STICK,
-            jnp.where(neg_ok, Mode.SLIDE_NEG, jnp.where(pos_ok, Mode.SLIDE_POS, Mode.INCONSISTENT)),
-        ),
-    ).astype(jnp.int32)
+    def loaded_mode(slack, otherwise):
+        """The first loaded mode consistent up to ``slack`` (stick, slide toward -t, toward +t), else ``otherwise``."""
+        stick_ok = jnp.abs(pt_stick) <= mu * pn_stick + slack
+        neg_ok = neg_solvable & (kappa_neg >= -slack) & (s_neg <= slack)
+        pos_ok = pos_solvable & (kappa_pos >= -slack) & (-s_pos <= slack)
+        return jnp.where(
+            stick_ok, Mode.STICK, jnp.where(neg_ok, Mode.SLIDE_NEG, jnp.where(pos_ok, Mode.SLIDE_POS, otherwise))
+        )
+
+    # The exactly consistent mode where there is one (the slack would accept a neighbouring mode up to ``tol``
+    # outside its cone, whose solution differs in proportion), the slack for rounding on the boundaries.
+    mode = jnp.where(un < 0, Mode.SEPARATE, loaded_mode(0.0, loaded_mode(tol, Mode.INCONSISTENT))).astype(jnp.int32)
     stick, neg, pos = mode == Mode.STICK, mode == Mode.SLIDE_NEG, mode == Mode.SLIDE_POS
     loaded = stick | neg | pos
 
