@@ -19,7 +19,16 @@ import jax.numpy as jnp
 
 from texterity_jax.friction import CONTACT_BAND, FrictionParams
 from texterity_jax.friction import step as friction_step
-from texterity_jax.geometry import Floor, between, contact_vertex, relative, to_se2, transform_points, wrap_angle
+from texterity_jax.geometry import (
+    Floor,
+    between,
+    contact_vertex,
+    planar_dot,
+    relative,
+    rotate,
+    transform_points,
+    wrap_angle,
+)
 
 __all__ = [
     "gripper_prior",
@@ -58,7 +67,7 @@ def tactile_registered(g: jax.Array, o: jax.Array, X_reg: jax.Array, sqrt_info: 
     """F_tac of a registered mask (3,): ``g^-1 o`` against the sub-cell measurement ``X_reg``
     (``tactile.registration``), ``L^T log(X_reg^-1 g^-1 o)`` whitened by ``sqrt_info = L^T`` ``(3, 3)``,
     the upper Cholesky factor of the registration's information ``L L^T``."""
-    return sqrt_info @ between(X_reg, relative(g, o))
+    return jnp.sum(sqrt_info * between(X_reg, relative(g, o)), axis=-1)  # L^T e (no tiny dot op)
 
 
 def contact_prior(c: jax.Array, floor: jax.Array) -> jax.Array:
@@ -106,7 +115,7 @@ def contact_on_object(o: jax.Array, c: jax.Array, hull: jax.Array, floor: jax.Ar
 
 def contact_continuity(c_prev: jax.Array, c: jax.Array, floor: jax.Array) -> jax.Array:
     """F_cc (1,): consecutive contacts lie on the same (flat) floor line: ``n . (c_i - c_{i-1})``."""
-    return (_floor(floor).normal() @ (c - c_prev))[None]
+    return planar_dot(_floor(floor).normal(), c - c_prev)[None]
 
 
 def motion(g_prev: jax.Array, g: jax.Array) -> jax.Array:
@@ -123,8 +132,8 @@ def contact_maintenance(
     the known floor (a contact estimated above the floor, the object lifted off it, is pushed back down
     to it rather than only ``eps`` below where it floats)."""
     floor = _floor(floor)
-    carried = (to_se2(g) @ to_se2(g_prev).inverse()) @ c_prev
-    zeta = jnp.maximum(floor.normal() @ (carried - c_prev), floor.signed_distance(carried))
+    carried = g[:2] + rotate(g[2] - g_prev[2], c_prev - g_prev[:2])  # c_prev moved by g g_prev^-1
+    zeta = jnp.maximum(planar_dot(floor.normal(), carried - c_prev), floor.signed_distance(carried))
     return jnp.maximum(0.0, zeta + epsilon[0])[None]
 
 
@@ -140,7 +149,7 @@ def goal_orientation(o: jax.Array, theta_goal: jax.Array) -> jax.Array:
 
 def goal_contact(c: jax.Array, c_goal: jax.Array, floor: jax.Array) -> jax.Array:
     """F_goal,c (1,): the contact location along the floor against the goal contact point."""
-    return (_floor(floor).tangent() @ (c - c_goal))[None]
+    return planar_dot(_floor(floor).tangent(), c - c_goal)[None]
 
 
 ESTIMATION_FACTORS = (

@@ -75,12 +75,11 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 import jax_dataclasses as jdc
-import jaxlie
 import numpy as np
 import optax
 from jax import lax
 
-from texterity_jax.geometry import Floor, contact_vertex, to_se2, to_xyt, transform_points
+from texterity_jax.geometry import Floor, between, contact_vertex, planar_dot, rotate, transform_points, wrap_angle
 
 __all__ = [
     "Mode",
@@ -203,9 +202,9 @@ class Rollout(NamedTuple):
     """``(T,)`` bool contact switches (see ``StepResult``); ``switched[0] = False``."""
 
 
-def _dot(a: jax.Array, b: jax.Array) -> jax.Array:
-    """Dot product of 2-vectors, written out elementwise (cheaper to compile than tiny ``dot`` ops)."""
-    return a[0] * b[0] + a[1] * b[1]
+def _turn_about(pose: jax.Array, angle: jax.Array, pivot: jax.Array) -> jax.Array:
+    """``(3,)`` pose in W turned by ``angle`` about the point ``pivot`` ``(2,)`` in W."""
+    return jnp.concatenate([pivot + rotate(angle, pose[:2] - pivot), wrap_angle(pose[2:] + angle)])
 
 
 def _switch_contact(o_prev, c_prev, o_next, moved, loaded, hull, floor: Floor):
@@ -228,20 +227,20 @@ def _switch_contact(o_prev, c_prev, o_next, moved, loaded, hull, floor: Floor):
     switched = dist[low] < dist[old] - SWITCH_TOL
 
     pivot = vertices[old]
-    rel_t, rel_n = (vertices - pivot) @ t, (vertices - pivot) @ n
+    rel_t, rel_n = planar_dot(vertices - pivot, t), planar_dot(vertices - pivot, n)
     side = jnp.where(rel_t[low] >= 0, 1.0, -1.0)
     sinking = (rel_n < -SWITCH_TOL) & (rel_t * side > 0)
     # angle that levels each sinking vertex with the pivot (0 for the others; no atan2(0, 0) anywhere)
     level = jnp.arctan2(jnp.where(sinking, -rel_n, 0.0), jnp.where(sinking, rel_t * side, 1.0))
     new = jnp.argmax(level)
     turn = switched & loaded & jnp.any(sinking)
-    rot = jaxlie.SO2.from_radians(jnp.where(turn, side * level[new], 0.0))
-    about_pivot = jaxlie.SE2.from_rotation_and_translation(rot, pivot - rot @ pivot)
-    turned = to_xyt(about_pivot @ to_se2(o_next))
+    angle = jnp.where(turn, side * level[new], 0.0)
+    turned = _turn_about(o_next, angle, pivot)
 
     lift = jnp.where(switched & ~turn, jnp.maximum(-dist[low], 0.0), 0.0) * n
     o_out = jnp.where(turn, turned, o_next.at[:2].add(lift))
-    c_out = jnp.where(turn, about_pivot @ vertices[new], jnp.where(switched, vertices[low] + lift, moved))
+    c_turned = pivot + rotate(angle, vertices[new] - pivot)
+    c_out = jnp.where(turn, c_turned, jnp.where(switched, vertices[low] + lift, moved))
     return o_out, c_out, switched
 
 
@@ -277,15 +276,13 @@ def step(
     mu = jnp.asarray(params.mu, dtype)
 
     # 2-vectors below are in floor coordinates (along t, along n), where the friction cone is upright.
-    grip = to_se2(g_prev)
-    carry = to_se2(g_next) @ grip.inverse()  # the gripper's motion, in W
-    omega_grip = carry.rotation().as_radians()
-    v_rigid = carry @ c_prev - c_prev  # displacement of c carried rigidly by the gripper (W)
-    lever = c_prev - grip.translation()  # l_gc (W)
-    vt, vn = _dot(t, v_rigid), _dot(n, v_rigid)
-    gap = _dot(n, c_prev) - floor.height
+    omega_grip = wrap_angle(g_next[2] - g_prev[2])  # the gripper's motion g_next g_prev^-1, in W
+    lever = c_prev - g_prev[:2]  # l_gc (W)
+    v_rigid = g_next[:2] + rotate(omega_grip, lever) - c_prev  # displacement of c carried rigidly (W)
+    vt, vn = planar_dot(t, v_rigid), planar_dot(n, v_rigid)
+    gap = planar_dot(n, c_prev) - floor.height
     ut, un = -vt, -(vn + gap)  # displacement of c the slip must supply
-    mt, mn = -_dot(n, lever), _dot(t, lever)  # m = z x l_gc, so that (l_gc x F)_z = m . F
+    mt, mn = -planar_dot(n, lever), planar_dot(t, lever)  # m = z x l_gc, so that (l_gc x F)_z = m . F
     tol = lax.stop_gradient(CONSISTENCY_RTOL * (jnp.abs(ut) + jnp.abs(un)))
 
     # Stick: A p = u by Sherman-Morrison, accepted inside the cone |F_T| <= mu F_N.
@@ -330,9 +327,7 @@ def step(
     omega = omega_grip + slip_omega
 
     # the object turns by omega about c, and c moves by v_contact
-    rot = jaxlie.SO2.from_radians(omega)
-    motion = jaxlie.SE2.from_rotation_and_translation(rot, c_prev + v_contact - rot @ c_prev)
-    o_next = to_xyt(motion @ to_se2(o_prev))
+    o_next = _turn_about(o_prev, omega, c_prev).at[:2].add(v_contact)
 
     o_next, c_next, switched = _switch_contact(o_prev, c_prev, o_next, c_prev + v_contact, loaded, hull, floor)
 
@@ -342,7 +337,7 @@ def step(
     norm_stick, norm_edge = jnp.sqrt(st**2 + sn**2), jnp.sqrt(1.0 + mu**2)
     ft = pick(st / norm_stick, mu / norm_edge, -mu / norm_edge, 0.0)
     fn = pick(sn / norm_stick, 1.0 / norm_edge, 1.0 / norm_edge, 0.0)
-    slip_twist = jnp.concatenate([slip_omega[None], grip.rotation().inverse() @ (pt * t + pn * n)])
+    slip_twist = jnp.concatenate([slip_omega[None], rotate(-g_prev[2], pt * t + pn * n)])
     return StepResult(
         o_next=o_next,
         c_next=c_next,
@@ -555,7 +550,7 @@ def _step_residuals(log_params, data: FrictionData, length_scale, counted) -> ja
 
     def one(g0, o0, c0, g1, o1):
         pred = step(g0, o0, c0, g1, params, data.hull, data.floor).o_next
-        return (to_se2(pred).inverse() @ to_se2(o1)).log()
+        return between(pred, o1)
 
     res = jax.vmap(jax.vmap(one))(
         data.gripper[:, :-1],

@@ -1,9 +1,14 @@
-"""Planar geometry: SE(2) poses as ``(x, y, theta)`` arrays on top of jaxlie, the floor line.
+"""Planar geometry: SE(2) poses as ``(x, y, theta)`` arrays, the floor line.
 
 Frames (DESIGN.md): world W has x horizontal and y up. ``g`` is the gripper pose in W (origin at the
 centre of the sensor pad), ``o`` the object pose in W and ``X = g^-1 o`` the relative pose (object in
 the gripper frame). At the library's API boundary a pose is a ``(..., 3)`` array ``[x, y, theta]``
-(metres, radians); inside, jaxlie's ``SE2`` does the group algebra.
+(metres, radians). The products that residuals and the friction model differentiate (:func:`compose`,
+:func:`relative`, :func:`transform_points`, :func:`rotate`, :func:`between`) are written out in ``cos`` /
+``sin`` arithmetic: jaxlie's ``SE2`` multiplies 2 x 2 matrices, and under ``vmap`` and forward-mode
+Jacobians each of those becomes a batched ``dot`` that XLA cannot fuse with its neighbours (on a CPU
+every such kernel costs microseconds of launch overhead). jaxlie (:func:`to_se2`) stays for ``exp`` and
+``log`` and at the API edges.
 """
 
 from __future__ import annotations
@@ -20,7 +25,10 @@ __all__ = [
     "compose",
     "relative",
     "between",
+    "retract",
     "transform_points",
+    "rotate",
+    "planar_dot",
     "wrap_angle",
     "pose_offset",
     "lowest_point",
@@ -42,13 +50,18 @@ def to_xyt(pose: jaxlie.SE2) -> jax.Array:
 
 
 def compose(a: jax.Array, b: jax.Array) -> jax.Array:
-    """``a * b`` for ``(..., 3)`` poses (broadcasting)."""
-    return to_xyt(to_se2(a) @ to_se2(b))
+    """``a * b`` for ``(..., 3)`` poses (broadcasting); the angle wrapped into [-pi, pi)."""
+    a, b = jnp.asarray(a), jnp.asarray(b)
+    xy = transform_points(a, b[..., :2])
+    return jnp.concatenate([xy, wrap_angle(a[..., 2:] + b[..., 2:])], axis=-1)
 
 
 def relative(g: jax.Array, o: jax.Array) -> jax.Array:
-    """Relative pose ``X = g^-1 o`` (object in the gripper frame) from poses in W."""
-    return to_xyt(to_se2(g).inverse() @ to_se2(o))
+    """Relative pose ``X = g^-1 o`` (object in the gripper frame) from ``(..., 3)`` poses in W
+    (broadcasting); the angle wrapped into [-pi, pi)."""
+    g, o = jnp.asarray(g), jnp.asarray(o)
+    xy = rotate(-g[..., 2], o[..., :2] - g[..., :2])
+    return jnp.concatenate([xy, wrap_angle(o[..., 2:] - g[..., 2:])], axis=-1)
 
 
 def between(a: jax.Array, b: jax.Array) -> jax.Array:
@@ -70,11 +83,39 @@ def between(a: jax.Array, b: jax.Array) -> jax.Array:
     return jnp.stack([cot * tx + h * ty, -h * tx + cot * ty, omega], axis=-1)
 
 
+def retract(a: jax.Array, delta: jax.Array) -> jax.Array:
+    """``a * Exp(delta)`` for ``(..., 3)`` poses and tangents ``[vx, vy, omega]`` (jaxlie order, broadcasting):
+    the inverse of :func:`between` (``between(a, retract(a, d)) == d``). ``Exp`` moves by
+    ``V(omega) [vx, vy]`` with ``V = [[s, -k], [k, s]]``, ``s = sin(omega) / omega``,
+    ``k = (1 - cos(omega)) / omega``, by their Taylor series near zero (double ``where``)."""
+    a, delta = jnp.asarray(a), jnp.asarray(delta)
+    w = delta[..., 2]
+    small = jnp.abs(w) < 1e-3
+    w_safe = jnp.where(small, 1.0, w)
+    sinc = jnp.where(small, 1.0 - w**2 / 6.0, jnp.sin(w_safe) / w_safe)
+    cosc = jnp.where(small, 0.5 * w - w**3 / 24.0, (1.0 - jnp.cos(w_safe)) / w_safe)
+    vx, vy = delta[..., 0], delta[..., 1]
+    step = jnp.stack([sinc * vx - cosc * vy, cosc * vx + sinc * vy], axis=-1)
+    return jnp.concatenate([transform_points(a, step), wrap_angle(a[..., 2:] + delta[..., 2:])], axis=-1)
+
+
 def transform_points(pose: jax.Array, points: jax.Array) -> jax.Array:
-    """Map ``(N, 2)`` points from a frame into its parent frame by ``(3,)`` pose -> ``(N, 2)``."""
-    c, s = jnp.cos(pose[..., 2]), jnp.sin(pose[..., 2])
-    x, y = points[..., 0], points[..., 1]
-    return jnp.stack([c * x - s * y + pose[..., 0], s * x + c * y + pose[..., 1]], axis=-1)
+    """Map ``(N, 2)`` points from a frame into its parent frame by ``(3,)`` pose -> ``(N, 2)`` (also
+    ``(..., 2)`` points by ``(..., 3)`` poses, broadcasting)."""
+    return rotate(pose[..., 2], points) + pose[..., :2]
+
+
+def rotate(theta: jax.Array, vectors: jax.Array) -> jax.Array:
+    """``(..., 2)`` vectors turned by ``theta`` (rad; broadcasting against ``vectors[..., 0]``)."""
+    c, s = jnp.cos(theta), jnp.sin(theta)
+    x, y = vectors[..., 0], vectors[..., 1]
+    return jnp.stack([c * x - s * y, s * x + c * y], axis=-1)
+
+
+def planar_dot(a: jax.Array, b: jax.Array) -> jax.Array:
+    """Dot product of ``(..., 2)`` vectors (broadcasting), written out: XLA fuses it, a tiny ``dot`` it
+    does not."""
+    return a[..., 0] * b[..., 0] + a[..., 1] * b[..., 1]
 
 
 def wrap_angle(theta: jax.Array) -> jax.Array:
@@ -110,7 +151,7 @@ class Floor:
 
     def signed_distance(self, points: jax.Array) -> jax.Array:
         """``(..., 2)`` points in W -> ``(...,)`` signed distance above the floor (m)."""
-        return points @ self.normal() - self.height
+        return planar_dot(points, self.normal()) - self.height
 
     def contact_frame(self, point: jax.Array) -> jax.Array:
         """``(..., 2)`` contact point in W -> ``(..., 3)`` contact frame ``c`` (orientation = normal - pi/2,

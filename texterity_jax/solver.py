@@ -50,11 +50,10 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 import jax_dataclasses as jdc
-import jaxlie
 import numpy as np
 from jax.scipy.linalg import cho_factor, cho_solve
 
-from texterity_jax.geometry import between, to_se2, to_xyt, transform_points
+from texterity_jax.geometry import between, retract, transform_points
 
 __all__ = [
     "SE2",
@@ -107,7 +106,7 @@ _RUNNING = -1
 def _retract(kind: str, x: jax.Array, delta: jax.Array) -> jax.Array:
     """``x (+) delta`` for ``(..., d)`` elements of one kind (SE(2): ``x * Exp(delta)``)."""
     if kind == SE2:
-        return to_xyt(to_se2(x) @ jaxlie.SE2.exp(delta))
+        return retract(x, delta)
     return x + delta
 
 
@@ -413,8 +412,10 @@ def _group_terms(fg: FactorGroup, values: Values) -> tuple[jax.Array, ...]:
     cost_m = jnp.where(on, fg.active * rho, 0.0)
     w = jnp.where(on, fg.active * w, 0.0)
     jw_weighted = jw * w[:, None, None]
-    blocks = jnp.einsum("mri,mrj->mij", jw_weighted, jw)
-    grads = jnp.einsum("mri,mr->mi", jw_weighted, rw)
+    # Products and sums rather than batched ``dot`` ops: with a few residuals per instance they are tiny, and
+    # XLA fuses these with the weighting (on a CPU each unfused kernel costs microseconds of overhead).
+    blocks = jnp.sum(jw_weighted[:, :, :, None] * jw[:, :, None, :], axis=1)
+    grads = jnp.sum(jw_weighted * rw[:, :, None], axis=1)
     cols = jnp.concatenate(
         [
             layout[name][0] + idx[:, None] * d + jnp.arange(d)
@@ -446,21 +447,24 @@ def _normal_equations(
     its every caller must be to share it)."""
     dim = values.tangent_dim
     dtype = jnp.result_type(float)
-    empty = lambda: Linearization(jnp.zeros((), dtype), jnp.zeros(dim, dtype), jnp.zeros((dim, dim), dtype))  # noqa: E731
-    full, part = empty(), None if select is None else empty()
+    terms = [_group_terms(fg, values) for fg in problem.factors]
+    # One scatter-add per array for all groups together (not one per group): fewer, larger kernels.
+    g_index = jnp.concatenate([cols.reshape(-1) for _, _, cols, _, _ in terms])
+    h_index = jnp.concatenate([(cols[:, :, None] * dim + cols[:, None, :]).reshape(-1) for _, _, cols, _, _ in terms])
 
-    def add(lin, c, cols, blocks, grads):
-        return Linearization(
-            lin.cost + c, lin.g.at[cols].add(grads), lin.h.at[cols[:, :, None], cols[:, None, :]].add(blocks)
-        )
+    def assemble(weights: Sequence[jax.Array | None]) -> Linearization:
+        cost, grads, blocks = jnp.zeros((), dtype), [], []
+        for w, (c, cost_m, _, bl, gr) in zip(weights, terms, strict=True):
+            if w is not None:
+                w = jnp.asarray(w, dtype)
+                c, bl, gr = jnp.sum(w * cost_m), bl * w[:, None, None], gr * w[:, None]
+            cost, grads, blocks = cost + c, [*grads, gr.reshape(-1)], [*blocks, bl.reshape(-1)]
+        g = jnp.zeros(dim, dtype).at[g_index].add(jnp.concatenate(grads))
+        h = jnp.zeros(dim * dim, dtype).at[h_index].add(jnp.concatenate(blocks)).reshape(dim, dim)
+        return Linearization(cost, g, h)
 
-    for k, fg in enumerate(problem.factors):
-        c, cost_m, cols, blocks, grads = _group_terms(fg, values)
-        full = add(full, c, cols, blocks, grads)
-        if part is not None:
-            w = jnp.asarray(select[k], dtype)
-            part = add(part, jnp.sum(w * cost_m), cols, blocks * w[:, None, None], grads * w[:, None])
-    return full, part
+    full = assemble([None] * len(terms))
+    return full, None if select is None else assemble(select)
 
 
 @jax.jit
