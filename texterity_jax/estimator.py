@@ -253,6 +253,9 @@ class EstimatorState(NamedTuple):
     marginal: Linearization
     """normal equations ``(D,)``, ``(D, D)`` of the factors touching slot 0 at ``values``, from the last
     solve's final linearisation: the next slide marginalises slot 0 from them without linearising again."""
+    plan_damping: jax.Array
+    """the last planning solve's final LM damping: the next plan starts from it (``plan_lm.lambda_init``
+    before the first), so the solve does not spend its iterations raising the damping again."""
 
 
 class Estimate(NamedTuple):
@@ -622,6 +625,7 @@ class EstimatorController:
             count=jnp.int32(0),
             status=zero_status,
             marginal=Linearization(jnp.float32(0), jnp.zeros(D), jnp.zeros((D, D))),
+            plan_damping=jnp.asarray(cfg.plan_lm.lambda_init, jnp.float32),
         )
 
     def init(
@@ -649,8 +653,10 @@ class EstimatorController:
         plan_status = status
         if plan and cfg.future > 0:
             plan_problem, plan_init, free = self.plan_window(values, goal)
-            future, plan_status, _ = solve_and_linearize(plan_problem, plan_init, cfg.plan_lm, free=jnp.asarray(free))
+            plan_lm = jdc.replace(cfg.plan_lm, lambda_init=jnp.maximum(s.plan_damping, cfg.plan_lm.lambda_min))
+            future, plan_status, _ = solve_and_linearize(plan_problem, plan_init, plan_lm, free=jnp.asarray(free))
             values = values.set(**{name: values[name].at[P:].set(future[name][1:]) for name in ("g", "o", "c")})
+            s = s._replace(plan_damping=plan_status.lambda_final)
         s = s._replace(values=values, status=status, marginal=marginal)
         g, o = values["g"][P - 1], values["o"][P - 1]
         X_disc, _ = self._map(s.discrete)
@@ -749,5 +755,6 @@ class EstimatorController:
             count=s.count + 1,
             status=s.status,
             marginal=s.marginal,
+            plan_damping=s.plan_damping,
         )
         return self._solve(s, goal, plan)
