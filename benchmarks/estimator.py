@@ -7,7 +7,7 @@ cells whose evidence is a synthetic single-shot likelihood (Gaussian, 5 mm / 10 
 relative pose plus noise):
 
 - ``EstimatorController.step`` (20 past + 10 future slots, a relative-orientation goal, the estimator's
-  default LM settings): median time per update once the window is full, LM iterations per solve;
+  default LM settings): median time per update once the window is full (the lowest of 3 replays' medians), LM iterations per solve;
 - the same step with no future slots and no planning phase (``plan=False``): the estimation graph alone
   (F_gp, F_tac, F_cp, F_vp, F_fric, F_oc, F_cc over 20 steps, marginalising the dropped step), the
   counterpart of a fixed-lag smoother;
@@ -59,6 +59,8 @@ GRIPPER_NOISE = np.array([1e-4, 1e-4, 1e-3])
 MAP_NOISE = np.array([2.5e-3, 2.5e-3, 0.08])
 EVIDENCE_SIGMA = np.array([5e-3, 5e-3, np.deg2rad(10.0)])
 PAST, FUTURE = 20, 10
+ROUNDS = 3
+"""Replays of the log per online timing (the best round's median is reported)."""
 LM = EstimatorConfig().lm
 """The estimator's LM settings of its estimation solve (6 iterations, relative cost decrease 1e-3)."""
 
@@ -108,10 +110,9 @@ _estimation_step = jax.jit(functools.partial(EstimatorController.step, plan=Fals
 _batched_step = jax.jit(jax.vmap(EstimatorController.step, in_axes=(None, 0, 0, 0, None)))
 
 
-def time_online(ctrl, goal, g, evidence, warm: int, plan: bool = True) -> dict:
-    """Median time of ``ctrl.step`` per update over the updates after ``warm`` steps (the window full);
-    ``plan=False``: the estimation phase alone (``EstimatorController.step(plan=False)``)."""
-    step = _step if plan else _estimation_step
+def _replay(step, ctrl, goal, g, evidence, warm: int) -> tuple[list[float], list[int], list[int]]:
+    """One replay of a log: wall times of the updates after ``warm`` steps (3 more as warm-up), LM iterations
+    and statuses of the timed updates."""
     s = ctrl.empty_state()
     for t in range(warm):
         s, _ = step(ctrl, s, g[t], evidence[t], goal)
@@ -128,13 +129,26 @@ def time_online(ctrl, goal, g, evidence, warm: int, plan: bool = True) -> dict:
         return s
 
     times = sample_times(update, repeats=len(g) - warm - 3, warmup=3)
-    its = [int(i) for i in iterations]
+    return times, [int(i) for i in iterations[3:]], [int(st) for st in statuses[3:]]
+
+
+def time_online(ctrl, goal, g, evidence, warm: int, plan: bool = True, rounds: int = ROUNDS) -> dict:
+    """Time of ``ctrl.step`` per update over the updates after ``warm`` steps (the window full);
+    ``plan=False``: the estimation phase alone (``EstimatorController.step(plan=False)``). The log is replayed
+    ``rounds`` times; ``median_ms`` is the lowest of the rounds' medians (a shared host's stolen time inflates
+    whole rounds), ``round_medians_ms`` all of them. Iterations are those of the last round (every round
+    solves the same problems)."""
+    step = _step if plan else _estimation_step
+    replays = [_replay(step, ctrl, goal, g, evidence, warm) for _ in range(rounds)]
+    medians = [1e3 * statistics.median(times) for times, _, _ in replays]
+    _, iterations, statuses = replays[-1]
     return {
-        "median_ms": 1e3 * statistics.median(times),
-        "min_ms": 1e3 * min(times),
-        "updates": len(times),
-        "iterations_median": statistics.median(its),
-        "iterations_max": max(its),
+        "median_ms": min(medians),
+        "round_medians_ms": medians,
+        "min_ms": 1e3 * min(min(times) for times, _, _ in replays),
+        "updates": len(iterations),
+        "iterations_median": statistics.median(iterations),
+        "iterations_max": max(iterations),
         "max_iterations_hit": int(np.sum(np.asarray(statuses) == 1)),
     }
 
