@@ -7,7 +7,8 @@ cells whose evidence is a synthetic single-shot likelihood (Gaussian, 5 mm / 10 
 relative pose plus noise):
 
 - ``EstimatorController.step`` (20 past + 10 future slots, a relative-orientation goal, the estimator's
-  default LM settings): median time per update once the window is full (the lowest of 3 replays' medians), LM iterations per solve;
+  default LM settings): median time per update once the window is full (the lowest of 3 replays' medians),
+  LM iterations per solve;
 - the same step with no future slots and no planning phase (``plan=False``): the estimation graph alone
   (F_gp, F_tac, F_cp, F_vp, F_fric, F_oc, F_cc over 20 steps, marginalising the dropped step), the
   counterpart of a fixed-lag smoother;
