@@ -159,7 +159,10 @@ class EstimatorConfig:
             estimator benchmark's logs ran all 6.
         plan_lm: the planning solve's settings: the 1e-5 that the closed loop was validated with. The looser
             1e-3 was only tried together with a plan started from the goal-free future, which lost the
-            sliding-contact goals on its own, so what 1e-3 does to the plan is not known.
+            sliding-contact goals on its own, so what 1e-3 does to the plan is not known. Its ``lambda_init``
+            starts the first plan only; each later plan starts from the last one's final damping
+            (:attr:`EstimatorState.plan_damping`; friction-model closed loop 53 of 54 goals, 52 from 1e-4 at
+            every step, 51 with that carried damping and 4 iterations).
     """
 
     past: jdc.Static[int] = 20
