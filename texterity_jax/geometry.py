@@ -3,12 +3,13 @@
 Frames (DESIGN.md): world W has x horizontal and y up. ``g`` is the gripper pose in W (origin at the
 centre of the sensor pad), ``o`` the object pose in W and ``X = g^-1 o`` the relative pose (object in
 the gripper frame). At the library's API boundary a pose is a ``(..., 3)`` array ``[x, y, theta]``
-(metres, radians). The products that residuals and the friction model differentiate (:func:`compose`,
-:func:`relative`, :func:`transform_points`, :func:`rotate`, :func:`between`) are written out in ``cos`` /
-``sin`` arithmetic: jaxlie's ``SE2`` multiplies 2 x 2 matrices, and under ``vmap`` and forward-mode
-Jacobians each of those becomes a batched ``dot`` that XLA cannot fuse with its neighbours (on a CPU
-every such kernel costs microseconds of launch overhead). jaxlie (:func:`to_se2`) stays for ``exp`` and
-``log`` and at the API edges.
+(metres, radians). The group operations that residuals, the friction model and the solver's retraction
+differentiate or run in their loops (:func:`compose`, :func:`relative`, :func:`between`, :func:`retract`,
+:func:`transform_points`, :func:`rotate`) are written out in ``cos`` / ``sin`` arithmetic: jaxlie's ``SE2``
+multiplies 2 x 2 matrices, and under ``vmap`` and forward-mode Jacobians each product becomes a batched
+``dot`` that XLA cannot fuse with its neighbours (on a CPU every such kernel costs microseconds of launch
+overhead). ``tests/test_geometry.py`` checks them against jaxlie in float64; jaxlie (:func:`to_se2`) stays
+where nothing is differentiated in a loop (the window's warm start, sensor rendering, gripper commands).
 """
 
 from __future__ import annotations
