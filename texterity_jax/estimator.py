@@ -159,10 +159,10 @@ class EstimatorConfig:
             estimator benchmark's logs ran all 6.
         plan_lm: the planning solve's settings: the 1e-5 that the closed loop was validated with. The looser
             1e-3 was only tried together with a plan started from the goal-free future, which lost the
-            sliding-contact goals on its own, so what 1e-3 does to the plan is not known. Its ``lambda_init``
-            starts the first plan only; each later plan starts from the last one's final damping
-            (:attr:`EstimatorState.plan_damping`; friction-model closed loop 53 of 54 goals, 52 from 1e-4 at
-            every step, 51 with that carried damping and 4 iterations).
+            sliding-contact goals on its own, so what 1e-3 does to the plan is not known. Every plan starts
+            from ``lambda_init``: starting each from the last plan's final damping instead reached 53 of the
+            friction-model closed loop's 54 goals (52 from 1e-4) but 34 of MJX Table II's 60 (43 from 1e-4;
+            stud 4 of 10, 9 from 1e-4), so it was dropped.
     """
 
     past: jdc.Static[int] = 20
@@ -256,9 +256,6 @@ class EstimatorState(NamedTuple):
     marginal: Linearization
     """normal equations ``(D,)``, ``(D, D)`` of the factors touching slot 0 at ``values``, from the last
     solve's final linearisation: the next slide marginalises slot 0 from them without linearising again."""
-    plan_damping: jax.Array
-    """the last planning solve's final LM damping: the next plan starts from it (``plan_lm.lambda_init``
-    before the first), so the solve does not spend its iterations raising the damping again."""
 
 
 class Estimate(NamedTuple):
@@ -628,7 +625,6 @@ class EstimatorController:
             count=jnp.int32(0),
             status=zero_status,
             marginal=Linearization(jnp.float32(0), jnp.zeros(D), jnp.zeros((D, D))),
-            plan_damping=jnp.asarray(cfg.plan_lm.lambda_init, jnp.float32),
         )
 
     def init(
@@ -656,10 +652,8 @@ class EstimatorController:
         plan_status = status
         if plan and cfg.future > 0:
             plan_problem, plan_init, free = self.plan_window(values, goal)
-            plan_lm = jdc.replace(cfg.plan_lm, lambda_init=jnp.maximum(s.plan_damping, cfg.plan_lm.lambda_min))
-            future, plan_status, _ = solve_and_linearize(plan_problem, plan_init, plan_lm, free=jnp.asarray(free))
+            future, plan_status, _ = solve_and_linearize(plan_problem, plan_init, cfg.plan_lm, free=jnp.asarray(free))
             values = values.set(**{name: values[name].at[P:].set(future[name][1:]) for name in ("g", "o", "c")})
-            s = s._replace(plan_damping=plan_status.lambda_final)
         s = s._replace(values=values, status=status, marginal=marginal)
         g, o = values["g"][P - 1], values["o"][P - 1]
         X_disc, _ = self._map(s.discrete)
@@ -758,6 +752,5 @@ class EstimatorController:
             count=s.count + 1,
             status=s.status,
             marginal=s.marginal,
-            plan_damping=s.plan_damping,
         )
         return self._solve(s, goal, plan)
