@@ -1,11 +1,13 @@
 """Factor residuals against hand computations."""
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
 
 from texterity_jax import factors
-from texterity_jax.geometry import Floor
+from texterity_jax.geometry import Floor, relative
+from texterity_jax.solver import FactorGroup, Problem, linearize
 
 FLOOR = jnp.array([0.0, Floor().normal_angle])
 EPS = jnp.array([3e-5])
@@ -72,3 +74,90 @@ def test_contact_on_floor_is_the_height_above_the_floor_or_zero(height, angle, c
     r = factors.contact_on_floor(jnp.asarray(contact, jnp.float32), jnp.array([height, angle], jnp.float32))
     assert r.shape == (1,)
     assert float(r[0]) == pytest.approx(max(0.0, expected), abs=2e-8)
+
+
+def _paper_plan_groups(ctrl, goal):
+    """The plan's factors one group each (F_fric, F_oc, F_cc, F_motion, F_cm, F_goal,go, F_goal,o, F_goal,c)
+    with the estimator's sigmas: the reference for the stacked groups of ``EstimatorController.plan_window``."""
+    cfg, F = ctrl.config, ctrl.config.future
+    to, last, m = jnp.arange(1, F + 1), jnp.array([F]), F
+    hull, floor = jnp.broadcast_to(ctrl.hull, (m, *ctrl.hull.shape)), jnp.broadcast_to(ctrl.floor_params, (m, 2))
+    return Problem(
+        (
+            FactorGroup.create(
+                factors.friction,
+                [("g", to - 1), ("o", to - 1), ("c", to - 1), ("g", to), ("o", to), ("v", jnp.zeros(m, jnp.int32))],
+                (hull, floor),
+                cfg.sigma_fric_plan,
+            ),
+            FactorGroup.create(
+                factors.contact_on_object, [("o", to), ("c", to)], (hull, floor), jnp.full(2, cfg.sigma_oc)
+            ),
+            FactorGroup.create(factors.contact_continuity, [("c", to - 1), ("c", to)], (floor,), [cfg.sigma_cc]),
+            FactorGroup.create(factors.motion, [("g", to - 1), ("g", to)], (), cfg.sigma_motion),
+            FactorGroup.create(
+                factors.contact_maintenance,
+                [("g", to - 1), ("c", to - 1), ("g", to)],
+                (jnp.full((m, 1), cfg.cm_epsilon), floor),
+                [cfg.sigma_cm],
+            ),
+            FactorGroup.create(
+                factors.goal_relative,
+                [("g", last), ("o", last)],
+                (goal.relative[None],),
+                jnp.where(goal.relative_mask > 0, cfg.sigma_goal_relative, 1e6),
+                active=(goal.relative_mask.sum() > 0).astype(jnp.float32)[None],
+            ),
+            FactorGroup.create(
+                factors.goal_orientation,
+                [("o", last)],
+                (goal.orientation[None, None],),
+                [cfg.sigma_goal_orientation],
+                active=goal.use_orientation[None],
+            ),
+            FactorGroup.create(
+                factors.goal_contact,
+                [("c", last)],
+                (goal.contact[None], ctrl.floor_params[None]),
+                [cfg.sigma_goal_contact],
+                active=goal.use_contact[None],
+            ),
+        )
+    )
+
+
+@pytest.mark.parametrize("goal_kind", ["all", "relative_only"])
+def test_the_stacked_plan_factors_have_the_normal_equations_of_the_papers_factors(goal_kind):
+    """``plan_window``'s two stacked groups (one per planned step, one for the goals) against the eight
+    factors one group each: the same cost, gradient and ``J^T W J`` on a plan off its optimum."""
+    from estimation_helpers import PRIOR, TRUTH, map_model, measured_state
+    from test_friction import HULL
+
+    from texterity_jax import friction as fr
+    from texterity_jax.estimator import EstimatorConfig, EstimatorController, Goal
+
+    rng = np.random.default_rng(3)
+    cfg = EstimatorConfig(past=6, future=5)
+    data, truth = fr.synthetic_data(0, TRUTH, HULL, 1, cfg.past + cfg.future)
+    X = np.asarray(jax.vmap(relative)(data.gripper[0], truth.object[0]))
+    model, _ = map_model(X[: cfg.past], HULL, Floor())
+    ctrl = EstimatorController.create(model, HULL, Floor(), PRIOR, cfg)
+    s = measured_state(ctrl, data.gripper[0, : cfg.past], X[: cfg.past])
+    plan = slice(cfg.past, None)  # the planned slots: the log's own future, jittered off the friction model
+    values = s.values.set(
+        g=s.values["g"].at[plan].set(data.gripper[0, plan] + rng.normal(0, [1e-3, 1e-3, 0.02], (cfg.future, 3))),
+        o=s.values["o"].at[plan].set(truth.object[0, plan] + rng.normal(0, [1e-3, 1e-3, 0.02], (cfg.future, 3))),
+        c=s.values["c"].at[plan].add(rng.normal(0, 5e-4, (cfg.future, 2))),
+    )
+    X_goal = X[0] + np.array([1e-3, -2e-3, 0.3])
+    if goal_kind == "all":
+        goal = Goal.create(relative=X_goal, orientation=0.4, contact=np.array([0.01, 0.0]))
+    else:
+        goal = Goal.create(relative=X_goal, relative_mask=(0.0, 0.0, 1.0))
+    stacked, local, _ = ctrl.plan_window(values, goal)
+    assert len(stacked.factors) == 2
+    reference = linearize(_paper_plan_groups(ctrl, goal), local)
+    for got, want, name in zip(linearize(stacked, local), reference, ("cost", "g", "H"), strict=True):
+        want = np.asarray(want)
+        assert np.max(np.abs(want)) > 0, name
+        np.testing.assert_allclose(np.asarray(got), want, rtol=1e-4, atol=1e-5 * np.max(np.abs(want)), err_msg=name)

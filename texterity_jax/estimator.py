@@ -460,13 +460,7 @@ class EstimatorController:
         local = _window_slots(values, slice(cfg.past - 1, None))
         free = np.zeros(local.tangent_dim, bool)
         free[local.slot_indices([(name, i) for name in ("g", "o", "c") for i in range(1, F + 1)])] = True
-        on = jnp.ones(F + 1, jnp.float32)
-        groups = (
-            self._friction(planned, cfg.sigma_fric_plan, on),
-            self._contact_on_object(planned, on),
-            self._contact_continuity(planned, on),
-            *self._control(0, goal),
-        )
+        groups = (self._planned_steps(planned), self._goals(F, goal))
         return Problem(groups), local, free
 
     def _friction(self, to: jax.Array, sigma: jax.Array, filled: jax.Array) -> FactorGroup:
@@ -502,43 +496,56 @@ class EstimatorController:
             active=filled[to - 1] * filled[to],
         )
 
-    def _control(self, current: int, goal: Goal) -> tuple[FactorGroup, ...]:
-        """F_motion and the F_cm hinge on the ``F`` planned steps after slot ``current``, F_goal,go /
-        F_goal,o / F_goal,c on the last of them."""
+    def _planned_steps(self, to: jax.Array) -> FactorGroup:
+        """F_fric, F_oc, F_cc, F_motion and the F_cm hinge of each planned step ``to - 1`` to ``to`` (``(F,)``
+        slots), stacked (:func:`factors.planned_step`)."""
         cfg = self.config
-        F = cfg.future
-        f32 = jnp.float32
-        steps = current + jnp.arange(F)
-        last = jnp.array([current + F])
-        return (
-            FactorGroup.create(factors.motion, [("g", steps), ("g", steps + 1)], (), cfg.sigma_motion),
-            FactorGroup.create(
-                factors.contact_maintenance,
-                [("g", steps), ("c", steps), ("g", steps + 1)],
-                (jnp.full((F, 1), cfg.cm_epsilon, f32), jnp.broadcast_to(self.floor_params, (F, 2))),
+        m = to.shape[0]
+        prev = to - 1
+        sigma = jnp.concatenate(
+            [
+                jnp.broadcast_to(cfg.sigma_fric_plan, (3,)),
+                jnp.full(2, cfg.sigma_oc),
+                jnp.atleast_1d(cfg.sigma_cc),
+                jnp.broadcast_to(cfg.sigma_motion, (3,)),
                 jnp.atleast_1d(cfg.sigma_cm),
+            ]
+        )
+        return FactorGroup.create(
+            factors.planned_step,
+            [("g", prev), ("o", prev), ("c", prev), ("g", to), ("o", to), ("c", to), ("v", jnp.zeros(m, jnp.int32))],
+            (
+                jnp.broadcast_to(self.hull, (m, *self.hull.shape)),
+                jnp.broadcast_to(self.floor_params, (m, 2)),
+                jnp.full((m, 1), cfg.cm_epsilon, jnp.float32),
             ),
-            FactorGroup.create(
-                factors.goal_relative,
-                [("g", last), ("o", last)],
-                (goal.relative[None],),
+            sigma,
+        )
+
+    def _goals(self, last: int, goal: Goal) -> FactorGroup:
+        """F_goal,go, F_goal,o and F_goal,c on slot ``last``, stacked (:func:`factors.goals`), each switched
+        by the goal."""
+        cfg = self.config
+        f32 = jnp.float32
+        sigma = jnp.concatenate(
+            [
                 jnp.where(goal.relative_mask > 0, cfg.sigma_goal_relative, _OFF),
-                active=(goal.relative_mask.sum() > 0).astype(f32)[None],
-            ),
-            FactorGroup.create(
-                factors.goal_orientation,
-                [("o", last)],
-                (goal.orientation[None, None],),
                 jnp.atleast_1d(cfg.sigma_goal_orientation),
-                active=goal.use_orientation[None],
-            ),
-            FactorGroup.create(
-                factors.goal_contact,
-                [("c", last)],
-                (goal.contact[None], self.floor_params[None]),
                 jnp.atleast_1d(cfg.sigma_goal_contact),
-                active=goal.use_contact[None],
+            ]
+        )
+        switches = jnp.stack([(goal.relative_mask.sum() > 0).astype(f32), goal.use_orientation, goal.use_contact])
+        return FactorGroup.create(
+            factors.goals,
+            [("g", jnp.array([last])), ("o", jnp.array([last])), ("c", jnp.array([last]))],
+            (
+                goal.relative[None],
+                goal.orientation[None, None],
+                goal.contact[None],
+                self.floor_params[None],
+                switches[None],
             ),
+            sigma,
         )
 
     # ------------------------------------------------------------------ online

@@ -9,7 +9,9 @@ Pose residuals are tangent vectors ``log(a^-1 b)`` in jaxlie order ``[vx, vy, om
 ``(2,)`` ``[height, normal_angle]``.
 
 Estimation: F_gp, F_tac, F_cp, F_vp, F_fric, F_oc, F_cc and the F_floor hinge. Control: F_motion, F_cm,
-F_goal,go, F_goal,o, F_goal,c.
+F_goal,go, F_goal,o, F_goal,c. The plan stacks its factors of one step (:func:`planned_step`) and its goals
+(:func:`goals`) into one residual each: the solver linearises a group in a fixed number of kernels whatever its
+size, so two groups cost fewer than eight.
 """
 
 from __future__ import annotations
@@ -46,6 +48,8 @@ __all__ = [
     "goal_relative",
     "goal_orientation",
     "goal_contact",
+    "planned_step",
+    "goals",
 ]
 
 
@@ -150,6 +154,52 @@ def goal_orientation(o: jax.Array, theta_goal: jax.Array) -> jax.Array:
 def goal_contact(c: jax.Array, c_goal: jax.Array, floor: jax.Array) -> jax.Array:
     """F_goal,c (1,): the contact location along the floor against the goal contact point."""
     return planar_dot(_floor(floor).tangent(), c - c_goal)[None]
+
+
+def planned_step(
+    g_prev: jax.Array,
+    o_prev: jax.Array,
+    c_prev: jax.Array,
+    g: jax.Array,
+    o: jax.Array,
+    c: jax.Array,
+    v: jax.Array,
+    hull: jax.Array,
+    floor: jax.Array,
+    epsilon: jax.Array,
+) -> jax.Array:
+    """One planned step's factors stacked (10,): F_fric (3), F_oc at its end (2), F_cc (1), F_motion (3) and
+    the F_cm hinge (1), in that order."""
+    return jnp.concatenate(
+        [
+            friction(g_prev, o_prev, c_prev, g, o, v, hull, floor),
+            contact_on_object(o, c, hull, floor),
+            contact_continuity(c_prev, c, floor),
+            motion(g_prev, g),
+            contact_maintenance(g_prev, c_prev, g, epsilon, floor),
+        ]
+    )
+
+
+def goals(
+    g: jax.Array,
+    o: jax.Array,
+    c: jax.Array,
+    X_goal: jax.Array,
+    theta_goal: jax.Array,
+    c_goal: jax.Array,
+    floor: jax.Array,
+    switches: jax.Array,
+) -> jax.Array:
+    """F_goal,go (3), F_goal,o (1) and F_goal,c (1) stacked (5,), each times its switch (``(3,)``, 0 or 1:
+    off, the factor's rows are zero)."""
+    return jnp.concatenate(
+        [
+            switches[0] * goal_relative(g, o, X_goal),
+            switches[1] * goal_orientation(o, theta_goal),
+            switches[2] * goal_contact(c, c_goal, floor),
+        ]
+    )
 
 
 ESTIMATION_FACTORS = (
