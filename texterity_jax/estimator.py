@@ -161,8 +161,8 @@ class EstimatorConfig:
             1e-3 was only tried together with a plan started from the goal-free future, which lost the
             sliding-contact goals on its own, so what 1e-3 does to the plan is not known. Every plan starts
             from ``lambda_init``: starting each from the last plan's final damping instead reached 53 of the
-            friction-model closed loop's 54 goals (52 from 1e-4) but 34 of MJX Table II's 60 (43 from 1e-4;
-            stud 4 of 10, 9 from 1e-4), so it was dropped.
+            friction-model closed loop's 54 goals (51-52 from 1e-4, as the round-off falls) but 34 of MJX
+            Table II's 60 (40-43 from 1e-4; stud 4 of 10 against 9), so it was dropped.
     """
 
     past: jdc.Static[int] = 20
