@@ -29,7 +29,7 @@ SIMPLE = GoalConfig("aux", Category.RELATIVE_ORIENTATION, (0.0, -0.006, np.pi / 
 def _episode(g_last, o_last, c_last) -> Episode:
     """A two-step episode whose last true state is given (the estimates do not matter here)."""
     z3, z2 = jnp.zeros((2, 3)), jnp.zeros((2, 2))
-    zs = SolveStatus(*(jnp.zeros(2, t) for t in (jnp.int32, jnp.int32, float, float, float, float)))
+    zs = SolveStatus(*(jnp.zeros(2, t) for t in (jnp.int32, jnp.int32, jnp.int32, float, float, float, float)))
     g = z3.at[1].set(jnp.asarray(g_last, jnp.float32))
     o = z3.at[1].set(jnp.asarray(o_last, jnp.float32))
     c = z2.at[1].set(jnp.asarray(c_last, jnp.float32))
@@ -98,7 +98,7 @@ def test_the_controller_holds_once_the_estimate_is_at_the_goal():
 
     def estimate(X):
         o = compose(g, jnp.asarray(X, jnp.float32))
-        zs = SolveStatus(*(jnp.zeros((), t) for t in (jnp.int32, jnp.int32, float, float, float, float)))
+        zs = SolveStatus(*(jnp.zeros((), t) for t in (jnp.int32, jnp.int32, jnp.int32, float, float, float, float)))
         return Estimate(g, o, jnp.asarray(X), jnp.zeros(2), FrictionParams(1.0, 1.0), plan, jnp.asarray(X), zs, zs)
 
     near, far = estimate(X_goal + [0.0, 0.0009, 0.01]), estimate(X_goal + [0.0, 0.0012, 0.0])

@@ -425,12 +425,18 @@ def sqrt_residual(p):
 
 def test_non_finite_candidates_are_rejected_and_damping_recovers():
     """From ``p = 9`` the Gauss-Newton step lands at ``p < 0`` where the residual is NaN: the step is rejected,
-    the damping grows until a step stays in the domain, and the solve still converges."""
+    the damping grows until a step stays in the domain, and the solve still converges.
+
+    By hand: the damped step is ``-r / (J (1 + lambda))`` with ``r = 11``, ``J = 7/6``, so it stays in the domain
+    once ``1 + lambda > 9.43 / 9``, ``lambda > 0.048``. From 1e-4 a rejection multiplies lambda by 2, 4, 8, 16:
+    1e-4, 2e-4, 8e-4, 6.4e-3 are rejected, 0.102 is the first accepted step, and every step after it is taken."""
     p0 = 9.0
     assert p0 - (np.sqrt(p0) + p0 - 1.0) / (0.5 / np.sqrt(p0) + 1.0) < 0.0  # the first step would be NaN
     problem = Problem((FactorGroup.create(sqrt_residual, [("p", [0])], (), [1.0]),))
     values, status = solve(problem, Values.create(euclidean={"p": [[p0]]}), CONFIG)
     assert int(status.status) == Status.CONVERGED
+    assert CONFIG.lambda_init == 1e-4
+    assert int(status.iterations) - int(status.accepted) == 4
     np.testing.assert_allclose(values["p"][0, 0], ((np.sqrt(5.0) - 1.0) / 2.0) ** 2, rtol=1e-5)
 
 

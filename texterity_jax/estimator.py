@@ -612,6 +612,7 @@ class EstimatorController:
         zero_status = SolveStatus(
             status=jnp.int32(0),
             iterations=jnp.int32(0),
+            accepted=jnp.int32(0),
             initial_cost=jnp.float32(0),
             final_cost=jnp.float32(0),
             lambda_final=jnp.float32(0),

@@ -340,6 +340,7 @@ class SolveStatus:
     Attributes:
         status: int32 :class:`Status` code.
         iterations: int32 iterations run (accepted and rejected steps).
+        accepted: int32 accepted steps among them (a rejected step raises the damping and tries again).
         initial_cost, final_cost: cost at the initial and at the returned values.
         lambda_final: damping at exit.
         gradient_norm: ``max |g|`` at the returned values.
@@ -347,6 +348,7 @@ class SolveStatus:
 
     status: jax.Array
     iterations: jax.Array
+    accepted: jax.Array
     initial_cost: jax.Array
     final_cost: jax.Array
     lambda_final: jax.Array
@@ -496,6 +498,7 @@ class _LMState(NamedTuple):
     lam: jax.Array
     nu: jax.Array
     evaluations: jax.Array  # body calls so far; iterations = evaluations - 1
+    accepted: jax.Array  # accepted steps so far
     status: jax.Array
     selected: Linearization | None  # the selected factors' normal equations at ``values``
 
@@ -643,6 +646,7 @@ def _solve(
             lam=lam,
             nu=nu,
             evaluations=s.evaluations + 1,
+            accepted=s.accepted + (accept & ~first).astype(jnp.int32),
             status=status.astype(jnp.int32),
             selected=selected,
         )
@@ -660,6 +664,7 @@ def _solve(
         lam=jnp.asarray(config.lambda_init, dtype),
         nu=jnp.asarray(2.0, dtype),
         evaluations=jnp.zeros((), jnp.int32),
+        accepted=jnp.zeros((), jnp.int32),
         status=jnp.asarray(_RUNNING, jnp.int32),
         selected=None
         if select is None
@@ -675,6 +680,7 @@ def _summary(state: _LMState) -> SolveStatus:
     return SolveStatus(
         status=jnp.where(state.status == _RUNNING, Status.MAX_ITERATIONS, state.status).astype(jnp.int32),
         iterations=jnp.maximum(state.evaluations - 1, 0),
+        accepted=state.accepted,
         initial_cost=state.initial_cost,
         final_cost=state.cost,
         lambda_final=state.lam,
