@@ -535,9 +535,10 @@ class EstimatorController:
             ]
         )
         switches = jnp.stack([(goal.relative_mask.sum() > 0).astype(f32), goal.use_orientation, goal.use_contact])
+        slot = jnp.array([last])
         return FactorGroup.create(
             factors.goals,
-            [("g", jnp.array([last])), ("o", jnp.array([last])), ("c", jnp.array([last]))],
+            [("g", slot), ("o", slot), ("c", slot)],
             (
                 goal.relative[None],
                 goal.orientation[None, None],
