@@ -48,7 +48,7 @@ from discrete import synthetic_grid  # noqa: E402
 from texterity_jax import friction as fr  # noqa: E402
 from texterity_jax.discrete import DiscreteModel  # noqa: E402
 from texterity_jax.estimator import EstimatorConfig, EstimatorController, Goal  # noqa: E402
-from texterity_jax.factors import ESTIMATION_FACTORS  # noqa: E402
+from texterity_jax.factors import ESTIMATION_FACTORS, measured_step  # noqa: E402
 from texterity_jax.geometry import Floor, compose, lowest_point, relative  # noqa: E402
 from texterity_jax.solver import DensePrior, Problem, solve  # noqa: E402
 
@@ -209,8 +209,10 @@ def time_batched(ctrl, goal, logs, model, batch: int) -> dict:
 def estimation_problem(ctrl0: EstimatorController, g, X) -> tuple[Problem, object]:
     """The estimation factors of a window of measured steps (``ctrl0`` has no future slots)."""
     state = measured_state(ctrl0, g, X)
-    problem = ctrl0.window_problem(state)
-    return Problem(tuple(fg for fg in problem.factors if fg.residual in ESTIMATION_FACTORS)), state.values
+    problem = Problem(tuple(fg for fg in ctrl0.window_problem(state).factors if fg.residual in ESTIMATION_FACTORS))
+    (steps,) = [fg for fg in problem.factors if fg.residual is measured_step]
+    assert not np.any(steps.active[:, 4:]), "a measured window has no tie"
+    return problem, state.values
 
 
 def gtsam_params(gtsam):
@@ -281,14 +283,14 @@ def time_gtsam(model, logs, n_windows: int) -> dict:
         by_step: dict[int, list] = {}
         for slots, factor in custom_factors(problem, init, keys):
             by_step.setdefault(max((i for name, i in slots if name != "v"), default=0), []).append(factor)
-        # one Python -> JAX callback: linearising a single F_fric and a single F_gp CustomFactor
-        (fric_slots, fric), *_ = [(sl, f) for sl, f in custom_factors(problem, init, keys) if len(sl) == 6]
-        (gp_slots, gp_factor), *_ = [(sl, f) for sl, f in custom_factors(problem, init, keys) if len(sl) == 1]
+        # one Python -> JAX callback: linearising a single step's (F_fric, F_cc) and slot's (F_gp, F_oc) factor
+        (step_slots, step_factor), *_ = [(sl, f) for sl, f in custom_factors(problem, init, keys) if len(sl) == 7]
+        (slot_slots, slot_factor), *_ = [(sl, f) for sl, f in custom_factors(problem, init, keys) if len(sl) == 3]
         callback_us = {
             name: 1e6 * statistics.median(sample_times(lambda f=f, v=v: f.linearize(v), repeats=200, warmup=5))
             for name, f, v in (
-                ("friction", fric, to_gtsam_values(init, keys, fric_slots)),
-                ("gripper_prior", gp_factor, to_gtsam_values(init, keys, gp_slots)),
+                ("measured_step", step_factor, to_gtsam_values(init, keys, step_slots)),
+                ("measured_slot", slot_factor, to_gtsam_values(init, keys, slot_slots)),
             )
         }
 
@@ -407,7 +409,8 @@ def main() -> None:
         us = comparison["callback_linearize_us"]
         print(
             f"GTSAM: {comparison['factors_per_window']} CustomFactors per window; one linearisation (Python -> JAX "
-            f"callback) {us['friction']:.0f} us (F_fric), {us['gripper_prior']:.0f} us (F_gp)"
+            f"callback) {us['measured_step']:.0f} us (a step: F_fric, F_cc), {us['measured_slot']:.0f} us (a slot: "
+            "F_gp, F_oc)"
         )
     path = write_result(
         "estimator",

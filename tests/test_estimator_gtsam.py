@@ -108,9 +108,9 @@ def test_gtsam_pose2_chart_and_custom_factor_jacobians_match_the_solver():
         state = measured_state(ctrl, window["g"], window["X"], window["w"])
         problem = ctrl.window_problem(state)
         keys = keys_for(state.values)
-        (slots, factor), *_ = [(sl, f) for sl, f in custom_factors(problem, state.values, keys) if len(sl) == 6]
-        assert [name for name, _ in slots] == ["g", "o", "c", "g", "o", "v"]  # F_fric of step 0 -> 1
-        (sigma,) = [fg.sigma[0] for fg in problem.factors if fg.residual is factors.friction]
+        (slots, factor), *_ = [(sl, f) for sl, f in custom_factors(problem, state.values, keys) if len(sl) == 7]
+        assert [name for name, _ in slots] == ["g", "o", "c", "g", "o", "c", "v"]  # F_fric and F_cc of step 0 -> 1
+        (sigma,) = [fg.sigma[0, :4] for fg in problem.factors if fg.residual is factors.measured_step]
         values = to_gtsam_values(state.values, keys, slots)
         jac, _ = factor.linearize(values).jacobian()  # whitened, columns in the order of the slots
         eps, col = 1e-7, 0
@@ -127,15 +127,17 @@ def test_gtsam_pose2_chart_and_custom_factor_jacobians_match_the_solver():
                 fd = (err[0] - err[1]) / (2 * eps) / np.asarray(sigma)
                 np.testing.assert_allclose(jac[:, col], fd, rtol=1e-5, atol=1e-6 * np.abs(jac).max())
                 col += 1
-        assert col == jac.shape[1] == 16
+        assert col == jac.shape[1] == 18 and jac.shape[0] == 4  # the tie's rows are off
 
 
 def _friction_modes(problem, values) -> np.ndarray:
     """``(M,)`` contact mode of every F_fric instance of ``problem`` at ``values``."""
-    (fg,) = [f for f in problem.factors if f.residual is factors.friction]
+    (fg,) = [f for f in problem.factors if f.residual is factors.measured_step]
     modes = []
     for m in range(fg.num_factors):
-        g0, o0, c0, g1, _, v = (values[name][int(idx[m])] for name, idx in zip(fg.variables, fg.indices, strict=True))
+        g0, o0, c0, g1, _, _, v = (
+            values[name][int(idx[m])] for name, idx in zip(fg.variables, fg.indices, strict=True)
+        )
         floor = Floor(height=fg.data[1][m][0], normal_angle=fg.data[1][m][1])
         modes.append(int(fr.step(g0, o0, c0, g1, fr.FrictionParams.from_log(v), fg.data[0][m], floor).mode))
     return np.asarray(modes)

@@ -161,3 +161,74 @@ def test_the_stacked_plan_factors_have_the_normal_equations_of_the_papers_factor
         want = np.asarray(want)
         assert np.max(np.abs(want)) > 0, name
         np.testing.assert_allclose(np.asarray(got), want, rtol=1e-4, atol=1e-5 * np.max(np.abs(want)), err_msg=name)
+
+
+def test_the_stacked_estimation_factors_have_the_normal_equations_of_the_papers_factors():
+    """``window_problem``'s stacked groups (one per measured step, one per measured slot) against F_gp, F_fric,
+    F_oc, F_cc and the tie one group each, on a window whose first two slots are unfilled (the ties on there,
+    the paper's factors off) with values off their optimum: the same cost, gradient and ``J^T W J``."""
+    from estimation_helpers import PRIOR, TRUTH, map_model, measured_state
+    from test_friction import HULL
+
+    from texterity_jax import friction as fr
+    from texterity_jax.estimator import EstimatorConfig, EstimatorController
+
+    rng = np.random.default_rng(4)
+    cfg = EstimatorConfig(past=7, future=0)
+    P = cfg.past
+    data, truth = fr.synthetic_data(1, TRUTH, HULL, 1, P)
+    X = np.asarray(jax.vmap(relative)(data.gripper[0], truth.object[0]))
+    model, _ = map_model(X, HULL, Floor())
+    ctrl = EstimatorController.create(model, HULL, Floor(), PRIOR, cfg)
+    filled = np.arange(P) >= 2
+    s = measured_state(ctrl, data.gripper[0], X, filled=filled)
+    s = s._replace(
+        values=s.values.set(
+            g=s.values["g"] + rng.normal(0, [1e-3, 1e-3, 0.02], (P, 3)),
+            o=s.values["o"] + rng.normal(0, [1e-3, 1e-3, 0.02], (P, 3)),
+            c=s.values["c"] + rng.normal(0, 5e-4, (P, 2)),
+        )
+    )
+    problem = ctrl.window_problem(s)
+    stacked = Problem(
+        tuple(fg for fg in problem.factors if fg.residual in (factors.measured_step, factors.measured_slot))
+    )
+    assert len(stacked.factors) == 2
+    to, slots, m = jnp.arange(1, P), jnp.arange(P), P - 1
+    hull, floor = jnp.broadcast_to(ctrl.hull, (P, *ctrl.hull.shape)), jnp.broadcast_to(ctrl.floor_params, (P, 2))
+    f = jnp.asarray(filled, jnp.float32)
+    both = f[:-1] * f[1:]
+    reference = Problem(
+        (
+            FactorGroup.create(factors.gripper_prior, [("g", slots)], (s.g_measured,), cfg.sigma_gp, active=f),
+            FactorGroup.create(
+                factors.friction,
+                [("g", to - 1), ("o", to - 1), ("c", to - 1), ("g", to), ("o", to), ("v", jnp.zeros(m, jnp.int32))],
+                (hull[1:], floor[1:]),
+                cfg.sigma_fric,
+                active=both,
+            ),
+            FactorGroup.create(
+                factors.contact_on_object, [("o", slots), ("c", slots)], (hull, floor), [cfg.sigma_oc] * 2, active=f
+            ),
+            FactorGroup.create(
+                factors.contact_continuity, [("c", to - 1), ("c", to)], (floor[1:],), [cfg.sigma_cc], active=both
+            ),
+            FactorGroup.create(
+                factors.tie,
+                [(name, to - 1) for name in ("g", "o", "c")] + [(name, to) for name in ("g", "o", "c")],
+                (),
+                [cfg.sigma_tie] * 8,
+                active=1.0 - f[:-1],
+            ),
+        )
+    )
+    values = ctrl.estimation_values(s.values)
+    for got, want, name in zip(
+        linearize(stacked, values), linearize(reference, values), ("cost", "g", "H"), strict=True
+    ):
+        want = np.asarray(want)
+        assert np.max(np.abs(want)) > 0, name
+        np.testing.assert_allclose(np.asarray(got), want, rtol=1e-4, atol=1e-5 * np.max(np.abs(want)), err_msg=name)
+    tie_only = Problem(reference.factors[-1:])
+    assert float(linearize(tie_only, values)[0]) > 1e-3 * float(linearize(reference, values)[0])  # the ties count

@@ -418,6 +418,40 @@ def test_inactive_factor_is_the_same_as_no_factor(graph, graph_reference):
     assert int(status.status) == Status.FAILED
 
 
+def between_and_prior_residual(a, b, z, prior):
+    """(6,): :func:`between_residual` stacked with :func:`pose_prior_residual` on ``a``."""
+    return jnp.concatenate([between_residual(a, b, z), pose_prior_residual(a, prior)])
+
+
+def test_per_row_active_switches_the_rows_of_a_stacked_residual(graph, graph_reference):
+    """One group of stacked (between, prior on its first pose) residuals with per-row ``active``: the prior rows
+    on for one instance at pose 0 only, the last closure's between rows off, and NaN data in every off row.
+    The solution is the pose graph without that closure (SciPy): an off row contributes nothing, and its NaN
+    never reaches the solve. A robust loss or a wrong shape is refused."""
+    pairs = np.array(graph["pairs"])
+    m = len(pairs)
+    first_at_0 = int(np.flatnonzero(pairs[:, 0] == 0)[0])
+    meas, prior = np.array(graph["meas"]), np.full((m, 3), np.nan)
+    meas[-1] = np.nan
+    prior[first_at_0] = graph["prior"]
+    active = np.ones((m, 6))
+    active[:, 3:] = 0.0
+    active[first_at_0, 3:] = 1.0
+    active[-1, :3] = 0.0
+    sigma = np.concatenate([np.broadcast_to(SIG_ODO, 3), np.broadcast_to(SIG_PRIOR, 3)])
+    variables = [("x", pairs[:, 0]), ("x", pairs[:, 1])]
+    group = FactorGroup.create(between_and_prior_residual, variables, (meas, prior), sigma, active=active)
+    values, status = solve(Problem((group,)), Values.create(se2={"x": graph["init"]}), CONFIG)
+    assert int(status.status) == Status.CONVERGED
+    without = scipy_pose_graph(dict(graph, pairs=graph["pairs"][:-1], meas=graph["meas"][:-1]))
+    assert pose_error(values["x"], without) < 1e-5
+    assert pose_error(without, graph_reference) > 1e-3  # the switched-off closure mattered
+    with pytest.raises(ValueError, match="least squares"):
+        FactorGroup.create(between_and_prior_residual, variables, (meas, prior), sigma, "huber", active=active)
+    with pytest.raises(ValueError, match="sigma's shape"):
+        FactorGroup.create(between_and_prior_residual, variables, (meas, prior), sigma, active=active[:, :5])
+
+
 def sqrt_residual(p):
     """``(1,)``: ``sqrt(p) + p - 1``, NaN for ``p < 0``; zero at ``p = ((sqrt(5) - 1) / 2)^2``."""
     return jnp.sqrt(p) + p - 1.0

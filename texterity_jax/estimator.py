@@ -54,7 +54,6 @@ from texterity_jax.friction import FrictionParams
 from texterity_jax.friction import step as friction_step
 from texterity_jax.geometry import (
     Floor,
-    between,
     compose,
     lowest_point,
     pose_offset,
@@ -87,7 +86,6 @@ __all__ = [
     "EstimatorController",
     "EstimatorState",
     "Estimate",
-    "tie",
     "registered_sqrt_info",
     "goal_twin",
 ]
@@ -278,9 +276,12 @@ class Estimate(NamedTuple):
     plan_status: SolveStatus
 
 
-def tie(g: jax.Array, o: jax.Array, c: jax.Array, g_next: jax.Array, o_next: jax.Array, c_next: jax.Array):
-    """(8,) residual tying an unfilled slot to its successor (keeps the window well posed at the start)."""
-    return jnp.concatenate([between(g_next, g), between(o_next, o), c - c_next])
+def _step_variables(to: jax.Array) -> list[tuple[str, jax.Array]]:
+    """The variables of the steps ``to - 1`` to ``to`` (``(M,)`` slots): both slots' ``g``, ``o``, ``c``, then
+    ``v`` (of :func:`factors.measured_step` and :func:`factors.planned_step`)."""
+    prev = to - 1
+    v = jnp.zeros(to.shape[0], jnp.int32)
+    return [("g", prev), ("o", prev), ("c", prev), ("g", to), ("o", to), ("c", to), ("v", v)]
 
 
 def registered_sqrt_info(X_reg: jax.Array, information: jax.Array, weight, sigma_tac: jax.Array) -> jax.Array:
@@ -401,7 +402,7 @@ class EstimatorController:
         registered = jnp.any(s.reg_sqrt_info != 0, axis=(1, 2)).astype(f32)
         first = jnp.maximum(s.first_slot, 0)[None]
         groups = (
-            FactorGroup.create(factors.gripper_prior, [("g", past)], (s.g_measured,), cfg.sigma_gp, active=filled),
+            self._measured_slots(past, s.g_measured, filled),
             FactorGroup.create(
                 factors.tactile,
                 [("g", past), ("o", past)],
@@ -428,16 +429,7 @@ class EstimatorController:
                 active=(s.first_slot >= 0).astype(f32)[None],
             ),
             FactorGroup.create(factors.physics_prior, [("v", jnp.array([0]))], (self.v_prior[None],), cfg.sigma_vp),
-            self._friction(pairs, cfg.sigma_fric, filled),
-            self._contact_on_object(past, filled),
-            self._contact_continuity(pairs, filled),
-            FactorGroup.create(
-                tie,
-                [(name, past[:-1]) for name in ("g", "o", "c")] + [(name, past[1:]) for name in ("g", "o", "c")],
-                (),
-                jnp.full(8, cfg.sigma_tie),
-                active=1.0 - filled[:-1],
-            ),
+            self._measured_steps(pairs, filled),
             FactorGroup.create(
                 factors.contact_on_floor,
                 [("c", past[-1:])],
@@ -463,37 +455,40 @@ class EstimatorController:
         groups = (self._planned_steps(planned), self._goals(F, goal))
         return Problem(groups), local, free
 
-    def _friction(self, to: jax.Array, sigma: jax.Array, filled: jax.Array) -> FactorGroup:
-        """F_fric from each slot ``to - 1`` to ``to`` (``(M,)`` slots), on where both ends are ``filled``
-        (``(N,)`` over the slots of the window at hand)."""
+    def _hull_floor(self, m: int) -> tuple[jax.Array, jax.Array]:
+        """The object's hull ``(m, H, 2)`` and floor ``(m, 2)``, one row per instance of a group."""
+        return jnp.broadcast_to(self.hull, (m, *self.hull.shape)), jnp.broadcast_to(self.floor_params, (m, 2))
+
+    def _measured_steps(self, to: jax.Array, filled: jax.Array) -> FactorGroup:
+        """F_fric, F_cc and the tie of each window step ``to - 1`` to ``to`` (``(M,)`` slots), stacked
+        (:func:`factors.measured_step`): F_fric and F_cc where both ends are ``filled`` (``(P,)``), the tie
+        where the first is not."""
+        cfg = self.config
         m = to.shape[0]
+        measured = (filled[to - 1] * filled[to])[:, None]
         return FactorGroup.create(
-            factors.friction,
-            [("g", to - 1), ("o", to - 1), ("c", to - 1), ("g", to), ("o", to), ("v", jnp.zeros(m, jnp.int32))],
-            (jnp.broadcast_to(self.hull, (m, *self.hull.shape)), jnp.broadcast_to(self.floor_params, (m, 2))),
-            sigma,
-            active=filled[to - 1] * filled[to],
+            factors.measured_step,
+            _step_variables(to),
+            self._hull_floor(m),
+            jnp.concatenate(
+                [jnp.broadcast_to(cfg.sigma_fric, (3,)), jnp.atleast_1d(cfg.sigma_cc), jnp.full(8, cfg.sigma_tie)]
+            ),
+            active=jnp.concatenate(
+                [jnp.broadcast_to(measured, (m, 4)), jnp.broadcast_to(1.0 - filled[to - 1, None], (m, 8))], axis=1
+            ),
         )
 
-    def _contact_on_object(self, slots: jax.Array, filled: jax.Array) -> FactorGroup:
-        """F_oc at each of the ``(M,)`` slots, on where the slot is ``filled`` (as :meth:`_friction`)."""
+    def _measured_slots(self, slots: jax.Array, g_measured: jax.Array, filled: jax.Array) -> FactorGroup:
+        """F_gp and F_oc at each of the ``(M,)`` slots, stacked (:func:`factors.measured_slot`), on where the
+        slot is ``filled``; ``g_measured`` ``(M, 3)`` the proprioception."""
+        cfg = self.config
         m = slots.shape[0]
         return FactorGroup.create(
-            factors.contact_on_object,
-            [("o", slots), ("c", slots)],
-            (jnp.broadcast_to(self.hull, (m, *self.hull.shape)), jnp.broadcast_to(self.floor_params, (m, 2))),
-            jnp.full(2, self.config.sigma_oc),
+            factors.measured_slot,
+            [("g", slots), ("o", slots), ("c", slots)],
+            (g_measured, *self._hull_floor(m)),
+            jnp.concatenate([jnp.broadcast_to(cfg.sigma_gp, (3,)), jnp.full(2, cfg.sigma_oc)]),
             active=filled[slots],
-        )
-
-    def _contact_continuity(self, to: jax.Array, filled: jax.Array) -> FactorGroup:
-        """F_cc from each slot ``to - 1`` to ``to``, on where both ends are ``filled`` (as :meth:`_friction`)."""
-        return FactorGroup.create(
-            factors.contact_continuity,
-            [("c", to - 1), ("c", to)],
-            (jnp.broadcast_to(self.floor_params, (to.shape[0], 2)),),
-            jnp.atleast_1d(self.config.sigma_cc),
-            active=filled[to - 1] * filled[to],
         )
 
     def _planned_steps(self, to: jax.Array) -> FactorGroup:
@@ -501,7 +496,6 @@ class EstimatorController:
         slots), stacked (:func:`factors.planned_step`)."""
         cfg = self.config
         m = to.shape[0]
-        prev = to - 1
         sigma = jnp.concatenate(
             [
                 jnp.broadcast_to(cfg.sigma_fric_plan, (3,)),
@@ -513,12 +507,8 @@ class EstimatorController:
         )
         return FactorGroup.create(
             factors.planned_step,
-            [("g", prev), ("o", prev), ("c", prev), ("g", to), ("o", to), ("c", to), ("v", jnp.zeros(m, jnp.int32))],
-            (
-                jnp.broadcast_to(self.hull, (m, *self.hull.shape)),
-                jnp.broadcast_to(self.floor_params, (m, 2)),
-                jnp.full((m, 1), cfg.cm_epsilon, jnp.float32),
-            ),
+            _step_variables(to),
+            (*self._hull_floor(m), jnp.full((m, 1), cfg.cm_epsilon, jnp.float32)),
             sigma,
         )
 

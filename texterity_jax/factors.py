@@ -8,10 +8,11 @@ a variable), physics parameters ``v = [log(F_max/M_max), log(mu)]`` (``(2,)``, l
 Pose residuals are tangent vectors ``log(a^-1 b)`` in jaxlie order ``[vx, vy, omega]``. ``floor`` data is
 ``(2,)`` ``[height, normal_angle]``.
 
-Estimation: F_gp, F_tac, F_cp, F_vp, F_fric, F_oc, F_cc and the F_floor hinge. Control: F_motion, F_cm,
-F_goal,go, F_goal,o, F_goal,c. The plan stacks its factors of one step (:func:`planned_step`) and its goals
-(:func:`goals`) into one residual each: the solver linearises a group in a fixed number of kernels whatever its
-size, so two groups cost fewer than eight.
+Estimation: F_gp, F_tac, F_cp, F_vp, F_fric, F_oc, F_cc, the F_floor hinge and the :func:`tie` of an unfilled
+slot. Control: F_motion, F_cm, F_goal,go, F_goal,o, F_goal,c. The estimator stacks the factors of one measured
+step (:func:`measured_step`), of one measured slot (:func:`measured_slot`), of one planned step
+(:func:`planned_step`) and its goals (:func:`goals`) into one residual each: the solver linearises a group in
+a fixed number of kernels whatever its size, so one stacked group costs less than its parts.
 """
 
 from __future__ import annotations
@@ -43,11 +44,14 @@ __all__ = [
     "friction",
     "contact_on_object",
     "contact_continuity",
+    "tie",
     "motion",
     "contact_maintenance",
     "goal_relative",
     "goal_orientation",
     "goal_contact",
+    "measured_step",
+    "measured_slot",
     "planned_step",
     "goals",
 ]
@@ -122,6 +126,11 @@ def contact_continuity(c_prev: jax.Array, c: jax.Array, floor: jax.Array) -> jax
     return planar_dot(_floor(floor).normal(), c - c_prev)[None]
 
 
+def tie(g: jax.Array, o: jax.Array, c: jax.Array, g_next: jax.Array, o_next: jax.Array, c_next: jax.Array):
+    """(8,) residual tying an unfilled slot to its successor (keeps the window well posed at the start)."""
+    return jnp.concatenate([between(g_next, g), between(o_next, o), c - c_next])
+
+
 def motion(g_prev: jax.Array, g: jax.Array) -> jax.Array:
     """F_motion (3,): gripper motion between consecutive steps, ``log(g_{i-1}^-1 g_i)`` (smoothness)."""
     return between(g_prev, g)
@@ -154,6 +163,36 @@ def goal_orientation(o: jax.Array, theta_goal: jax.Array) -> jax.Array:
 def goal_contact(c: jax.Array, c_goal: jax.Array, floor: jax.Array) -> jax.Array:
     """F_goal,c (1,): the contact location along the floor against the goal contact point."""
     return planar_dot(_floor(floor).tangent(), c - c_goal)[None]
+
+
+def measured_step(
+    g_prev: jax.Array,
+    o_prev: jax.Array,
+    c_prev: jax.Array,
+    g: jax.Array,
+    o: jax.Array,
+    c: jax.Array,
+    v: jax.Array,
+    hull: jax.Array,
+    floor: jax.Array,
+) -> jax.Array:
+    """One step of the estimation window stacked (12,): F_fric (3), F_cc (1) and the :func:`tie` of its first
+    slot to its second (8), in that order (the estimator switches the rows: F_fric and F_cc where both slots
+    are measured, the tie where the first is not)."""
+    return jnp.concatenate(
+        [
+            friction(g_prev, o_prev, c_prev, g, o, v, hull, floor),
+            contact_continuity(c_prev, c, floor),
+            tie(g_prev, o_prev, c_prev, g, o, c),
+        ]
+    )
+
+
+def measured_slot(
+    g: jax.Array, o: jax.Array, c: jax.Array, g_measured: jax.Array, hull: jax.Array, floor: jax.Array
+) -> jax.Array:
+    """One slot of the estimation window stacked (5,): F_gp (3) and F_oc (2), in that order."""
+    return jnp.concatenate([gripper_prior(g, g_measured), contact_on_object(o, c, hull, floor)])
 
 
 def planned_step(
@@ -203,14 +242,14 @@ def goals(
 
 
 ESTIMATION_FACTORS = (
-    gripper_prior,
+    measured_slot,
     tactile,
     contact_prior,
     physics_prior,
-    friction,
-    contact_on_object,
-    contact_continuity,
+    measured_step,
 )
-"""The paper's factors of a measured window (F_gp, F_tac, F_cp, F_vp, F_fric, F_oc, F_cc): the estimation
-graph of the GTSAM benchmark. The estimator's window adds the F_floor hinge on its current contact
-(:func:`contact_on_floor`), one scalar factor; the GTSAM tests solve that whole window on both sides."""
+"""The residuals that hold the paper's factors of a measured window (F_gp and F_oc in :func:`measured_slot`,
+F_tac, F_cp, F_vp, F_fric and F_cc in :func:`measured_step`, whose tie rows are off once every slot is
+measured): the estimation graph of the GTSAM benchmark. The estimator's window adds the F_floor hinge on its
+current contact (:func:`contact_on_floor`), one scalar factor; the GTSAM tests solve that whole window on both
+sides."""

@@ -18,8 +18,9 @@ Factor mapping. Instance ``m`` of a :class:`~texterity_jax.solver.FactorGroup` b
 ``CustomFactor`` on the keys of its variables, with ``noiseModel.Diagonal.Sigmas(sigma[m])``, wrapped in
 ``noiseModel.Robust`` with GTSAM's ``Huber`` / ``Cauchy`` m-estimator of threshold ``loss_scale`` where the
 group has a robust loss; the costs are then identical (the solver uses GTSAM's cost convention).
-Instances with ``active == 0`` are left out; fractional ``active`` weights have no GTSAM counterpart and
-raise. Errors and Jacobians are returned to GTSAM as float64 NumPy arrays: enable JAX's float64 mode
+Instances with ``active == 0`` are left out, and of a group with per-row ``active`` (a stacked residual)
+each instance's factor holds only its active rows; fractional ``active`` weights have no GTSAM counterpart
+and raise. Errors and Jacobians are returned to GTSAM as float64 NumPy arrays: enable JAX's float64 mode
 (``jax.enable_x64``) around graph construction *and* optimisation, or GTSAM optimises float32 residuals.
 
 Each GTSAM linearisation of a factor calls back into Python and into one jitted JAX function per factor
@@ -147,16 +148,19 @@ def custom_factors(problem: Problem, values: Values, keys: dict[Slot, int]) -> l
         indices = [np.asarray(idx) for idx in fg.indices]
         sigma = np.asarray(fg.sigma, np.float64)
         data = [np.asarray(a) for a in fg.data]
-        for m in np.flatnonzero(active):
+        rows_on = np.broadcast_to(active if active.ndim == 2 else active[:, None], sigma.shape) != 0
+        for m in np.flatnonzero(rows_on.any(axis=1)):
             slots = tuple((name, int(idx[m])) for name, idx in zip(fg.variables, indices, strict=True))
             row = tuple(jnp.asarray(a[m], dtype if np.issubdtype(a.dtype, np.floating) else a.dtype) for a in data)
-            out.append(
-                (slots, _custom_factor(gtsam, fns, kinds, [keys[s] for s in slots], row, _noise_model(fg, sigma[m])))
-            )
+            rows = np.flatnonzero(rows_on[m])
+            noise = _noise_model(fg, sigma[m, rows])
+            out.append((slots, _custom_factor(gtsam, fns, kinds, [keys[s] for s in slots], row, rows, noise)))
     return out
 
 
-def _custom_factor(gtsam, fns: _GroupFunctions, kinds: tuple[str, ...], keys: list[int], data, noise):
+def _custom_factor(gtsam, fns: _GroupFunctions, kinds: tuple[str, ...], keys: list[int], data, rows, noise):
+    """One instance as a ``gtsam.CustomFactor`` of the residual's ``rows`` (its active ones)."""
+
     def read(values) -> tuple[jax.Array, ...]:
         xs = []
         for kind, key in zip(kinds, keys, strict=True):
@@ -170,11 +174,11 @@ def _custom_factor(gtsam, fns: _GroupFunctions, kinds: tuple[str, ...], keys: li
     def evaluate(_, values, jacobians):
         xs = read(values)
         if jacobians is None:
-            return np.asarray(fns.error(xs, data), np.float64)
+            return np.asarray(fns.error(xs, data), np.float64)[rows]
         r, jac = fns.linearize(xs, data)
         for i, j in enumerate(jac):
-            jacobians[i] = np.asarray(j, np.float64)
-        return np.asarray(r, np.float64)
+            jacobians[i] = np.asarray(j, np.float64)[rows]
+        return np.asarray(r, np.float64)[rows]
 
     return gtsam.CustomFactor(noise, keys, evaluate)
 

@@ -230,8 +230,10 @@ class FactorGroup:
             must be in range (JAX clamps an out-of-range gather instead of raising).
         data: arrays with leading axis ``M``, passed after the variables.
         sigma: ``(M, r)`` standard deviations (residual units); residuals are divided by them.
-        active: ``(M,)`` weight, 1 = on, 0 = off (an off instance contributes nothing, even when its
-            residual is not finite).
+        active: ``(M,)`` weight of each instance, 1 = on, 0 = off (an off instance contributes nothing, even
+            when its residual is not finite), or ``(M, r)`` of each residual row, for a residual that stacks
+            several factors (an off row contributes nothing, even when not finite; least squares only, since
+            a robust loss weighs the instance's whole residual at once).
         loss: static ``None`` (least squares), ``"huber"`` or ``"cauchy"``.
         loss_scale: ``()`` robust-loss threshold ``k`` in whitened units (ignored without a loss).
     """
@@ -256,7 +258,8 @@ class FactorGroup:
         active: jax.Array | None = None,
     ) -> FactorGroup:
         """Build a group from ``[(group name, (M,) indices), ...]``, data ``(M, ...)`` arrays and ``sigma``
-        of shape ``(r,)`` (shared by all instances) or ``(M, r)``; ``active`` defaults to all on."""
+        of shape ``(r,)`` (shared by all instances) or ``(M, r)``; ``active`` ``(M,)`` or ``(M, r)`` defaults
+        to all on."""
         if loss not in _LOSSES:
             raise ValueError(f"loss must be one of {_LOSSES}, got {loss!r}")
         if not variables:
@@ -274,7 +277,15 @@ class FactorGroup:
         if sigma.ndim not in (1, 2):
             raise ValueError(f"sigma must be (r,) or (M, r), got {sigma.shape}")
         sigma = jnp.broadcast_to(sigma, (m, sigma.shape[-1]))
-        active = jnp.ones(m, fdt) if active is None else jnp.asarray(active, dtype=fdt).reshape(m)
+        if active is None:
+            active = jnp.ones(m, fdt)
+        else:
+            active = jnp.asarray(active, dtype=fdt)
+            if active.ndim == 2 and active.shape != sigma.shape:
+                raise ValueError(f"per-row active must have sigma's shape (M, r) = {sigma.shape}, got {active.shape}")
+            if active.ndim == 2 and loss is not None:
+                raise ValueError(f"per-row active needs least squares (loss=None), got loss={loss!r}")
+            active = active if active.ndim == 2 else active.reshape(m)
         return FactorGroup(
             residual=residual,
             variables=names,
@@ -407,13 +418,18 @@ def _group_terms(fg: FactorGroup, values: Values) -> tuple[jax.Array, ...]:
         return r, jac
 
     r, jac = jax.vmap(one)(xs, fg.data)
-    on = fg.active != 0
-    rw = jnp.where(on[:, None], r / fg.sigma, 0.0)
-    jw = jnp.where(on[:, None, None], jac / fg.sigma[..., None], 0.0)
-    rho, w = _robust(fg.loss, fg.loss_scale, jnp.sum(rw * rw, axis=-1))
-    cost_m = jnp.where(on, fg.active * rho, 0.0)
-    w = jnp.where(on, fg.active * w, 0.0)
-    jw_weighted = jw * w[:, None, None]
+    rows = fg.active if fg.active.ndim == 2 else fg.active[:, None]  # (M, r) or (M, 1)
+    on = rows != 0
+    rw = jnp.where(on, r / fg.sigma, 0.0)
+    jw = jnp.where(on[..., None], jac / fg.sigma[..., None], 0.0)
+    if fg.active.ndim == 2:  # least squares, each row weighted
+        cost_m = 0.5 * jnp.sum(rows * rw * rw, axis=-1)
+        w = rows
+    else:
+        rho, w = _robust(fg.loss, fg.loss_scale, jnp.sum(rw * rw, axis=-1))
+        cost_m = jnp.where(on[:, 0], fg.active * rho, 0.0)
+        w = jnp.where(on, (fg.active * w)[:, None], 0.0)
+    jw_weighted = jw * w[..., None]
     # Products and sums rather than batched ``dot`` ops: with a few residuals per instance they are tiny, and
     # XLA fuses these with the weighting (on a CPU each unfused kernel costs microseconds of overhead).
     blocks = jnp.sum(jw_weighted[:, :, :, None] * jw[:, :, None, :], axis=1)
@@ -813,7 +829,7 @@ def marginalize(problem: Problem, values: Values, drop: tuple[Slot, ...], keep: 
     """
     # The masked problem has the structure of ``problem``, so this reuses the solver's traced linearisation.
     masked = tuple(
-        dataclasses.replace(fg, active=jnp.where(hit, fg.active, 0.0))
+        dataclasses.replace(fg, active=jnp.where(hit if fg.active.ndim == 1 else hit[:, None], fg.active, 0.0))
         for fg, hit in zip(problem.factors, touching(problem, drop), strict=True)
     )
     lin, _ = _normal_equations(Problem(masked), values, None)
