@@ -457,20 +457,24 @@ def sqrt_residual(p):
     return jnp.sqrt(p) + p - 1.0
 
 
-def test_non_finite_candidates_are_rejected_and_damping_recovers():
+@pytest.mark.parametrize(("lambda_up", "rejections"), [(2.0, 4), (10.0, 3)])
+def test_non_finite_candidates_are_rejected_and_damping_recovers(lambda_up, rejections):
     """From ``p = 9`` the Gauss-Newton step lands at ``p < 0`` where the residual is NaN: the step is rejected,
     the damping grows until a step stays in the domain, and the solve still converges.
 
     By hand: the damped step is ``-r / (J (1 + lambda))`` with ``r = 11``, ``J = 7/6``, so it stays in the domain
-    once ``1 + lambda > 9.43 / 9``, ``lambda > 0.048``. From 1e-4 a rejection multiplies lambda by 2, 4, 8, 16:
-    1e-4, 2e-4, 8e-4, 6.4e-3 are rejected, 0.102 is the first accepted step, and every step after it is taken."""
+    once ``1 + lambda > 9.43 / 9``, ``lambda > 0.048``. From 1e-4 a rejection multiplies lambda by 2, 4, 8, 16
+    (``lambda_up`` 2): 1e-4, 2e-4, 8e-4, 6.4e-3 are rejected, 0.102 is the first accepted step, and every step
+    after it is taken. With ``lambda_up`` 10 the factors are 10, 20, 40: 1e-4, 1e-3, 0.02 are rejected, 0.8 is
+    taken."""
     p0 = 9.0
     assert p0 - (np.sqrt(p0) + p0 - 1.0) / (0.5 / np.sqrt(p0) + 1.0) < 0.0  # the first step would be NaN
     problem = Problem((FactorGroup.create(sqrt_residual, [("p", [0])], (), [1.0]),))
-    values, status = solve(problem, Values.create(euclidean={"p": [[p0]]}), CONFIG)
+    config = dataclasses.replace(CONFIG, lambda_up=lambda_up)
+    values, status = solve(problem, Values.create(euclidean={"p": [[p0]]}), config)
     assert int(status.status) == Status.CONVERGED
     assert CONFIG.lambda_init == 1e-4
-    assert int(status.iterations) - int(status.accepted) == 4
+    assert int(status.iterations) - int(status.accepted) == rejections
     np.testing.assert_allclose(values["p"][0, 0], ((np.sqrt(5.0) - 1.0) / 2.0) ** 2, rtol=1e-5)
 
 

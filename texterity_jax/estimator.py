@@ -160,7 +160,13 @@ class EstimatorConfig:
             sliding-contact goals on its own, so what 1e-3 does to the plan is not known. Every plan starts
             from ``lambda_init``: starting each from the last plan's final damping instead reached 53 of the
             friction-model closed loop's 54 goals (51-52 from 1e-4, as the round-off falls) but 34 of MJX
-            Table II's 60 (40-43 from 1e-4; stud 4 of 10 against 9), so it was dropped.
+            Table II's 60 (40-43 from 1e-4; stud 4 of 10 against 9), so it was dropped. A rejected step
+            raises the damping by ``lambda_up`` = 10 (then 20, 40, ...), not 2 (4, 8, ...): each plan still
+            tries the full Gauss-Newton step first, but reaches a damping that its step survives in about
+            two rejections instead of four, so more of its 6 iterations move the plan. On the closed loop
+            that took the sliding-contact goals from 10 of 12 to 12 of 12 and all goals from 51 to 54 of 54.
+            A larger start instead (``lambda_init`` 1e-2 / 1e-1: 52 / 49 of 54) froze pin rotations that
+            need the full first step.
     """
 
     past: jdc.Static[int] = 20
@@ -188,7 +194,7 @@ class EstimatorConfig:
     sigma_goal_contact: jax.Array | float = 1.25e-4
     sigma_tie: jax.Array | float = 1e-3
     lm: LMConfig = jdc.field(default_factory=lambda: LMConfig(max_iterations=6, cost_rtol=1e-3))
-    plan_lm: LMConfig = jdc.field(default_factory=lambda: LMConfig(max_iterations=6, cost_rtol=1e-5))
+    plan_lm: LMConfig = jdc.field(default_factory=lambda: LMConfig(max_iterations=6, cost_rtol=1e-5, lambda_up=10.0))
 
 
 @jdc.pytree_dataclass

@@ -328,6 +328,10 @@ class LMConfig:
             ``max |delta| <= step_tol * (max |values| + step_tol)``: relative to the largest stored
             coordinate, since a float32 step much below ``eps * |values|`` cannot change anything.
         lambda_init: initial damping.
+        lambda_up: the damping's factor on a first rejected step (Nielsen's ``nu``; it doubles with each
+            further rejection in a row and resets on an accepted step): 2 tries steps between the full
+            Gauss-Newton step and a damped one finely, a larger value reaches a strong damping in fewer
+            rejections.
         lambda_min: floor of the damping.
         lambda_max: failure when the damping grows past this (no step lowers the cost).
         min_diagonal: floor of the Marquardt scaling ``diag(H)`` (keeps unconstrained directions damped).
@@ -339,6 +343,7 @@ class LMConfig:
     grad_tol: float | jax.Array = 1e-10
     step_tol: float | jax.Array = 1e-6
     lambda_init: float | jax.Array = 1e-4
+    lambda_up: float | jax.Array = 2.0
     lambda_min: float | jax.Array = 1e-12
     lambda_max: float | jax.Array = 1e10
     min_diagonal: float | jax.Array = 1e-6
@@ -612,7 +617,7 @@ def _solve(
         rho = gain / jnp.where(predicted > 0, predicted, 1.0)
         lam = jnp.where(accept, s.lam * jnp.maximum(1.0 / 3.0, 1.0 - (2.0 * rho - 1.0) ** 3), s.lam * s.nu)
         lam = jnp.where(first, s.lam, jnp.maximum(lam, config.lambda_min))
-        nu = jnp.where(accept, 2.0, 2.0 * s.nu)
+        nu = jnp.where(accept, config.lambda_up, 2.0 * s.nu)
         values = jax.tree.map(lambda a, b: jnp.where(accept, a, b), s.candidate, s.values)
         take = accept | first  # a non-finite ``init`` keeps its values but reports its cost
         cost = jnp.where(take, cost_c, s.cost)
@@ -678,7 +683,7 @@ def _solve(
         predicted=jnp.zeros((), dtype),
         initial_cost=jnp.asarray(jnp.nan, dtype),
         lam=jnp.asarray(config.lambda_init, dtype),
-        nu=jnp.asarray(2.0, dtype),
+        nu=jnp.asarray(config.lambda_up, dtype),
         evaluations=jnp.zeros((), jnp.int32),
         accepted=jnp.zeros((), jnp.int32),
         status=jnp.asarray(_RUNNING, jnp.int32),
