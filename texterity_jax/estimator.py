@@ -162,11 +162,12 @@ class EstimatorConfig:
             friction-model closed loop's 54 goals (51-52 from 1e-4, as the round-off falls) but 34 of MJX
             Table II's 60 (40-43 from 1e-4; stud 4 of 10 against 9), so it was dropped. A rejected step
             raises the damping by ``lambda_up`` = 10 (then 20, 40, ...), not 2 (4, 8, ...): each plan still
-            tries the full Gauss-Newton step first, but reaches a damping that its step survives in about
-            two rejections instead of four, so more of its 6 iterations move the plan. On the closed loop
-            that took the sliding-contact goals from 10 of 12 to 12 of 12 and all goals from 51 to 54 of 54.
-            A larger start instead (``lambda_init`` 1e-2 / 1e-1: 52 / 49 of 54) froze pin rotations that
-            need the full first step.
+            tries the full Gauss-Newton step first, but reaches a damping that its step survives in fewer
+            rejections, so more of its 6 iterations move the plan (on the estimator benchmark's logs 2.8
+            accepted steps per update instead of 1.6). On the friction-model closed loop that took the
+            sliding-contact goals from 10 of 12 to 12 of 12 and all goals from 51 to 54 of 54. A larger
+            start instead (``lambda_init`` 1e-2 / 1e-1, on the code before the estimation factors were
+            stacked: 52 / 49 of 54) froze pin rotations that need the full first step.
     """
 
     past: jdc.Static[int] = 20
