@@ -24,8 +24,9 @@ and raise. Errors and Jacobians are returned to GTSAM as float64 NumPy arrays: e
 (``jax.enable_x64``) around graph construction *and* optimisation, or GTSAM optimises float32 residuals.
 
 Each GTSAM linearisation of a factor calls back into Python and into one jitted JAX function per factor
-group (compiled once per group structure and dtype): measured on a 2-core CPU, 38 us for F_gp and 470 us
-for F_fric (``benchmarks/estimator.py``), so GTSAM's time on these graphs is the callbacks, not its solver.
+group (compiled once per group structure and dtype): measured on a 2-core CPU, 155-221 us for a slot of the
+estimator's window (``factors.measured_slot``: F_gp, F_oc) and 335-472 us for a step (``factors.measured_step``:
+F_fric, F_cc) (``benchmarks/estimator.py``), so GTSAM's time on these graphs is the callbacks, not its solver.
 """
 
 from __future__ import annotations
