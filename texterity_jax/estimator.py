@@ -396,7 +396,8 @@ class EstimatorController:
     def window_problem(self, s: EstimatorState) -> Problem:
         """The estimation problem of the window, whose solution is the estimate: over the ``past`` measured
         slots and ``v`` (:meth:`estimation_values`), F_gp, F_tac (MAP and registered), F_cp, F_vp, F_fric,
-        F_oc, F_cc, the ties of unfilled slots, the F_floor hinge on the current slot's contact (sigma
+        F_oc, F_cc, the ties of unfilled slots (F_fric, F_cc and the tie stacked per step, F_gp and F_oc per
+        slot: :meth:`_measured_steps`, :meth:`_measured_slots`), the F_floor hinge on the current slot's contact (sigma
         ``sigma_cm``) and the marginal prior ``s.prior``. No planned slot and no control factor: the plan is
         solved after it, conditioned on it (:meth:`plan_window`)."""
         cfg = self.config

@@ -249,7 +249,7 @@ ESTIMATION_FACTORS = (
     measured_step,
 )
 """The residuals that hold the paper's factors of a measured window (F_gp and F_oc in :func:`measured_slot`,
-F_tac, F_cp, F_vp, F_fric and F_cc in :func:`measured_step`, whose tie rows are off once every slot is
+F_tac, F_cp, F_vp, and F_fric and F_cc in :func:`measured_step`, whose tie rows are off once every slot is
 measured): the estimation graph of the GTSAM benchmark. The estimator's window adds the F_floor hinge on its
 current contact (:func:`contact_on_floor`), one scalar factor; the GTSAM tests solve that whole window on both
 sides."""

@@ -328,7 +328,7 @@ class LMConfig:
             ``max |delta| <= step_tol * (max |values| + step_tol)``: relative to the largest stored
             coordinate, since a float32 step much below ``eps * |values|`` cannot change anything.
         lambda_init: initial damping.
-        lambda_up: the damping's factor on a first rejected step (Nielsen's ``nu``; it doubles with each
+        lambda_up: the damping's factor (> 1) on a first rejected step (Nielsen's ``nu``; it doubles with each
             further rejection in a row and resets on an accepted step): 2 tries steps between the full
             Gauss-Newton step and a damped one finely, a larger value reaches a strong damping in fewer
             rejections.
