@@ -173,7 +173,9 @@ def test_exact_episode_is_finite_and_reports_its_solves(exact_run):
         codes = np.asarray(status.status)
         assert codes.shape == (STEPS,) and set(codes.tolist()) <= {int(s) for s in Status}
         assert not np.any(codes == Status.FAILED)
-        assert np.all(np.asarray(status.iterations) >= 1)
+        iterations = np.asarray(status.iterations)
+        assert np.all(iterations >= 0) and np.all(np.asarray(status.accepted) <= iterations)
+        assert np.all(codes[iterations == 0] == Status.CONVERGED)  # a solve started at its optimum stops there
         assert np.all(np.asarray(status.final_cost) <= np.asarray(status.initial_cost) * (1 + 1e-4))
 
 
