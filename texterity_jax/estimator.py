@@ -532,19 +532,15 @@ class EstimatorController:
                 jnp.atleast_1d(cfg.sigma_goal_contact),
             ]
         )
-        switches = jnp.stack([(goal.relative_mask.sum() > 0).astype(f32), goal.use_orientation, goal.use_contact])
+        relative_on = (goal.relative_mask.sum() > 0).astype(f32)
+        rows = jnp.stack([relative_on, relative_on, relative_on, goal.use_orientation, goal.use_contact])
         slot = jnp.array([last])
         return FactorGroup.create(
             factors.goals,
             [("g", slot), ("o", slot), ("c", slot)],
-            (
-                goal.relative[None],
-                goal.orientation[None, None],
-                goal.contact[None],
-                self.floor_params[None],
-                switches[None],
-            ),
+            (goal.relative[None], goal.orientation[None, None], goal.contact[None], self.floor_params[None]),
             sigma,
+            active=rows[None],
         )
 
     # ------------------------------------------------------------------ online

@@ -228,16 +228,11 @@ def goals(
     theta_goal: jax.Array,
     c_goal: jax.Array,
     floor: jax.Array,
-    switches: jax.Array,
 ) -> jax.Array:
-    """F_goal,go (3), F_goal,o (1) and F_goal,c (1) stacked (5,), each times its switch (``(3,)``, 0 or 1:
-    off, the factor's rows are zero)."""
+    """F_goal,go (3), F_goal,o (1) and F_goal,c (1) stacked (5,), in that order (the estimator switches each
+    factor's rows by the goal)."""
     return jnp.concatenate(
-        [
-            switches[0] * goal_relative(g, o, X_goal),
-            switches[1] * goal_orientation(o, theta_goal),
-            switches[2] * goal_contact(c, c_goal, floor),
-        ]
+        [goal_relative(g, o, X_goal), goal_orientation(o, theta_goal), goal_contact(c, c_goal, floor)]
     )
 
 
