@@ -27,7 +27,7 @@ from texterity_jax.single_shot import SingleShotModel, calibrate_temperature, lo
 from texterity_jax.solver import Status
 from texterity_jax.tactile import mode_check
 from texterity_jax.tactile.reconstruct import reconstruct_mask
-from texterity_jax.tactile.registration import Imprint
+from texterity_jax.tactile.registration import Imprint, register
 from texterity_jax.tactile.sensor import SensorModel
 
 __all__ = [
@@ -267,6 +267,10 @@ def estimate_continuous(
             the estimator on it too, and keep, per log, the run that explains the log better
             (:func:`_half_turn_wins`). The sensed part of a grasp often looks the same turned by half a turn,
             and the twin's other end reaches the floor as well; the friction model's fit tells them apart.
+            At a step where the mask registers within ``registration_max_rms`` from both paths' cells
+            (:func:`_both_register`), the two cells' single-shot evidence is left out of the comparison:
+            there its difference is the grid's offset from the pose, not what the mask shows
+            (``tactile.mode_check``), and every frame of a steady grasp repeats it.
     """
     if not logs:
         raise ValueError("estimate_continuous: no logs given")
@@ -296,10 +300,16 @@ def estimate_continuous(
     out = _run_estimator(ctrl, goal, gp, ev, mk, valid, path)
     flipped = np.zeros(len(logs), bool)
     if smoothed and half_turn_check and not _has_half_turn(prep.obj):
-        other = decode_batch(ctrl.discrete, _other_half_turn(ctrl.discrete, ev, path.path), gp, valid)
+        ev_other = _other_half_turn(ctrl.discrete, ev, path.path)
+        other = decode_batch(ctrl.discrete, ev_other, gp, valid)
         out_other = _run_estimator(ctrl, goal, gp, ev, mk, valid, other)
+        tie = valid & _both_register(
+            ctrl.discrete, ctrl.imprint, mk, path.path, other.path, ctrl.config.registration_max_rms
+        )
+        score = path.score - _evidence_along(ev, path.path, tie)
+        score_other = other.score - _evidence_along(ev_other, other.path, tie)
         cost, cost_other = out[-1].final_cost, out_other[-1].final_cost
-        wins = _half_turn_wins(path.score, cost, other.score, cost_other, valid, ctrl.config.past)
+        wins = _half_turn_wins(score, cost, score_other, cost_other, valid, ctrl.config.past)
         out = jax.tree.map(lambda a, b: jnp.where(wins.reshape(-1, *[1] * (a.ndim - 1)), b, a), out, out_other)
         flipped = np.asarray(unpad(wins, n_logs))
     relative, obj, contact, params, status = jax.tree.map(np.asarray, unpad(out, n_logs))
@@ -337,11 +347,32 @@ def _other_half_turn(discrete: DiscreteModel, evidence: jax.Array, cells: jax.Ar
     return jnp.where(near, _EXCLUDED, evidence)
 
 
+@jax.jit
+def _both_register(discrete: DiscreteModel, imprint: Imprint, masks, cells, cells_other, max_rms) -> jax.Array:
+    """``(B, T)`` bool: the ``(B, T, rows, cols)`` masks register within ``max_rms`` (m), converged, from the
+    poses of both ``(B, T)`` cell paths (``tactile.registration.register``, as ``tactile.mode_check`` judges a
+    fit)."""
+
+    def fits(mask, cell):
+        reg = register(imprint, mask, discrete.poses[cell])
+        return (reg.rms <= max_rms) & reg.converged
+
+    both = jax.vmap(jax.vmap(lambda m, a, b: fits(m, a) & fits(m, b)))
+    return both(masks, cells, cells_other)
+
+
+def _evidence_along(evidence: jax.Array, cells: jax.Array, where: jax.Array) -> jax.Array:
+    """``(B,)`` sum of the ``(B, T, S)`` evidence at the ``(B, T)`` cells over the steps ``where`` holds."""
+    picked = jnp.take_along_axis(evidence, cells[..., None], axis=-1)[..., 0]
+    return jnp.sum(jnp.where(where, picked, 0.0), axis=1)
+
+
 def _half_turn_wins(score, cost, score_other, cost_other, valid, past: int) -> jax.Array:
     """``(B,)`` bool: the other half-turn explains the log better. Each run is rated by its decode's log
-    probability (``(B,)`` ``score``) less the sum of its windows' final costs (``(B, T)``: negative
-    log-likelihoods of the friction model, proprioception and tactile factors) over the valid steps, divided
-    by ``past`` since each step's factors are counted in up to ``past`` windows."""
+    probability (``(B,)`` ``score``, less the evidence of the steps where both paths register) less the sum
+    of its windows' final costs (``(B, T)``: negative log-likelihoods of the friction model, proprioception
+    and tactile factors) over the valid steps, divided by ``past`` since each step's factors are counted in
+    up to ``past`` windows."""
     total = lambda s, c: s - jnp.sum(jnp.where(valid, c, 0.0), axis=1) / past  # noqa: E731
     return total(score_other, cost_other) > total(score, cost)
 
