@@ -7,8 +7,9 @@ trimesh, saved as a millimetre STL in a temporary folder and loaded with ``scale
 * Table I: open-loop MJX episodes (``sim.rollout.validation_trajectories``: press, pivot, slide; RGB
   frames rendered and reconstructed) through the full pipeline (single shot -> discrete -> continuous),
   mean normalized error with mm / deg (paper overall: 1.52 / 0.20 / 0.10);
-* friction: ``friction.fit_friction`` on the ground truth of half the open-loop logs, one-step prediction
-  error of the fitted and of the prior parameters on the other half;
+* friction: ``friction.fit_friction`` on the ground truth of half of a separate set of open-loop episodes
+  (``--friction-episodes``, the even ones), one-step prediction error of the fitted and of the prior
+  parameters on the other half (the odd ones);
 * Table II: closed-loop regrasp episodes (the paper's first goal category, ``sim.episode``) with the
   estimator-controller in the loop, MJX as the plant and domain randomisation (floor friction, grasp
   limits, floor height error, sensor noise), then an insertion planned from the final estimate into a
@@ -78,8 +79,8 @@ def l_bracket(folder: Path) -> Path:
 
 
 def evaluate(obj: ObjectModel, args, key: jax.Array) -> dict:
-    """Table I row and friction fit (``args.episodes > 0``) and Table II row (``args.closed_loop_episodes > 0``)
-    of one object."""
+    """Table I row (``args.episodes > 0``), friction fit (and ``args.friction_episodes > 0``) and Table II row
+    (``args.closed_loop_episodes > 0``) of one object."""
     sensor = SensorModel.create()
     k_prep, k_sim, k_loop = jax.random.split(key, 3)
     t0 = time.perf_counter()
@@ -96,9 +97,15 @@ def evaluate(obj: ObjectModel, args, key: jax.Array) -> dict:
         row["table_i"], _ = estimation_report(prep, logs)
         row["table_i"]["sizes"] = {"episodes": args.episodes, "steps": args.steps}
         timings["estimate_s"] = time.perf_counter() - t0
+    if args.episodes > 0 and args.friction_episodes > 0:
         t0 = time.perf_counter()
-        half = max(1, len(logs) // 2)
-        row["friction"] = friction_report(logs[:half], logs[half:] or logs[:half], obj)
+        # episodes of their own (the Table I logs keep their key): V barely shows in one-step predictions, and
+        # the best V depends on which side of the object loads the floor; fitted on 3 or 8 logs, it predicted
+        # the next 3 or 8 worse than the prior for the USB plug or the L-bracket
+        k_fric = jax.random.fold_in(k_sim, 1)
+        grid = np.asarray(prep.grid.poses)
+        _, logs = simulate_mjx(obj, sensor, args.friction_episodes, args.steps, k_fric, scene=scene, grid_poses=grid)
+        row["friction"] = friction_report(logs[0::2], logs[1::2] or logs, obj)
         timings["friction_s"] = time.perf_counter() - t0
     if args.closed_loop_episodes > 0:
         t0 = time.perf_counter()
@@ -152,17 +159,21 @@ def print_tables(rows: list[dict], overall: dict) -> None:
                 f"{t['rotation_error_deg'][s]:5.1f}){ref:>7s}"
             )
         print(f"{r['object']:20s}" + "".join(cells))
-    print("\nFriction fit on MJX logs: held-out one-step prediction error, all steps | slipping steps (mm / deg)")
+    print(
+        "\nFriction fit on MJX logs: held-out one-step prediction error, normalized x 1e3 (mm / deg), "
+        "all steps | slipping steps"
+    )
+
+    def cell(e: dict) -> str:
+        return f"{1e3 * e['normalized_error']:.2f} ({e['translation_error_mm']:.3f} / {e['rotation_error_deg']:.3f})"
+
     for r in [r for r in rows if "friction" in r]:
         f = r["friction"]
         cells = []
         for which in ("prior", "fitted"):
             a, b = f["heldout_one_step"][which], f.get("heldout_one_step_slipping", {}).get(which)
-            slipping = f" | {b['translation_error_mm']:.3f} / {b['rotation_error_deg']:.3f}" if b else ""
-            cells.append(
-                f"{which} (ratio {f[which]['ratio']:.0f}, mu {f[which]['mu']:.2f}) "
-                f"{a['translation_error_mm']:.3f} / {a['rotation_error_deg']:.3f}{slipping}"
-            )
+            slipping = f" | {cell(b)}" if b else ""
+            cells.append(f"{which} (ratio {f[which]['ratio']:.0f}, mu {f[which]['mu']:.2f}) {cell(a)}{slipping}")
         print(f"{r['object']:20s} " + "   ".join(cells))
     closed = [r for r in rows if "table_ii" in r]
     if closed:
@@ -184,6 +195,9 @@ def main() -> None:
     parser.add_argument("--quick", action="store_true", help="3 x 30 open-loop, 2 x 30 closed-loop, aux + user mesh")
     parser.add_argument("--episodes", type=int, default=None, help="open-loop episodes per object (default 8)")
     parser.add_argument("--steps", type=int, default=None, help="open-loop steps (default 60)")
+    parser.add_argument(
+        "--friction-episodes", type=int, default=None, help="open-loop episodes for the friction fit (default 32)"
+    )
     parser.add_argument("--closed-loop-episodes", type=int, default=None, help="per object (default 10)")
     parser.add_argument("--closed-loop-steps", type=int, default=None, help="default 60")
     parser.add_argument("--objects", nargs="*", default=None, help="built-in names and/or 'user' (default all)")
@@ -192,8 +206,9 @@ def main() -> None:
         "--merge", action="store_true", help="update the objects' parts in the existing results file, keep the rest"
     )
     args = parser.parse_args()
-    defaults = (3, 30, 2, 30) if args.quick else (8, 60, 10, 60)
-    for name, value in zip(("episodes", "steps", "closed_loop_episodes", "closed_loop_steps"), defaults, strict=True):
+    defaults = (3, 30, 4, 2, 30) if args.quick else (8, 60, 32, 10, 60)
+    fields = ("episodes", "steps", "friction_episodes", "closed_loop_episodes", "closed_loop_steps")
+    for name, value in zip(fields, defaults, strict=True):
         if getattr(args, name) is None:
             setattr(args, name, value)
     names = args.objects or (["aux", "user"] if args.quick else [*BUILTIN_OBJECTS, "user"])
