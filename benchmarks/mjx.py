@@ -6,10 +6,13 @@ x substeps per second of wall time). Classic MuJoCo: ``mujoco.mj_step`` on the s
 pivoting state (one thread, ``nstep`` inside C), and the classic per-step rollout with prescribed gripper
 (``sim.rollout_mujoco``, Python loop). Batches 1 / 64 on a CPU backend, 1 / 1,024 / 8,192 on a GPU.
 
-    python benchmarks/mjx.py            # pin, 25 control steps (500 physics steps) per rollout
-    python benchmarks/mjx.py --quick    # 10 control steps, fewer repeats
+Closed-loop episodes (``validate.closed_loop_report``: regrasp goals, the estimator-controller in the loop,
+MJX as the domain-randomised plant, tactile frames rendered at every step): the first call (compile + run)
+and a second run of the same batch, as episodes/s and control steps/s. Batches 1 / 8 on a CPU, 1 / 256 on
+a GPU, 10 control steps each.
 
-Closed-loop episodes (estimator in the loop) come with the estimator.
+    python benchmarks/mjx.py            # pin, 25 control steps (500 physics steps) per rollout
+    python benchmarks/mjx.py --quick    # 10 control steps, fewer repeats; closed loop: 5 steps, batch 1
 """
 
 from __future__ import annotations
@@ -29,8 +32,11 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from common import machine_info, median_time, write_result  # noqa: E402
 
 from texterity_jax.objects import ObjectModel  # noqa: E402
+from texterity_jax.pipeline import prepare  # noqa: E402
 from texterity_jax.sim.rollout import rollout, rollout_mujoco, validation_trajectories  # noqa: E402
 from texterity_jax.sim.scene import build_scene, qpos_from_poses  # noqa: E402
+from texterity_jax.tactile import SensorModel  # noqa: E402
+from texterity_jax.validate import closed_loop_report  # noqa: E402
 
 
 def start_poses(batch: int, key: jax.Array) -> jax.Array:
@@ -67,6 +73,24 @@ def bench_mjx(scene, obj, batch: int, steps: int, repeats: int, key: jax.Array) 
     }
 
 
+def bench_closed_loop(scene, prep, batch: int, steps: int, key: jax.Array) -> dict:
+    """Closed-loop episodes, ``batch`` at once: the first call (compile + run) and a second run."""
+    first, _, _ = closed_loop_report(scene, prep, batch, steps, key, batch_size=batch)
+    second, sim, _ = closed_loop_report(scene, prep, batch, steps, key, batch_size=batch)
+    if not np.all(np.isfinite(np.asarray(sim.estimate))):
+        raise RuntimeError(f"closed loop, batch {batch}: non-finite estimates")
+    run = second["seconds"]
+    return {
+        "batch": batch,
+        "control_steps": steps,
+        "first_call_s": first["seconds"],
+        "compile_s": max(first["seconds"] - run, 0.0),
+        "run_s": run,
+        "episodes_per_s": batch / run,
+        "control_steps_per_s": batch * steps / run,
+    }
+
+
 def bench_classic(scene, obj, steps: int, nstep: int, key: jax.Array) -> dict:
     """Classic MuJoCo on the same model: raw ``mj_step`` from the pressed state halfway through a pivot
     (gripper held still), and the whole prescribed rollout."""
@@ -100,9 +124,18 @@ def main() -> None:
     parser.add_argument(
         "--batches", type=int, nargs="*", default=None, help="batch sizes (default 1 64 on a CPU, 1 1024 8192 on a GPU)"
     )
+    parser.add_argument(
+        "--closed-loop-batches",
+        type=int,
+        nargs="*",
+        default=None,
+        help="closed-loop batch sizes (default 1 8 on a CPU, 1 256 on a GPU; --quick: 1)",
+    )
     args = parser.parse_args()
     gpu = jax.default_backend() == "gpu"
     batches = args.batches or ([1, 1024, 8192] if gpu else [1, 64])
+    loop_batches = args.closed_loop_batches or ([1] if args.quick else [1, 256] if gpu else [1, 8])
+    loop_steps = 5 if args.quick else 10
     steps = 10 if args.quick else 25
     repeats = 2 if args.quick else 5
     print(f"machine: {machine_info()}")
@@ -127,6 +160,14 @@ def main() -> None:
             f"{row['ratio_to_classic']:10.3f}",
             flush=True,
         )
+    sensor = SensorModel.create()
+    prep = prepare(obj, sensor, scene.params.floor, key=key)
+    loops = []
+    print(f"\nclosed loop, {loop_steps} control steps\n{'batch':>6} {'compile s':>10} {'run s':>8} {'episodes/s':>11}")
+    for batch in loop_batches:
+        row = bench_closed_loop(scene, prep, batch, loop_steps, jax.random.fold_in(key, 10_000 + batch))
+        loops.append(row)
+        print(f"{batch:>6} {row['compile_s']:10.1f} {row['run_s']:8.2f} {row['episodes_per_s']:11.3f}", flush=True)
     p = scene.params
     path = write_result(
         "mjx",
@@ -142,6 +183,7 @@ def main() -> None:
             },
             "classic": classic,
             "mjx": rows,
+            "closed_loop": loops,
         },
     )
     print(f"wrote {path}")

@@ -332,6 +332,15 @@ def mjx_rows(res: Results) -> list[tuple[str, Callable[[dict], str | None], str]
         return f"{fmt_rate(d['classic']['steps_per_s'])} steps/s (host CPU)"
 
     rows.append((f"classic MuJoCo `mj_step`, {obj}", classic, "mjx"))
+    for b in sorted({m["batch"] for d in datas for m in d.get("closed_loop", [])}):
+
+        def loop(d, b=b):
+            m = next((m for m in d.get("closed_loop", []) if m["batch"] == b), None)
+            if m is None:
+                return None
+            return f"{m['episodes_per_s']:.3g} episodes/s ({m['control_steps']} steps each)"
+
+        rows.append((f"MJX closed-loop episodes (estimator in the loop), {obj}, batch {fmt_int(b)}", loop, "mjx"))
     return rows
 
 
