@@ -349,13 +349,11 @@ def _other_half_turn(discrete: DiscreteModel, evidence: jax.Array, cells: jax.Ar
 
 @jax.jit
 def _both_register(discrete: DiscreteModel, imprint: Imprint, masks, cells, cells_other, max_rms) -> jax.Array:
-    """``(B, T)`` bool: the ``(B, T, rows, cols)`` masks register within ``max_rms`` (m), converged, from the
-    poses of both ``(B, T)`` cell paths (``tactile.registration.register``, as ``tactile.mode_check`` judges a
-    fit)."""
+    """``(B, T)`` bool: the ``(B, T, rows, cols)`` masks fit when registered from the poses of both ``(B, T)``
+    cell paths (``Registration.fits`` within ``max_rms`` (m), as ``tactile.mode_check`` judges a fit)."""
 
     def fits(mask, cell):
-        reg = register(imprint, mask, discrete.poses[cell])
-        return (reg.rms <= max_rms) & reg.converged
+        return register(imprint, mask, discrete.poses[cell]).fits(max_rms)
 
     both = jax.vmap(jax.vmap(lambda m, a, b: fits(m, a) & fits(m, b)))
     return both(masks, cells, cells_other)

@@ -105,7 +105,7 @@ def check_modes(
     """
     cells = _distinct_modes(model, with_contact(model, evidence, gripper_pose), modes)
     regs = jax.vmap(lambda X: register(imprint, mask, X))(model.poses[cells])
-    good = (regs.rms <= max_rms) & regs.converged
+    good = regs.fits(max_rms)
     poses = model.poses
     d = pose_offset(poses[None], regs.X[:, None]) / jnp.asarray(_CELL, poses.dtype)
     near = jnp.exp(-0.5 * jnp.sum(d * d, axis=-1))

@@ -102,6 +102,10 @@ class Registration(NamedTuple):
     rim: jax.Array
     converged: jax.Array
 
+    def fits(self, max_rms: float | jax.Array) -> jax.Array:
+        """Whether the mask fits the imprint at ``X``: converged, rim residual at most ``max_rms`` (m)."""
+        return (self.rms <= max_rms) & self.converged
+
 
 def _rim(mask: jax.Array) -> tuple[jax.Array, jax.Array]:
     """``(rows, cols)`` bool mask -> rim weights ``(rows, cols)`` in {0, 1} and sides ``s`` in {-1, +1}.
