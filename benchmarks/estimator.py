@@ -25,6 +25,11 @@ relative pose plus noise):
     python benchmarks/estimator.py --quick    # batch of 64 (1,000 on a GPU), shorter logs
     python benchmarks/estimator.py --batches 1000 10000    # other batch sizes
 
+The script sizes XLA's CPU intra-op pool to one worker before JAX starts
+(``texterity_jax.cpu_threads.limit_intra_op_threads``; ``--default-pool`` leaves XLA's one per CPU), and on a
+CPU also times the online update in fresh processes of both pools (``online_step_processes``): with the
+default pool of two on a 2-core host the update takes one of two speeds, decided per process.
+
 Writes ``benchmarks/results/estimator.json`` (``estimator_gpu.json`` on a GPU).
 """
 
@@ -32,14 +37,21 @@ from __future__ import annotations
 
 import argparse
 import functools
+import json
 import statistics
+import subprocess
 import sys
 import time
 from pathlib import Path
 
-import jax
-import jax.numpy as jnp
-import numpy as np
+from texterity_jax.cpu_threads import intra_op_threads, limit_intra_op_threads
+
+if __name__ == "__main__" and "--default-pool" not in sys.argv:
+    limit_intra_op_threads(1)  # before anything below starts JAX
+
+import jax  # noqa: E402
+import jax.numpy as jnp  # noqa: E402
+import numpy as np  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from common import sample_times, write_result  # noqa: E402
@@ -332,10 +344,28 @@ def time_gtsam(model, logs, n_windows: int) -> dict:
     }
 
 
+POOL_PROCESSES = 3
+"""Fresh processes per intra-op pool in which the online update is timed again (CPU only)."""
+
+
+def online_in_processes(quick: bool, default_pool: bool, n: int = POOL_PROCESSES) -> list[dict]:
+    """:func:`time_online`'s record of the online update from ``n`` fresh processes of this script
+    (``--online-only``), with XLA's default intra-op pool or a pool of one."""
+    command = [sys.executable, __file__, "--online-only"] + ["--quick"] * quick + ["--default-pool"] * default_pool
+    runs = [subprocess.run(command, capture_output=True, text=True, check=True) for _ in range(n)]
+    return [json.loads(r.stdout.strip().splitlines()[-1]) for r in runs]
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--quick", action="store_true", help="batch of 64 on a CPU (1,000 on a GPU), shorter logs")
     parser.add_argument("--batches", type=int, nargs="+", help="the vmapped batch sizes (instead of the defaults)")
+    parser.add_argument(
+        "--default-pool", action="store_true", help="XLA's intra-op pool as it comes (one worker per CPU), not one"
+    )
+    parser.add_argument(
+        "--online-only", action="store_true", help="print the online update's record as JSON and stop (no file)"
+    )
     args = parser.parse_args()
     gpu = jax.default_backend() == "gpu"
     batches = ([1000] if gpu else [64]) if args.quick else [100, 1000] + ([10000] if gpu else [])
@@ -347,7 +377,23 @@ def main() -> None:
 
     evidence0 = evidence_for(model, logs["X_noisy"][0])
     online = time_online(controller(model), goal, logs["g"][0], evidence0, PAST + 2)
-    print(f"step (20 past + 10 future): {online['median_ms']:.2f} ms median, {online['iterations_median']} iterations")
+    online["intra_op_threads"] = intra_op_threads()
+    if args.online_only:
+        print(json.dumps(online))
+        return
+    print(
+        f"step (20 past + 10 future): {online['median_ms']:.2f} ms median, {online['iterations_median']} iterations "
+        f"(intra-op pool of {online['intra_op_threads']})"
+    )
+    processes = None
+    if not gpu:
+        processes = {
+            name: online_in_processes(args.quick, default_pool)
+            for name, default_pool in (("pool_of_one", False), ("default_pool", True))
+        }
+        for name, runs in processes.items():
+            medians = ", ".join(f"{r['median_ms']:.2f}" for r in runs)
+            print(f"step in {len(runs)} fresh processes, {name} ({runs[0]['intra_op_threads']} workers): {medians} ms")
     batched = [time_batched(controller(model), goal, logs, model, b) for b in batches]
     for r in batched:
         print(f"vmapped step, {r['batch']} windows: {r['median_s']:.3f} s, {r['windows_per_s']:.0f} windows/s")
@@ -419,6 +465,7 @@ def main() -> None:
             "log": {"steps": steps, "modes": np.bincount(logs["modes"].ravel(), minlength=5).tolist()},
             "discrete_cells": model.num_cells,
             "online_step": online,
+            "online_step_processes": processes,
             "batched_step": batched,
             "gtsam": comparison,
         },

@@ -233,7 +233,15 @@ def estimator_rows(res: Results) -> list[tuple[str, Callable[[dict], str | None]
         def step(d):
             s = d["online_step"]
             its = s["iterations_median"]
-            return f"{fmt_ms(s['median_ms'])} median ({its:g} LM iteration{'' if its == 1 else 's'})"
+            cell = f"{fmt_ms(s['median_ms'])} median ({its:g} LM iteration{'' if its == 1 else 's'})"
+            processes = d.get("online_step_processes")
+            if processes:  # medians in fresh processes: XLA's intra-op pool of one worker, and as it comes
+                spread = {name: slashed(fmt_ms(r["median_ms"]) for r in runs) for name, runs in processes.items()}
+                cell += (
+                    f"; {len(processes['pool_of_one'])} fresh processes each, intra-op pool of one "
+                    f"{spread['pool_of_one']}, XLA's default {spread['default_pool']}"
+                )
+            return cell
 
         def fixed_lag(d):
             g = d["gtsam"]

@@ -256,8 +256,6 @@ class EstimatorState(NamedTuple):
     """the discrete filter's state."""
     count: jax.Array
     """int32 steps absorbed."""
-    status: SolveStatus
-    """the last estimation solve's status."""
     marginal: Linearization
     """normal equations ``(D,)``, ``(D, D)`` of the factors touching slot 0 at ``values``, from the last
     solve's final linearisation: the next slide marginalises slot 0 from them without linearising again."""
@@ -604,15 +602,6 @@ class EstimatorController:
             se2={"g": jnp.zeros((N, 3)), "o": jnp.zeros((N, 3))},
             euclidean={"c": jnp.zeros((N, 2)), "v": self.v_prior[None]},
         )
-        zero_status = SolveStatus(
-            status=jnp.int32(0),
-            iterations=jnp.int32(0),
-            accepted=jnp.int32(0),
-            initial_cost=jnp.float32(0),
-            final_cost=jnp.float32(0),
-            lambda_final=jnp.float32(0),
-            gradient_norm=jnp.float32(0),
-        )
         D = self.estimation_values(values).tangent_dim
         return EstimatorState(
             values=values,
@@ -626,7 +615,6 @@ class EstimatorController:
             prior=DensePrior.create(values, _PRIOR_SLOTS),
             discrete=discrete_init(self.discrete, jnp.zeros(self.discrete.num_cells), jnp.zeros(3)),
             count=jnp.int32(0),
-            status=zero_status,
             marginal=Linearization(jnp.float32(0), jnp.zeros(D), jnp.zeros((D, D))),
         )
 
@@ -657,7 +645,7 @@ class EstimatorController:
             plan_problem, plan_init, free = self.plan_window(values, goal)
             future, plan_status, _ = solve_and_linearize(plan_problem, plan_init, cfg.plan_lm, free=jnp.asarray(free))
             values = values.set(**{name: values[name].at[P:].set(future[name][1:]) for name in ("g", "o", "c")})
-        s = s._replace(values=values, status=status, marginal=marginal)
+        s = s._replace(values=values, marginal=marginal)
         g, o = values["g"][P - 1], values["o"][P - 1]
         X_disc, _ = self._map(s.discrete)
         est = Estimate(
@@ -753,7 +741,6 @@ class EstimatorController:
             prior=prior,
             discrete=fstate,
             count=s.count + 1,
-            status=s.status,
             marginal=s.marginal,
         )
         return self._solve(s, goal, plan)
