@@ -26,9 +26,10 @@ relative pose plus noise):
     python benchmarks/estimator.py --batches 1000 10000    # other batch sizes
 
 The script sizes XLA's CPU intra-op pool to one worker before JAX starts
-(``texterity_jax.cpu_threads.limit_intra_op_threads``; ``--default-pool`` leaves XLA's one per CPU), and on a
-CPU also times the online update in fresh processes of both pools (``online_step_processes``): with the
-default pool of two on a 2-core host the update takes one of two speeds, decided per process.
+(``texterity_jax.cpu_threads.limit_intra_op_threads``; ``--default-pool`` leaves XLA's one per CPU). On a CPU
+the online update is timed in fresh processes, 3 with a pool of one and 3 with XLA's default pool
+(``online_step_processes``; with the default pool of two, a 2-core host runs the update at one of two speeds,
+decided per process); ``online_step`` is the middle one of the pool of one.
 
 Writes ``benchmarks/results/estimator.json`` (``estimator_gpu.json`` on a GPU).
 """
@@ -375,18 +376,15 @@ def main() -> None:
     logs = make_logs(max(batches), steps)
     goal = goal_for(logs)
 
-    evidence0 = evidence_for(model, logs["X_noisy"][0])
-    online = time_online(controller(model), goal, logs["g"][0], evidence0, PAST + 2)
-    online["intra_op_threads"] = intra_op_threads()
-    if args.online_only:
-        print(json.dumps(online))
-        return
-    print(
-        f"step (20 past + 10 future): {online['median_ms']:.2f} ms median, {online['iterations_median']} iterations "
-        f"(intra-op pool of {online['intra_op_threads']})"
-    )
     processes = None
-    if not gpu:
+    if gpu or args.online_only:
+        evidence0 = evidence_for(model, logs["X_noisy"][0])
+        online = time_online(controller(model), goal, logs["g"][0], evidence0, PAST + 2)
+        online["intra_op_threads"] = intra_op_threads()
+        if args.online_only:
+            print(json.dumps(online))
+            return
+    else:  # a process's pool decides its speed: time in fresh ones, report the middle one of a pool of one
         processes = {
             name: online_in_processes(args.quick, default_pool)
             for name, default_pool in (("pool_of_one", False), ("default_pool", True))
@@ -394,6 +392,11 @@ def main() -> None:
         for name, runs in processes.items():
             medians = ", ".join(f"{r['median_ms']:.2f}" for r in runs)
             print(f"step in {len(runs)} fresh processes, {name} ({runs[0]['intra_op_threads']} workers): {medians} ms")
+        online = sorted(processes["pool_of_one"], key=lambda r: r["median_ms"])[POOL_PROCESSES // 2]
+    print(
+        f"step (20 past + 10 future): {online['median_ms']:.2f} ms median, {online['iterations_median']} iterations "
+        f"(intra-op pool of {online['intra_op_threads']})"
+    )
     batched = [time_batched(controller(model), goal, logs, model, b) for b in batches]
     for r in batched:
         print(f"vmapped step, {r['batch']} windows: {r['median_s']:.3f} s, {r['windows_per_s']:.0f} windows/s")
