@@ -27,6 +27,8 @@ Modules (import them directly; this package imports nothing):
   closed-loop episodes on the friction-model and MuJoCo MJX plants, the goal set, validation.
 * `texterity_jax.metrics`, `texterity_jax.plots`, `texterity_jax.outputs`, `texterity_jax.cli`: errors
   (normalized, mm, deg), figures, atomic writers and the ``texterity`` command line.
+* `texterity_jax.sharding`, `texterity_jax.cpu_threads`: batches over several devices, and XLA's CPU thread
+  pool sized for online use.
 
 A minimal offline estimate from log files (see ``examples/`` for more):
 

@@ -115,6 +115,11 @@ def _slide(a: jax.Array) -> jax.Array:
     return jnp.concatenate([a[1:], a[-1:]])
 
 
+def _push(a: jax.Array, x) -> jax.Array:
+    """``(P, ...)`` past slots moved one slot toward the past, ``x`` the new last."""
+    return jnp.concatenate([a[1:], jnp.broadcast_to(jnp.asarray(x, a.dtype), a.shape[1:])[None]])
+
+
 @jdc.pytree_dataclass
 class EstimatorConfig:
     """Window sizes (static) and factor noise (traced: tuning never recompiles). Units: m, rad.
@@ -731,12 +736,12 @@ class EstimatorController:
         use_map = (s.count % cfg.discrete_every) == 0
         s = EstimatorState(
             values=values,
-            g_measured=_slide(s.g_measured).at[P - 1].set(gripper_pose),
-            X_map=_slide(s.X_map).at[P - 1].set(X_map),
-            map_weight=_slide(s.map_weight).at[P - 1].set(jnp.where(use_map, conf, 0.0)),
-            X_reg=_slide(s.X_reg).at[P - 1].set(X_reg),
-            reg_sqrt_info=_slide(s.reg_sqrt_info).at[P - 1].set(reg_sqrt_info),
-            filled=_slide(s.filled).at[P - 1].set(True),
+            g_measured=_push(s.g_measured, gripper_pose),
+            X_map=_push(s.X_map, X_map),
+            map_weight=_push(s.map_weight, jnp.where(use_map, conf, 0.0)),
+            X_reg=_push(s.X_reg, X_reg),
+            reg_sqrt_info=_push(s.reg_sqrt_info, reg_sqrt_info),
+            filled=_push(s.filled, True),
             first_slot=jnp.where(s.first_slot >= 0, s.first_slot - 1, -1).astype(jnp.int32),
             prior=prior,
             discrete=fstate,

@@ -206,6 +206,19 @@ class Values:
             idx.extend(range(offset + i * d, offset + (i + 1) * d))
         return np.asarray(idx, dtype=np.int32)
 
+    def flat(self) -> jax.Array:
+        """``(D,)`` every group's coordinates concatenated in the tangent order (an SE(2) pose's
+        ``[x, y, theta]`` where its tangent ``[vx, vy, omega]`` sits)."""
+        return jnp.concatenate([self.arrays[name].reshape(-1) for name, _ in self.kinds])
+
+    def from_flat(self, x: jax.Array) -> Values:
+        """Values of this structure from a ``(D,)`` vector laid out as :meth:`flat`'s."""
+        arrays = {}
+        for name, (offset, _) in self.layout().items():
+            shape = self.arrays[name].shape
+            arrays[name] = x[offset : offset + self.arrays[name].size].reshape(shape)
+        return Values(arrays=arrays, kinds=self.kinds)
+
     def retract(self, delta: jax.Array) -> Values:
         """``self (+) delta`` for a ``(D,)`` tangent vector."""
         arrays = {}
@@ -502,16 +515,13 @@ def linearize(problem: Problem, values: Values) -> tuple[jax.Array, jax.Array, j
     return tuple(_normal_equations(problem, values)[0])
 
 
-def _max_abs(values: Values) -> jax.Array:
-    return jnp.max(jnp.stack([jnp.max(jnp.abs(a)) for a in values.arrays.values()]))
-
-
 class _LMState(NamedTuple):
-    values: Values  # current (accepted) values
+    # Values travel as ``Values.flat`` vectors: one array each, so one kernel selects or steps them all.
+    values: jax.Array  # current (accepted) values
     cost: jax.Array
     g: jax.Array
     h: jax.Array
-    candidate: Values  # the values the next body call evaluates
+    candidate: jax.Array  # the values the next body call evaluates
     delta: jax.Array  # the step that made ``candidate`` (zero for the initial values)
     delta_ok: jax.Array  # False when the Cholesky of that step failed (``candidate`` = ``values``)
     predicted: jax.Array  # the decrease the damped quadratic model predicts for ``delta``
@@ -601,7 +611,7 @@ def _solve(
 
     def body(s: _LMState) -> _LMState:
         first = s.evaluations == 0
-        lin_c, selected_c = _normal_equations(problem, s.candidate, select)
+        lin_c, selected_c = _normal_equations(problem, init.from_flat(s.candidate), select)
         cost_c, g_c, h_c = lin_c
         finite = jnp.isfinite(cost_c) & jnp.all(jnp.isfinite(g_c))  # a non-finite J in an active row reaches g
         predicted = s.predicted
@@ -618,7 +628,7 @@ def _solve(
         lam = jnp.where(accept, s.lam * jnp.maximum(1.0 / 3.0, 1.0 - (2.0 * rho - 1.0) ** 3), s.lam * s.nu)
         lam = jnp.where(first, s.lam, jnp.maximum(lam, config.lambda_min))
         nu = jnp.where(accept, config.lambda_up, 2.0 * s.nu)
-        values = jax.tree.map(lambda a, b: jnp.where(accept, a, b), s.candidate, s.values)
+        values = jnp.where(accept, s.candidate, s.values)
         take = accept | first  # a non-finite ``init`` keeps its values but reports its cost
         cost = jnp.where(take, cost_c, s.cost)
         g = jnp.where(take, g_c, s.g)
@@ -626,7 +636,7 @@ def _solve(
         selected = jax.tree.map(lambda a, b: jnp.where(take, a, b), selected_c, s.selected)
 
         small_decrease = accept & ((gain <= config.cost_rtol * s.cost) | (cost_c <= config.cost_atol))
-        step_bound = config.step_tol * (_max_abs(s.values) + config.step_tol)
+        step_bound = config.step_tol * (jnp.max(jnp.abs(s.values)) + config.step_tol)
         small_step = s.delta_ok & (jnp.max(jnp.abs(s.delta)) <= step_bound)
         g_free = g if free is None else jnp.where(free, g, 0.0)
         converged = (jnp.max(jnp.abs(g_free)) <= config.grad_tol) | (~first & (small_decrease | small_step))
@@ -659,7 +669,7 @@ def _solve(
             cost=cost,
             g=g,
             h=h,
-            candidate=values.retract(delta),
+            candidate=init.from_flat(values).retract(delta).flat(),
             delta=delta,
             delta_ok=delta_ok,
             predicted=predicted,
@@ -673,11 +683,11 @@ def _solve(
         )
 
     state = _LMState(
-        values=init,
+        values=init.flat(),
         cost=jnp.asarray(jnp.inf, dtype),
         g=jnp.zeros(dim, dtype),
         h=jnp.zeros((dim, dim), dtype),
-        candidate=init,
+        candidate=init.flat(),
         delta=jnp.zeros(dim, dtype),
         delta_ok=jnp.asarray(True),
         predicted=jnp.zeros((), dtype),
@@ -693,7 +703,7 @@ def _solve(
     )
     state = jax.lax.while_loop(cond, body, state)
     lin = Linearization(state.cost, state.g, state.h) if select is None else state.selected
-    return state.values, _summary(state), lin
+    return init.from_flat(state.values), _summary(state), lin
 
 
 def _summary(state: _LMState) -> SolveStatus:
