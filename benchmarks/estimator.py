@@ -27,9 +27,9 @@ relative pose plus noise):
 
 The script sizes XLA's CPU intra-op pool to one worker before JAX starts
 (``texterity_jax.cpu_threads.limit_intra_op_threads``; ``--default-pool`` leaves XLA's one per CPU). On a CPU
-the online update is timed in fresh processes, 3 with a pool of one and 3 with XLA's default pool
+the online update is timed in fresh processes, 5 with a pool of one and 5 with XLA's default pool, alternating
 (``online_step_processes``; with the default pool of two, a 2-core host runs the update at one of two speeds,
-decided per process); ``online_step`` is the middle one of the pool of one.
+decided per process); ``online_step`` is the median one of the pool of one.
 
 Writes ``benchmarks/results/estimator.json`` (``estimator_gpu.json`` on a GPU).
 """
@@ -345,16 +345,21 @@ def time_gtsam(model, logs, n_windows: int) -> dict:
     }
 
 
-POOL_PROCESSES = 3
-"""Fresh processes per intra-op pool in which the online update is timed again (CPU only)."""
+POOL_PROCESSES = 5
+"""Fresh processes per intra-op pool in which the online update is timed (CPU only)."""
 
 
-def online_in_processes(quick: bool, default_pool: bool, n: int = POOL_PROCESSES) -> list[dict]:
+def online_in_processes(quick: bool, n: int = POOL_PROCESSES) -> dict[str, list[dict]]:
     """:func:`time_online`'s record of the online update from ``n`` fresh processes of this script
-    (``--online-only``), with XLA's default intra-op pool or a pool of one."""
-    command = [sys.executable, __file__, "--online-only"] + ["--quick"] * quick + ["--default-pool"] * default_pool
-    runs = [subprocess.run(command, capture_output=True, text=True, check=True) for _ in range(n)]
-    return [json.loads(r.stdout.strip().splitlines()[-1]) for r in runs]
+    (``--online-only``) per pool, a pool of one and XLA's default alternating (so a host that gets busier
+    or quieter meanwhile weighs on both alike)."""
+    runs = {"pool_of_one": [], "default_pool": []}
+    for _ in range(n):
+        for name, flags in (("pool_of_one", []), ("default_pool", ["--default-pool"])):
+            command = [sys.executable, __file__, "--online-only", *flags] + ["--quick"] * quick
+            out = subprocess.run(command, capture_output=True, text=True, check=True)
+            runs[name].append(json.loads(out.stdout.strip().splitlines()[-1]))
+    return runs
 
 
 def main() -> None:
@@ -384,11 +389,8 @@ def main() -> None:
         if args.online_only:
             print(json.dumps(online))
             return
-    else:  # a process's pool decides its speed: time in fresh ones, report the middle one of a pool of one
-        processes = {
-            name: online_in_processes(args.quick, default_pool)
-            for name, default_pool in (("pool_of_one", False), ("default_pool", True))
-        }
+    else:  # a process's pool decides its speed: time in fresh ones, report the median one of a pool of one
+        processes = online_in_processes(args.quick)
         for name, runs in processes.items():
             medians = ", ".join(f"{r['median_ms']:.2f}" for r in runs)
             print(f"step in {len(runs)} fresh processes, {name} ({runs[0]['intra_op_threads']} workers): {medians} ms")

@@ -235,11 +235,14 @@ def estimator_rows(res: Results) -> list[tuple[str, Callable[[dict], str | None]
             its = s["iterations_median"]
             cell = f"{fmt_ms(s['median_ms'])} median ({its:g} LM iteration{'' if its == 1 else 's'})"
             processes = d.get("online_step_processes")
-            if processes:  # medians in fresh processes: XLA's intra-op pool of one worker, and as it comes
-                spread = {name: slashed(fmt_ms(r["median_ms"]) for r in runs) for name, runs in processes.items()}
-                cell += (
-                    f"; {len(processes['pool_of_one'])} fresh processes each, intra-op pool of one "
-                    f"{spread['pool_of_one']}, XLA's default {spread['default_pool']}"
+            if processes:  # fresh processes: XLA's intra-op pool of one worker, and as it comes
+                spread = {}
+                for name, runs in processes.items():
+                    medians = [r["median_ms"] for r in runs]
+                    spread[name] = f"{fmt_ms(min(medians))} - {fmt_ms(max(medians))}"
+                cell = (
+                    f"{cell}, intra-op pool of one (median of {len(processes['pool_of_one'])} processes: "
+                    f"{spread['pool_of_one']}; XLA's default pool {spread['default_pool']})"
                 )
             return cell
 

@@ -203,6 +203,14 @@ def test_values_layout_and_right_perturbation():
     np.testing.assert_allclose(moved["g"][1], [0.0, 0.0, 0.1], atol=1e-7)
     np.testing.assert_allclose(moved["V"], [[2.0, 1.0]])
     np.testing.assert_array_equal(v.set(V=jnp.zeros((1, 2)))["V"], 0.0)
+    # flat: the coordinates where the tangent entries sit (slot_indices), and back
+    flat = v.flat()
+    np.testing.assert_array_equal(flat[v.slot_indices((("g", 1), ("V", 0)))], [0.0, 0.0, 0.0, 1.0, 2.0])
+    np.testing.assert_array_equal(flat, np.concatenate([np.ravel(v["g"]), np.ravel(v["V"])]))
+    back = v.from_flat(flat + 1.0)
+    assert back.kinds == v.kinds
+    np.testing.assert_array_equal(back["g"], v["g"] + 1.0)
+    np.testing.assert_array_equal(back["V"], v["V"] + 1.0)
     with pytest.raises(ValueError):
         v.set(V=jnp.zeros((2, 2)))
     with pytest.raises(ValueError):
