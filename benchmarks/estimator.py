@@ -394,7 +394,8 @@ def main() -> None:
         for name, runs in processes.items():
             medians = ", ".join(f"{r['median_ms']:.2f}" for r in runs)
             print(f"step in {len(runs)} fresh processes, {name} ({runs[0]['intra_op_threads']} workers): {medians} ms")
-        online = sorted(processes["pool_of_one"], key=lambda r: r["median_ms"])[POOL_PROCESSES // 2]
+        pool_of_one = sorted(processes["pool_of_one"], key=lambda r: r["median_ms"])
+        online = pool_of_one[len(pool_of_one) // 2]
     print(
         f"step (20 past + 10 future): {online['median_ms']:.2f} ms median, {online['iterations_median']} iterations "
         f"(intra-op pool of {online['intra_op_threads']})"
