@@ -6,9 +6,10 @@ proprioception noise (0.1 mm, 1 mrad) and a discrete filter over a full 5 mm / 1
 cells whose evidence is a synthetic single-shot likelihood (Gaussian, 5 mm / 10 deg, around the true
 relative pose plus noise):
 
-- ``EstimatorController.step`` (20 past + 10 future slots, a relative-orientation goal, the estimator's
-  default LM settings): median time per update once the window is full (the lowest of 3 replays' medians),
-  LM iterations per solve;
+- ``EstimatorController.online_step`` (the step with the controller compiled in; 20 past + 10 future slots, a
+  relative-orientation goal, the estimator's default LM settings): median time per update once the window is
+  full (the lowest of 3 replays' medians), LM iterations per solve; the same updates through
+  ``jax.jit(EstimatorController.step)``, replays alternating, for the ratio;
 - the same step with no future slots and no planning phase (``plan=False``): the estimation graph alone
   (F_gp, F_tac, F_cp, F_vp, F_fric, F_oc, F_cc over 20 steps, marginalising the dropped step), the
   counterpart of a fixed-lag smoother;
@@ -147,19 +148,26 @@ def _replay(step, ctrl, goal, g, evidence, warm: int) -> tuple[list[float], list
 
 
 def time_online(ctrl, goal, g, evidence, warm: int, plan: bool = True, rounds: int = ROUNDS) -> dict:
-    """Time of ``ctrl.step`` per update over the updates after ``warm`` steps (the window full);
-    ``plan=False``: the estimation phase alone (``EstimatorController.step(plan=False)``). The log is replayed
+    """Time per update of ``ctrl.online_step(plan)`` (the step with the controller compiled in) over the updates
+    after ``warm`` steps (the window full); ``plan=False``: the estimation phase alone. The log is replayed
     ``rounds`` times; ``median_ms`` is the lowest of the rounds' medians (a shared host's stolen time inflates
-    whole rounds), ``round_medians_ms`` all of them. Iterations are those of the last round (every round
-    solves the same problems)."""
-    step = _step if plan else _estimation_step
-    replays = [_replay(step, ctrl, goal, g, evidence, warm) for _ in range(rounds)]
-    medians = [1e3 * statistics.median(times) for times, _, _ in replays]
-    _, iterations, statuses = replays[-1]
+    whole rounds), ``round_medians_ms`` all of them. ``jitted_*``: the same replays through
+    ``jax.jit(EstimatorController.step)``, which passes the controller's arrays on every call, each round right
+    after the bound step's. Iterations are those of the last round (every round solves the same problems)."""
+    bound = ctrl.online_step(plan)
+    steps = {"bound": lambda c, s, gp, e, go: bound(s, gp, e, go), "jitted": _step if plan else _estimation_step}
+    replays = {name: [] for name in steps}
+    for _ in range(rounds):
+        for name, step in steps.items():
+            replays[name].append(_replay(step, ctrl, goal, g, evidence, warm))
+    medians = {name: [1e3 * statistics.median(times) for times, _, _ in r] for name, r in replays.items()}
+    _, iterations, statuses = replays["bound"][-1]
     return {
-        "median_ms": min(medians),
-        "round_medians_ms": medians,
-        "min_ms": 1e3 * min(min(times) for times, _, _ in replays),
+        "median_ms": min(medians["bound"]),
+        "round_medians_ms": medians["bound"],
+        "min_ms": 1e3 * min(min(times) for times, _, _ in replays["bound"]),
+        "jitted_median_ms": min(medians["jitted"]),
+        "jitted_round_medians_ms": medians["jitted"],
         "updates": len(iterations),
         "iterations_median": statistics.median(iterations),
         "iterations_max": max(iterations),
@@ -397,8 +405,9 @@ def main() -> None:
         pool_of_one = sorted(processes["pool_of_one"], key=lambda r: r["median_ms"])
         online = pool_of_one[len(pool_of_one) // 2]
     print(
-        f"step (20 past + 10 future): {online['median_ms']:.2f} ms median, {online['iterations_median']} iterations "
-        f"(intra-op pool of {online['intra_op_threads']})"
+        f"online_step (20 past + 10 future): {online['median_ms']:.2f} ms median (jitted step "
+        f"{online['jitted_median_ms']:.2f} ms), {online['iterations_median']} iterations (intra-op pool of "
+        f"{online['intra_op_threads']})"
     )
     batched = [time_batched(controller(model), goal, logs, model, b) for b in batches]
     for r in batched:
@@ -413,10 +422,16 @@ def main() -> None:
 
     rows = [
         (
-            "EstimatorController.step, 20 past + 10 future",
+            "EstimatorController.online_step, 20 past + 10 future",
             f"{online['median_ms']:.2f} ms",
             online["iterations_median"],
             "",
+        ),
+        (
+            "jax.jit(EstimatorController.step), same updates",
+            f"{online['jitted_median_ms']:.2f} ms",
+            online["iterations_median"],
+            f"{online['jitted_median_ms'] / online['median_ms']:.2f}x",
         ),
     ]
     for r in batched:

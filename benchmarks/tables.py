@@ -233,7 +233,9 @@ def estimator_rows(res: Results) -> list[tuple[str, Callable[[dict], str | None]
         def step(d):
             s = d["online_step"]
             its = s["iterations_median"]
-            cell = f"{fmt_ms(s['median_ms'])} median ({its:g} LM iteration{'' if its == 1 else 's'})"
+            jitted = s.get("jitted_median_ms")  # absent: a record of the jitted step alone, before online_step
+            api = f"; jitted `step` {fmt_ms(jitted)}" if jitted else ", jitted `step`"
+            cell = f"{fmt_ms(s['median_ms'])} median ({its:g} LM iteration{'' if its == 1 else 's'}{api})"
             processes = d.get("online_step_processes")
             if processes:  # fresh processes: XLA's intra-op pool of one worker, and as it comes
                 spread = {}
@@ -267,7 +269,7 @@ def estimator_rows(res: Results) -> list[tuple[str, Callable[[dict], str | None]
         factors = est.get("gtsam", {}).get("factors_per_window")
         graph = f"estimation graph ({factors} factors)" if factors else "estimation graph"
         rows += [
-            ("continuous update (`EstimatorController.step`, receding horizon)", step, "estimator"),
+            ("continuous update (`EstimatorController.online_step`, receding horizon)", step, "estimator"),
             (f"continuous update, {graph}: ours vs GTSAM `BatchFixedLagSmoother`", fixed_lag, "estimator"),
             (f"full batch, {graph}: our LM `solve` vs GTSAM LM", batch_lm, "estimator"),
             ("vmapped `EstimatorController.step`, one update of a batch of windows", vmapped, "estimator"),

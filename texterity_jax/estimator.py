@@ -38,6 +38,7 @@ contact" (2023) for F_cc, F_oc, F_gp, F_motion.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from typing import NamedTuple
 
 import jax
@@ -629,6 +630,25 @@ class EstimatorController:
         """Start an episode from the first measurement: gripper pose ``(3,)``, evidence ``(S,)`` and
         optionally the contact mask (see :meth:`step`)."""
         return self.step(self.empty_state(), gripper_pose, evidence, goal, plan, mask)
+
+    def online_step(self, plan: bool = True) -> Callable[..., tuple[EstimatorState, Estimate]]:
+        """:meth:`step` compiled with this controller bound in, for an online loop: a jitted
+        ``(state, gripper_pose, evidence, goal, mask=None) -> (state, estimate)`` (``plan`` as in :meth:`step`).
+
+        Its results are bit-identical to ``jax.jit(EstimatorController.step)``'s, and each call passes only
+        the state, the measurement and the goal: the controller's arrays (the discrete model, the hull, the
+        noise settings: some 60) are compiled into the step, behind an optimization barrier so that XLA
+        computes with them exactly as with arguments instead of folding them. On a 2-core CPU that saves
+        about 0.12 ms of a 1.8 ms update (``benchmarks/README.md``, Estimator). Build it once per controller
+        and reuse it: each call of this method compiles anew; :meth:`step` stays the one to ``vmap``, ``scan``
+        or differentiate.
+        """
+        ctrl = self
+
+        def bound(s: EstimatorState, gripper_pose, evidence, goal: Goal, mask=None):
+            return jax.lax.optimization_barrier(ctrl).step(s, gripper_pose, evidence, goal, plan, mask)
+
+        return jax.jit(bound)
 
     def _solve(self, s: EstimatorState, goal: Goal, plan: bool) -> tuple[EstimatorState, Estimate]:
         """Estimate, then plan: LM on :meth:`window_problem` (the estimate, its status and the linearisation
