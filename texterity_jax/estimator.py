@@ -638,10 +638,10 @@ class EstimatorController:
         Its results are bit-identical to ``jax.jit(EstimatorController.step)``'s, and each call passes only
         the state, the measurement and the goal: the controller's arrays (the discrete model, the hull, the
         noise settings: some 60) are compiled into the step, behind an optimization barrier so that XLA
-        computes with them exactly as with arguments instead of folding them. On a 2-core CPU that saves
-        about 0.12 ms of a 1.8 ms update (``benchmarks/README.md``, Estimator). Build it once per controller
-        and reuse it: each call of this method compiles anew; :meth:`step` stays the one to ``vmap``, ``scan``
-        or differentiate.
+        computes with them exactly as with arguments instead of folding them. On a 2-core CPU that makes an
+        update about a tenth faster (1.78 against 1.97 ms, ``benchmarks/README.md``, Estimator). Build it once
+        per controller and reuse it: each call of this method returns a new function, compiled at its first
+        use; :meth:`step` stays the one to ``vmap``, ``scan`` or differentiate.
         """
         ctrl = self
 
