@@ -111,14 +111,14 @@ def _window_slots(values: Values, slots: slice) -> Values:
     )
 
 
-def _slide(a: jax.Array) -> jax.Array:
-    """``(N, ...)`` window slots moved one slot toward the past, the last repeated."""
-    return jnp.concatenate([a[1:], a[-1:]])
-
-
 def _push(a: jax.Array, x) -> jax.Array:
     """``(P, ...)`` past slots moved one slot toward the past, ``x`` the new last."""
     return jnp.concatenate([a[1:], jnp.broadcast_to(jnp.asarray(x, a.dtype), a.shape[1:])[None]])
+
+
+def _slide(a: jax.Array) -> jax.Array:
+    """``(N, ...)`` window slots moved one slot toward the past, the last repeated."""
+    return _push(a, a[-1])
 
 
 @jdc.pytree_dataclass
