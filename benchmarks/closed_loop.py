@@ -1,4 +1,4 @@
-"""Closed loop on the friction-model plant: the 18 goal configurations of ``texterity_jax.goals`` x seeds.
+"""Closed loop on the friction-model plant: the 18 goal configurations of ``texterity_jax.control.goals`` x seeds.
 
 Per seed the plant's friction parameters are off the estimator's prior by up to 30 % (each of
 ``F_max/M_max`` and ``mu`` times a factor drawn in [0.7, 1.3]) and the measurement noise differs. The
@@ -22,12 +22,12 @@ import numpy as np
 from tqdm import tqdm
 
 from benchmarks.common import write_result
-from texterity_jax.closed_loop import episode_summary
+from texterity_jax.apps.pipeline import prepare
+from texterity_jax.control.goals import GOALS, PRIOR, GoalConfig, run_goals
+from texterity_jax.control.loop import episode_summary
 from texterity_jax.geometry import Floor
-from texterity_jax.goals import GOALS, PRIOR, GoalConfig, run_goals
 from texterity_jax.objects import BUILTIN_OBJECTS, ObjectModel
-from texterity_jax.pipeline import prepare
-from texterity_jax.tactile.sensor import SensorModel
+from texterity_jax.sensing.sensor import SensorModel
 
 PAPER = {"continuous": 0.10, "discrete": 0.20, "single_shot": 1.52}
 

@@ -252,9 +252,9 @@ def main() -> None:
             save_problem(path, poses, neighbors, PIN, Floor(height=-0.04))
             rows += bench_problem(f"synth{cells}", path, args.quick)
     if args.objects:
-        from texterity_jax.grid import PoseGrid
         from texterity_jax.objects import ObjectModel
-        from texterity_jax.tactile.sensor import SensorModel
+        from texterity_jax.perception.grid import PoseGrid
+        from texterity_jax.sensing.sensor import SensorModel
 
         sensor = SensorModel.create()
         for name in args.objects:

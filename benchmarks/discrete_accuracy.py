@@ -17,12 +17,12 @@ import numpy as np
 from tqdm import tqdm
 
 from benchmarks.common import write_result
+from texterity_jax.apps.pipeline import estimate_discrete, prepare
 from texterity_jax.geometry import Floor, relative
 from texterity_jax.metrics import error_summary
 from texterity_jax.objects import BUILTIN_OBJECTS, ObjectModel
-from texterity_jax.pipeline import estimate_discrete, prepare
+from texterity_jax.sensing.sensor import SensorModel
 from texterity_jax.sim.kinematic import episode_log, kinematic_episode
-from texterity_jax.tactile.sensor import SensorModel
 
 PAPER = {"aux": (1.02, 0.17), "pin": (2.47, 0.22), "stud": (1.45, 0.20), "usb": (1.14, 0.20)}
 

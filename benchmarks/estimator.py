@@ -15,7 +15,7 @@ relative pose plus noise):
   counterpart of a fixed-lag smoother;
 - ``jax.vmap`` of the step over independent windows (one batched update of every window): windows/s;
 - GTSAM 4.3 on the same estimation graph (every factor a ``gtsam.CustomFactor`` evaluated by our JAX
-  residual, via ``texterity_jax.gtsam_bridge``, in float64): ``gtsam.BatchFixedLagSmoother`` with a
+  residual, via ``texterity_jax.estimation.gtsam_bridge``, in float64): ``gtsam.BatchFixedLagSmoother`` with a
   20-step lag (it relinearises every factor of the window and marginalises the dropped step at each
   update) against our estimation-only step, and a batch ``LevenbergMarquardtOptimizer`` on a 20-step
   window against our ``solve`` on the same window from the same initial values. Both optimisers stop
@@ -61,10 +61,10 @@ from discrete import synthetic_grid  # noqa: E402
 
 from texterity_jax import friction as fr  # noqa: E402
 from texterity_jax.discrete import DiscreteModel  # noqa: E402
-from texterity_jax.estimator import EstimatorConfig, EstimatorController, Goal  # noqa: E402
-from texterity_jax.factors import ESTIMATION_FACTORS, measured_step  # noqa: E402
+from texterity_jax.estimation.estimator import EstimatorConfig, EstimatorController, Goal  # noqa: E402
+from texterity_jax.estimation.factors import ESTIMATION_FACTORS, measured_step  # noqa: E402
+from texterity_jax.estimation.solver import DensePrior, Problem, solve  # noqa: E402
 from texterity_jax.geometry import Floor, compose, lowest_point, relative  # noqa: E402
-from texterity_jax.solver import DensePrior, Problem, solve  # noqa: E402
 
 HULL = np.array([[-0.025, -0.005], [0.0, -0.008], [0.025, -0.004], [0.027, 0.005], [0.0, 0.008], [-0.024, 0.006]])
 """The object: a convex hexagon, 5.2 x 1.6 cm, in the object frame (m) (``tests/test_friction.py``'s)."""
@@ -252,7 +252,7 @@ def time_gtsam(model, logs, n_windows: int) -> dict:
     same estimation graph; ours in float32 (default), GTSAM's callbacks in float64."""
     import gtsam
 
-    from texterity_jax.gtsam_bridge import custom_factors, keys_for, to_gtsam, to_gtsam_values
+    from texterity_jax.estimation.gtsam_bridge import custom_factors, keys_for, to_gtsam, to_gtsam_values
 
     steps = logs["g"].shape[1]
     ours_online = time_online(

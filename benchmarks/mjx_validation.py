@@ -40,17 +40,17 @@ import trimesh
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from common import RESULTS_DIR, write_result  # noqa: E402
 
-from texterity_jax.objects import BUILTIN_OBJECTS, ObjectModel  # noqa: E402
-from texterity_jax.pipeline import prepare  # noqa: E402
-from texterity_jax.sim.scene import build_scene  # noqa: E402
-from texterity_jax.tactile.sensor import SensorModel  # noqa: E402
-from texterity_jax.validate import (  # noqa: E402
+from texterity_jax.apps.pipeline import prepare  # noqa: E402
+from texterity_jax.apps.validate import (  # noqa: E402
     STAGES,
     closed_loop_report,
     estimation_report,
     friction_report,
     simulate_mjx,
 )
+from texterity_jax.objects import BUILTIN_OBJECTS, ObjectModel  # noqa: E402
+from texterity_jax.sensing.sensor import SensorModel  # noqa: E402
+from texterity_jax.sim.scene import build_scene  # noqa: E402
 
 PAPER_TABLE_I = {
     "aux": {"single_shot": 1.02, "discrete": 0.17, "continuous": 0.09},

@@ -38,10 +38,10 @@ from tqdm import tqdm
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from common import machine_info, median_time, write_result  # noqa: E402
 
-from texterity_jax.grid import PoseGrid  # noqa: E402
 from texterity_jax.metrics import error_summary, nearest_twin, normalized_error  # noqa: E402
 from texterity_jax.objects import BUILTIN_OBJECTS, ObjectModel  # noqa: E402
-from texterity_jax.single_shot import (  # noqa: E402
+from texterity_jax.perception.grid import PoseGrid  # noqa: E402
+from texterity_jax.perception.single_shot import (  # noqa: E402
     SingleShotModel,
     calibrate_temperature,
     log_likelihood,
@@ -49,8 +49,8 @@ from texterity_jax.single_shot import (  # noqa: E402
     map_cell,
     simulate_observations,
 )
-from texterity_jax.tactile.reconstruct import reconstruct_mask  # noqa: E402
-from texterity_jax.tactile.sensor import (  # noqa: E402
+from texterity_jax.sensing.reconstruct import reconstruct_mask  # noqa: E402
+from texterity_jax.sensing.sensor import (  # noqa: E402
     SensorModel,
     reference_image,
     render_depth,

@@ -1,4 +1,4 @@
-"""Micro-benchmark of :func:`texterity_jax.solver.solve` on an estimator-sized window.
+"""Micro-benchmark of :func:`texterity_jax.estimation.solver.solve` on an estimator-sized window.
 
 The window: ``T`` steps x 3 SE(2) poses (gripper ``g``, object ``o``, contact frame ``c``) + one 2-vector
 of parameters ``V``, with five factor types shaped like the estimator's (a unary pose prior, a binary
@@ -24,8 +24,8 @@ import jax.numpy as jnp
 import numpy as np
 
 from benchmarks.common import sample_times, write_result
+from texterity_jax.estimation.solver import FactorGroup, LMConfig, Problem, Values, linearize, marginalize, solve
 from texterity_jax.geometry import between, compose, relative, transform_points
-from texterity_jax.solver import FactorGroup, LMConfig, Problem, Values, linearize, marginalize, solve
 
 
 def pose_prior(x, z):

@@ -2,7 +2,7 @@
 
 Makes logs with the friction model itself at known parameters (1 mm / 1 deg pose noise on the logged
 object poses), fits ``F_max/M_max`` and ``mu`` from a prior off by 2x, and compares with the truth. On
-your own logs: ``texterity fit-friction LOG... --out fit.json`` (``texterity_jax.fit_logs``).
+your own logs: ``texterity fit-friction LOG... --out fit.json`` (``texterity_jax.apps.fit_logs``).
 
     python examples/fit_friction_from_logs.py [--fast]
 """
@@ -13,7 +13,7 @@ import argparse
 
 import numpy as np
 
-from texterity_jax.friction import FrictionParams, fit_friction, synthetic_data
+from texterity_jax.friction.model import FrictionParams, fit_friction, synthetic_data
 from texterity_jax.objects import ObjectModel
 
 

@@ -8,10 +8,10 @@ import jax.numpy as jnp
 import numpy as np
 
 from texterity_jax.discrete import DiscreteModel
-from texterity_jax.estimator import _PRIOR_SLOTS, EstimatorController, EstimatorState
-from texterity_jax.friction import FrictionParams
+from texterity_jax.estimation.estimator import _PRIOR_SLOTS, EstimatorController, EstimatorState
+from texterity_jax.estimation.solver import DensePrior
+from texterity_jax.friction.model import FrictionParams
 from texterity_jax.geometry import Floor, compose, lowest_point, relative
-from texterity_jax.solver import DensePrior
 
 TRUTH = FrictionParams(150.0, 0.5)
 """The plant's friction parameters ``(F_max/M_max [1/m], mu)``."""

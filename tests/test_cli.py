@@ -2,7 +2,7 @@ import json
 
 import pytest
 
-from texterity_jax.cli import main
+from texterity_jax.apps.cli import main
 
 
 def test_tactile_command_writes_images_and_summary(tmp_path):

@@ -11,16 +11,16 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from texterity_jax.cli import main
-from texterity_jax.closed_loop import Episode, PlantNoise, estimate_at_goal, goal_reached, next_command
-from texterity_jax.estimator import Estimate, Goal, goal_twin
-from texterity_jax.friction import FrictionParams
+from texterity_jax.apps.cli import main
+from texterity_jax.apps.pipeline import prepare
+from texterity_jax.control.goals import GOALS, PRIOR, Category, GoalConfig, run_goals, select
+from texterity_jax.control.loop import Episode, PlantNoise, estimate_at_goal, goal_reached, next_command
+from texterity_jax.estimation.estimator import Estimate, Goal, goal_twin
+from texterity_jax.estimation.solver import SolveStatus, Status
+from texterity_jax.friction.model import FrictionParams
 from texterity_jax.geometry import Floor, compose, relative
-from texterity_jax.goals import GOALS, PRIOR, Category, GoalConfig, run_goals, select
 from texterity_jax.objects import ObjectModel
-from texterity_jax.pipeline import prepare
-from texterity_jax.solver import SolveStatus, Status
-from texterity_jax.tactile.sensor import SensorModel, render_mask
+from texterity_jax.sensing.sensor import SensorModel, render_mask
 
 STEPS = 30
 SIMPLE = GoalConfig("aux", Category.RELATIVE_ORIENTATION, (0.0, -0.006, np.pi / 2 + 0.3), turn=np.deg2rad(-8))

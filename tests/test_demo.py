@@ -5,9 +5,9 @@ import json
 
 import pytest
 
-from texterity_jax.cli import main
-from texterity_jax.demo import DEMO_GOAL
-from texterity_jax.goals import GOALS, Category
+from texterity_jax.apps.cli import main
+from texterity_jax.apps.demo import DEMO_GOAL
+from texterity_jax.control.goals import GOALS, Category
 
 
 def test_demo_goal_is_the_allen_key_regrasp():

@@ -3,7 +3,7 @@
 The windows are the estimator's own (``EstimatorController.window_problem`` with ``future=0``: past steps only)
 with the paper's estimation factors F_gp, F_tac (Cauchy-robust, sigma scaled by the MAP confidence),
 F_cp, F_vp, F_fric, F_oc, F_cc and the estimator's default sigmas, on friction-model trajectories with
-proprioception and tactile-MAP noise. GTSAM gets them through ``texterity_jax.gtsam_bridge``: every factor
+proprioception and tactile-MAP noise. GTSAM gets them through ``texterity_jax.estimation.gtsam_bridge``: every factor
 instance a ``gtsam.CustomFactor`` whose error and Jacobians come from the same JAX residual function
 (``jax.jacfwd``), the friction factor included; ``g`` and ``o`` are ``Pose2``, ``c`` and ``V`` vectors.
 
@@ -27,13 +27,13 @@ import pytest
 from estimation_helpers import PRIOR, TRUTH, gtsam_lm_params, map_model, measured_state, noisy_measurements, pose_gaps
 from test_friction import HULL
 
-from texterity_jax import factors
 from texterity_jax import friction as fr
-from texterity_jax.estimator import EstimatorConfig, EstimatorController
-from texterity_jax.factors import ESTIMATION_FACTORS
+from texterity_jax.estimation import factors
+from texterity_jax.estimation.estimator import EstimatorConfig, EstimatorController
+from texterity_jax.estimation.factors import ESTIMATION_FACTORS
+from texterity_jax.estimation.gtsam_bridge import custom_factors, from_gtsam_values, keys_for, to_gtsam, to_gtsam_values
+from texterity_jax.estimation.solver import LMConfig, Status, Values, linearize, solve
 from texterity_jax.geometry import Floor, between, transform_points
-from texterity_jax.gtsam_bridge import custom_factors, from_gtsam_values, keys_for, to_gtsam, to_gtsam_values
-from texterity_jax.solver import LMConfig, Status, Values, linearize, solve
 
 WINDOWS, STEPS = 20, 20
 

@@ -6,8 +6,8 @@ import jax
 import numpy as np
 from estimation_helpers import PRIOR, TRUTH, map_model, noisy_measurements
 
-from texterity_jax import friction
-from texterity_jax.estimator import EstimatorConfig, EstimatorController, Goal
+from texterity_jax import friction as friction
+from texterity_jax.estimation.estimator import EstimatorConfig, EstimatorController, Goal
 from texterity_jax.geometry import Floor, relative
 
 HULL = np.array([[-0.025, -0.005], [0.0, -0.008], [0.025, -0.004], [0.027, 0.005], [0.0, 0.008], [-0.024, 0.006]])

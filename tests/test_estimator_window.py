@@ -40,9 +40,9 @@ from estimation_helpers import PRIOR, TRUTH, map_model, measured_state, noisy_me
 from test_friction import HULL
 
 from texterity_jax import friction as fr
-from texterity_jax.estimator import OFFLINE_LM, EstimatorConfig, EstimatorController, Goal
+from texterity_jax.estimation.estimator import OFFLINE_LM, EstimatorConfig, EstimatorController, Goal
+from texterity_jax.estimation.solver import LMConfig, Status, solve
 from texterity_jax.geometry import Floor, compose, lowest_point, relative
-from texterity_jax.solver import LMConfig, Status, solve
 
 pytestmark = pytest.mark.slow  # ~2-3 min: two big compilations (the online step, the 210-slot batch)
 

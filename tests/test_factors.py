@@ -5,9 +5,9 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from texterity_jax import factors
+from texterity_jax.estimation import factors
+from texterity_jax.estimation.solver import FactorGroup, Problem, linearize
 from texterity_jax.geometry import Floor, relative
-from texterity_jax.solver import FactorGroup, Problem, linearize
 
 FLOOR = jnp.array([0.0, Floor().normal_angle])
 EPS = jnp.array([3e-5])
@@ -134,7 +134,7 @@ def test_the_stacked_plan_factors_have_the_normal_equations_of_the_papers_factor
     from test_friction import HULL
 
     from texterity_jax import friction as fr
-    from texterity_jax.estimator import EstimatorConfig, EstimatorController, Goal
+    from texterity_jax.estimation.estimator import EstimatorConfig, EstimatorController, Goal
 
     rng = np.random.default_rng(3)
     cfg = EstimatorConfig(past=6, future=5)
@@ -171,7 +171,7 @@ def test_the_stacked_estimation_factors_have_the_normal_equations_of_the_papers_
     from test_friction import HULL
 
     from texterity_jax import friction as fr
-    from texterity_jax.estimator import EstimatorConfig, EstimatorController
+    from texterity_jax.estimation.estimator import EstimatorConfig, EstimatorController
 
     rng = np.random.default_rng(4)
     cfg = EstimatorConfig(past=7, future=0)

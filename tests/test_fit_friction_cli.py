@@ -11,9 +11,9 @@ import pytest
 
 from texterity_jax import friction as fr
 from texterity_jax import logs
-from texterity_jax.cli import main
+from texterity_jax.apps.cli import main
 from texterity_jax.objects import ObjectModel
-from texterity_jax.tactile.sensor import SensorModel
+from texterity_jax.sensing.sensor import SensorModel
 
 LENGTHS = (40, 40, 40, 35, 30, 25)
 """Poses per log: different lengths, so the fit pads and masks."""

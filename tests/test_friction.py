@@ -10,8 +10,8 @@ import pytest
 from hypothesis import example, given, settings
 from hypothesis import strategies as st
 
-from texterity_jax import factors
 from texterity_jax import friction as fr
+from texterity_jax.estimation import factors
 from texterity_jax.geometry import Floor, lowest_point, relative, to_se2, transform_points
 
 HULL = np.array([[-0.025, -0.005], [0.0, -0.008], [0.025, -0.004], [0.027, 0.005], [0.0, 0.008], [-0.024, 0.006]])

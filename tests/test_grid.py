@@ -2,9 +2,9 @@ import jax
 import numpy as np
 import pytest
 
-from texterity_jax.grid import NEIGHBOR_OFFSETS, PoseGrid
 from texterity_jax.objects import ObjectModel
-from texterity_jax.tactile.sensor import SensorModel, render_mask
+from texterity_jax.perception.grid import NEIGHBOR_OFFSETS, PoseGrid
+from texterity_jax.sensing.sensor import SensorModel, render_mask
 
 
 @pytest.fixture(scope="module")

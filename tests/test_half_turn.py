@@ -10,11 +10,11 @@ import numpy as np
 from test_friction import HULL
 from test_registration import box
 
+from texterity_jax.apps.pipeline import _EXCLUDED, _both_register, _evidence_along, _half_turn_wins, _other_half_turn
 from texterity_jax.discrete import DiscreteModel
 from texterity_jax.geometry import Floor
-from texterity_jax.pipeline import _EXCLUDED, _both_register, _evidence_along, _half_turn_wins, _other_half_turn
-from texterity_jax.tactile import SensorModel, render_mask
-from texterity_jax.tactile.registration import Imprint
+from texterity_jax.perception.registration import Imprint
+from texterity_jax.sensing import SensorModel, render_mask
 
 
 def test_the_other_half_turn_excludes_exactly_the_cells_within_a_quarter_turn_of_the_map():

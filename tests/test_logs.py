@@ -6,7 +6,7 @@ import pytest
 
 from texterity_jax import logs
 from texterity_jax.logs import Log, LogError
-from texterity_jax.tactile.sensor import SensorModel
+from texterity_jax.sensing.sensor import SensorModel
 
 
 def _log(T=5, rows=6, cols=8, **over):

@@ -5,15 +5,15 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from texterity_jax.closed_loop import resting_start
+from texterity_jax.control.goals import GOALS
+from texterity_jax.control.loop import resting_start
 from texterity_jax.discrete import DiscreteModel
 from texterity_jax.geometry import Floor, wrap_angle
-from texterity_jax.goals import GOALS
-from texterity_jax.grid import PoseGrid
 from texterity_jax.objects import ObjectModel
-from texterity_jax.tactile import SensorModel, render_mask
-from texterity_jax.tactile.mode_check import check_modes
-from texterity_jax.tactile.registration import Imprint
+from texterity_jax.perception.grid import PoseGrid
+from texterity_jax.perception.mode_check import check_modes
+from texterity_jax.perception.registration import Imprint
+from texterity_jax.sensing import SensorModel, render_mask
 
 CELL = np.array([5e-3, 5e-3, np.deg2rad(10.0)])
 

@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 from test_sensor import box_object, cylinder_object, iou
 
-from texterity_jax.tactile import (
+from texterity_jax.sensing import (
     SensorModel,
     estimate_noise,
     reconstruct_mask,

@@ -5,12 +5,12 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from texterity_jax.estimator import registered_sqrt_info
-from texterity_jax.factors import tactile_registered
+from texterity_jax.estimation.estimator import registered_sqrt_info
+from texterity_jax.estimation.factors import tactile_registered
 from texterity_jax.geometry import wrap_angle
 from texterity_jax.objects import FAR_DEPTH, ObjectModel
-from texterity_jax.tactile import SensorModel, render_mask
-from texterity_jax.tactile.registration import Imprint, register
+from texterity_jax.perception.registration import Imprint, register
+from texterity_jax.sensing import SensorModel, render_mask
 
 HALF_CELL = np.array([2.5e-3, 2.5e-3, np.deg2rad(5.0)])
 """Half a 5 mm / 10 deg grid cell: the starts are drawn this far from the truth."""

@@ -7,7 +7,7 @@ from hypothesis import assume, example, given, settings
 from hypothesis import strategies as st
 
 from texterity_jax.objects import BUILTIN_OBJECTS, FAR_DEPTH, ObjectModel
-from texterity_jax.tactile import (
+from texterity_jax.sensing import (
     SensorModel,
     pixel_points,
     reference_image,
@@ -17,7 +17,7 @@ from texterity_jax.tactile import (
     render_rgb,
     render_soft_mask,
 )
-from texterity_jax.tactile import sensor as sensor_module
+from texterity_jax.sensing import sensor as sensor_module
 
 # --- synthetic objects: analytic contact faces sampled on a heightmap ---------------------------------
 

@@ -81,7 +81,7 @@ def test_repeated_devices_and_wrong_meshes_are_named():
 
 
 def test_cli_rejects_a_device_count_beyond_the_local_devices(tmp_path):
-    from texterity_jax.cli import main
+    from texterity_jax.apps.cli import main
 
     n = len(jax.local_devices()) + 1
     with pytest.raises(SystemExit, match=rf"estimate: --devices: expected a count from 1 to {n - 1}"):
@@ -95,11 +95,11 @@ def test_cli_rejects_a_device_count_beyond_the_local_devices(tmp_path):
 def _prepared(obj, floor):
     """``pipeline.Prepared`` on a coarse grid (10 mm / 20 deg cells) with the occupancy single-shot model and
     no temperature calibration: the models of ``pipeline.prepare`` in a few seconds."""
+    from texterity_jax.apps.pipeline import Prepared
     from texterity_jax.discrete import DiscreteModel
-    from texterity_jax.grid import PoseGrid
-    from texterity_jax.pipeline import Prepared
-    from texterity_jax.single_shot import SingleShotModel
-    from texterity_jax.tactile.sensor import SensorModel
+    from texterity_jax.perception.grid import PoseGrid
+    from texterity_jax.perception.single_shot import SingleShotModel
+    from texterity_jax.sensing.sensor import SensorModel
 
     sensor = SensorModel.create()
     grid = PoseGrid.build(obj, sensor, trans_res=1e-2, rot_res=np.deg2rad(20.0))
@@ -113,7 +113,7 @@ def _discrete_problem():
     from texterity_jax.geometry import Floor, compose
     from texterity_jax.logs import Log, sensor_to_dict
     from texterity_jax.objects import ObjectModel
-    from texterity_jax.tactile.sensor import render_masks
+    from texterity_jax.sensing.sensor import render_masks
 
     prep = _prepared(ObjectModel.builtin("aux"), Floor())
     rng = np.random.default_rng(0)
@@ -143,9 +143,9 @@ def case_discrete(counts: list[int]) -> dict:
     """``pipeline.estimate_discrete`` (native batched Viterbi) of 5 logs; count 0: the unsharded decode
     (``discrete.decode_batch`` on the padded arrays of the checked evidence, as the pipeline called it
     before sharding)."""
+    from texterity_jax.apps.pipeline import checked_evidence, estimate_discrete, pad_logs
     from texterity_jax.discrete import decode_batch
-    from texterity_jax.pipeline import checked_evidence, estimate_discrete, pad_logs
-    from texterity_jax.single_shot import log_likelihood
+    from texterity_jax.perception.single_shot import log_likelihood
 
     prep, logs, masks = _discrete_problem()
     out = {}
@@ -171,7 +171,7 @@ def case_discrete(counts: list[int]) -> dict:
 
 def case_continuous(counts: list[int]) -> dict:
     """``pipeline.estimate_continuous`` (the estimator-controller over each log) of 5 logs."""
-    from texterity_jax.pipeline import estimate_continuous
+    from texterity_jax.apps.pipeline import estimate_continuous
 
     prep, logs, masks = _discrete_problem()
     out = {}
@@ -223,7 +223,7 @@ def case_closed_loop(counts: list[int]) -> dict:
     """``sim.episode.run_episodes`` through ``validate.closed_loop_report``: 3 closed-loop MJX episodes of 3
     steps in one chunk; count 0: one device, one episode a chunk (what each device runs when the 3 episodes
     are split over 3 or 4 devices)."""
-    from texterity_jax.validate import closed_loop_report
+    from texterity_jax.apps.validate import closed_loop_report
 
     scene, pin, _ = _mjx_problem()
     prep = _prepared(pin, scene.params.floor)
@@ -390,7 +390,7 @@ def test_processes_with_jax_distributed_share_the_logs(tmp_path):
 def _distributed(num_processes: int, rank: int, port: int, out: Path, logs: Path) -> None:
     """One process of :func:`test_processes_with_jax_distributed_share_the_logs` (the README's recipe)."""
     jax.distributed.initialize(f"localhost:{port}", num_processes=num_processes, process_id=rank)
-    from texterity_jax.estimate_logs import estimate_files
+    from texterity_jax.apps.estimate_logs import estimate_files
 
     assert len(jax.devices()) == num_processes * len(jax.local_devices())
     estimate_files(sharding.process_share(sorted(logs.glob("*.npz"))), out=out)

@@ -18,9 +18,9 @@ pytest.importorskip("mujoco.mjx")
 from texterity_jax import logs  # noqa: E402
 from texterity_jax.geometry import Floor, compose, relative, transform_points  # noqa: E402
 from texterity_jax.objects import ASSETS_DIR, BUILTIN_OBJECTS, ObjectModel  # noqa: E402
+from texterity_jax.sensing.sensor import SensorModel  # noqa: E402
 from texterity_jax.sim.rollout import rollout, rollout_log, rollout_mujoco, validation_trajectories  # noqa: E402
 from texterity_jax.sim.scene import SceneParams, build_scene, qpos_from_poses, relative_from_qpos  # noqa: E402
-from texterity_jax.tactile.sensor import SensorModel  # noqa: E402
 
 STEPS = 40
 DEG = np.pi / 180

@@ -5,9 +5,9 @@ import jax_dataclasses as jdc
 import numpy as np
 import pytest
 
-from texterity_jax.grid import PoseGrid
 from texterity_jax.objects import ObjectModel
-from texterity_jax.single_shot import (
+from texterity_jax.perception.grid import PoseGrid
+from texterity_jax.perception.single_shot import (
     SingleShotModel,
     calibrate_temperature,
     log_likelihood,
@@ -15,7 +15,7 @@ from texterity_jax.single_shot import (
     map_cell,
     simulate_observations,
 )
-from texterity_jax.tactile.sensor import SensorModel, render_mask
+from texterity_jax.sensing.sensor import SensorModel, render_mask
 
 
 def _setup(name):

@@ -24,7 +24,7 @@ from estimation_helpers import gtsam_lm_params, pose_error
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from texterity_jax.solver import (
+from texterity_jax.estimation.solver import (
     DensePrior,
     FactorGroup,
     LMConfig,

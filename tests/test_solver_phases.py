@@ -3,7 +3,7 @@
 import jax.numpy as jnp
 import numpy as np
 
-from texterity_jax.solver import (
+from texterity_jax.estimation.solver import (
     FactorGroup,
     LMConfig,
     Problem,

@@ -11,29 +11,27 @@ object pose in W and ``X = g^-1 o`` the relative pose (the object in the gripper
 boundary a pose is a ``(..., 3)`` array ``[x, y, theta]`` in metres and radians; a batch of ``T`` steps
 is ``(T, 3)``. Contact masks are ``(T, rows, cols)`` images of the pad, image rows going down.
 
-Modules (import them directly; this package imports nothing):
+Subpackages, in the order data flows (import modules directly; this package imports nothing):
 
-* `texterity_jax.geometry`: SE(2) helpers (``compose``, ``relative``, ``between``) and the ``Floor`` line.
-* `texterity_jax.objects`, `texterity_jax.tactile`: object models from meshes, the sensor model, RGB
-  rendering and RGB -> mask reconstruction.
-* `texterity_jax.grid`, `texterity_jax.single_shot`, `texterity_jax.discrete`: the pose grid, the
-  single-shot likelihood over its cells and the discrete estimator (native Viterbi; PGMax for comparison).
-* `texterity_jax.friction`, `texterity_jax.factors`, `texterity_jax.solver`, `texterity_jax.estimator`:
-  the friction model, the factor residuals, Levenberg-Marquardt on SE(2) and the continuous
+* `texterity_jax.geometry`, `texterity_jax.objects`, `texterity_jax.logs`: SE(2) helpers and the floor,
+  object models from meshes, the log format.
+* `texterity_jax.sensing`: the tactile sensor model (depth, mask, RGB) and RGB -> contact mask.
+* `texterity_jax.perception`: the pose grid, the single-shot likelihood, registration, the mode check
+  and the tactile front-end that turns each frame into one tactile measurement.
+* `texterity_jax.discrete`: the discrete estimator (native Viterbi; PGMax for comparison).
+* `texterity_jax.friction`: the limit-surface friction model and its fit to logs.
+* `texterity_jax.estimation`: Levenberg-Marquardt on SE(2), the factors and the sliding-window
   estimator-controller.
-* `texterity_jax.pipeline`, `texterity_jax.estimate_logs`, `texterity_jax.fit_logs`, `texterity_jax.logs`:
-  offline estimation and friction fitting on log files, and the log format.
-* `texterity_jax.closed_loop`, `texterity_jax.goals`, `texterity_jax.sim`, `texterity_jax.validate`:
-  closed-loop episodes on the friction-model and MuJoCo MJX plants, the goal set, validation.
-* `texterity_jax.metrics`, `texterity_jax.plots`, `texterity_jax.outputs`, `texterity_jax.cli`: errors
-  (normalized, mm, deg), figures, atomic writers and the ``texterity`` command line.
-* `texterity_jax.sharding`, `texterity_jax.cpu_threads`: batches over several devices, and XLA's CPU thread
-  pool sized for online use.
+* `texterity_jax.control`: goals, plants and the closed loop.
+* `texterity_jax.sim`: MuJoCo MJX scenes, rollouts and synthetic logs.
+* `texterity_jax.apps`: offline pipelines, validation and the ``texterity`` command line.
+* `texterity_jax.metrics`, `texterity_jax.outputs`, `texterity_jax.sharding`, `texterity_jax.cpu_threads`:
+  errors, atomic writers, batches over devices, the XLA CPU thread pool.
 
 A minimal offline estimate from log files (see ``examples/`` for more):
 
     from texterity_jax.logs import load
-    from texterity_jax.pipeline import estimate_discrete, prepare
+    from texterity_jax.apps.pipeline import estimate_discrete, prepare
 
     logs = [load(p) for p in sorted(log_dir.glob("*.npz"))]
     prep = prepare(logs[0].object_model(log_dir), logs[0].sensor_model(), logs[0].floor_model())

@@ -131,7 +131,7 @@ class Log:
 
     def sensor_model(self):
         """The ``SensorModel`` this log was recorded with."""
-        from texterity_jax.tactile.sensor import SensorModel
+        from texterity_jax.sensing.sensor import SensorModel
 
         params = dict(self.sensor)
         if "shape" in params:

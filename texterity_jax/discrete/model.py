@@ -52,7 +52,7 @@ _LOG_SQRT_2PI = 0.5 * math.log(2.0 * math.pi)
 
 
 class GridLike(Protocol):
-    """What the model needs from a pose grid (``texterity_jax.grid.PoseGrid`` has it)."""
+    """What the model needs from a pose grid (``texterity_jax.perception.grid.PoseGrid`` has it)."""
 
     poses: jax.Array
     """``(S, 3)`` relative poses ``X = g^-1 o`` of the valid cells, ``[x, y, theta]`` in the gripper frame."""

@@ -1,6 +1,6 @@
 """Closed-loop episodes on the MJX plant: the estimator-controller drives the simulated gripper.
 
-The loop of :func:`texterity_jax.closed_loop.run_episode` with MuJoCo MJX (:mod:`texterity_jax.sim.scene`)
+The loop of :func:`texterity_jax.control.loop.run_episode` with MuJoCo MJX (:mod:`texterity_jax.sim.scene`)
 as the plant instead of the estimator's own friction model. Each control step ``t``:
 
 1. the true state is read from MJX (gripper ``g_t``, object ``o_t``, relative pose ``X_t = g_t^-1 o_t``,
@@ -44,17 +44,17 @@ import jax.numpy as jnp
 import numpy as np
 from mujoco import mjx
 
-from texterity_jax.closed_loop import PlantNoise, estimate_at_goal, next_command, resting_start
-from texterity_jax.estimator import EstimatorController, Goal
+from texterity_jax.control.loop import PlantNoise, estimate_at_goal, next_command, resting_start
+from texterity_jax.estimation.estimator import EstimatorController, Goal
+from texterity_jax.estimation.solver import SolveStatus
 from texterity_jax.geometry import Floor, compose, lowest_point, relative, transform_points, wrap_angle
 from texterity_jax.metrics import nearest_twin
 from texterity_jax.objects import ObjectModel
+from texterity_jax.perception.single_shot import SingleShotModel, log_likelihood
+from texterity_jax.sensing.sensor import SensorModel, render_mask
 from texterity_jax.sharding import Devices, batch_mesh, padded_size, replicate, shard_batch
 from texterity_jax.sim.rollout import GRASP_CENTRE, _record, control_step, validation_starts
 from texterity_jax.sim.scene import GRIPPER_DOFS, OBJECT_DOFS, Scene, SceneParams, qpos_from_poses
-from texterity_jax.single_shot import SingleShotModel, log_likelihood
-from texterity_jax.solver import SolveStatus
-from texterity_jax.tactile.sensor import SensorModel, render_mask
 
 __all__ = [
     "EpisodeParams",

@@ -15,8 +15,8 @@ import numpy as np
 from texterity_jax.geometry import Floor, compose, transform_points
 from texterity_jax.logs import Log, sensor_to_dict
 from texterity_jax.objects import ObjectModel
-from texterity_jax.tactile.reconstruct import reconstruct_mask
-from texterity_jax.tactile.sensor import SensorModel, reference_image, render_masks, render_rgb_frames
+from texterity_jax.sensing.reconstruct import reconstruct_mask
+from texterity_jax.sensing.sensor import SensorModel, reference_image, render_masks, render_rgb_frames
 
 __all__ = ["KinematicEpisode", "kinematic_episode", "observe", "episode_log"]
 

@@ -26,10 +26,10 @@ from mujoco import mjx
 from texterity_jax.geometry import Floor, compose, lowest_point, relative, transform_points, wrap_angle
 from texterity_jax.logs import Log, sensor_to_dict
 from texterity_jax.objects import ObjectModel
+from texterity_jax.sensing.sensor import SensorModel, render_masks
 from texterity_jax.sharding import Devices, replicate, shard_batch, unpad
 from texterity_jax.sim.kinematic import _start_candidates, observe
 from texterity_jax.sim.scene import CONTACT_RADIUS, GRIPPER_DOFS, Scene, qpos_from_poses, relative_from_qpos
-from texterity_jax.tactile.sensor import SensorModel, render_masks
 
 __all__ = [
     "CONTACT_TOLERANCE",

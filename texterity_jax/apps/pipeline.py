@@ -16,19 +16,24 @@ import jax.numpy as jnp
 import numpy as np
 
 from texterity_jax.discrete import DiscreteConfig, DiscreteModel, decode_batch
-from texterity_jax.estimator import OFFLINE_LM, EstimatorConfig, EstimatorController, Goal
-from texterity_jax.friction import DEFAULT_PRIOR, FrictionParams
+from texterity_jax.estimation.estimator import OFFLINE_LM, EstimatorConfig, EstimatorController, Goal
+from texterity_jax.estimation.solver import Status
+from texterity_jax.friction.model import DEFAULT_PRIOR, FrictionParams
 from texterity_jax.geometry import Floor, wrap_angle
-from texterity_jax.grid import PoseGrid
 from texterity_jax.logs import Log
 from texterity_jax.objects import ObjectModel
+from texterity_jax.perception import mode_check
+from texterity_jax.perception.grid import PoseGrid
+from texterity_jax.perception.registration import Imprint, register
+from texterity_jax.perception.single_shot import (
+    SingleShotModel,
+    calibrate_temperature,
+    log_likelihood,
+    simulate_observations,
+)
+from texterity_jax.sensing.reconstruct import reconstruct_mask
+from texterity_jax.sensing.sensor import SensorModel
 from texterity_jax.sharding import Devices, replicate, shard_batch, unpad
-from texterity_jax.single_shot import SingleShotModel, calibrate_temperature, log_likelihood, simulate_observations
-from texterity_jax.solver import Status
-from texterity_jax.tactile import mode_check
-from texterity_jax.tactile.reconstruct import reconstruct_mask
-from texterity_jax.tactile.registration import Imprint, register
-from texterity_jax.tactile.sensor import SensorModel
 
 __all__ = [
     "Prepared",

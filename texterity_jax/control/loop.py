@@ -18,15 +18,15 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from texterity_jax.estimator import Estimate, EstimatorController, Goal, goal_twin
-from texterity_jax.friction import FrictionParams
-from texterity_jax.friction import step as plant_step
+from texterity_jax.estimation.estimator import Estimate, EstimatorController, Goal, goal_twin
+from texterity_jax.estimation.solver import SolveStatus
+from texterity_jax.friction.model import FrictionParams
+from texterity_jax.friction.model import step as plant_step
 from texterity_jax.geometry import Floor, between, compose, lowest_point, relative, to_se2, to_xyt, wrap_angle
 from texterity_jax.metrics import error_summary
 from texterity_jax.objects import ObjectModel
-from texterity_jax.single_shot import SingleShotModel, log_likelihood
-from texterity_jax.solver import SolveStatus
-from texterity_jax.tactile.sensor import SensorModel, render_mask
+from texterity_jax.perception.single_shot import SingleShotModel, log_likelihood
+from texterity_jax.sensing.sensor import SensorModel, render_mask
 
 __all__ = [
     "PlantNoise",

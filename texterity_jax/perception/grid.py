@@ -18,7 +18,7 @@ import jax_dataclasses as jdc
 import numpy as np
 
 from texterity_jax.objects import ObjectModel
-from texterity_jax.tactile.sensor import SensorModel, render_masks
+from texterity_jax.sensing.sensor import SensorModel, render_masks
 
 __all__ = ["PoseGrid", "NEIGHBOR_OFFSETS", "render_in_chunks"]
 

@@ -19,7 +19,7 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
-from texterity_jax.friction import DEFAULT_PRIOR, FitStatus, FrictionData, FrictionParams, fit_friction
+from texterity_jax.friction.model import DEFAULT_PRIOR, FitStatus, FrictionData, FrictionParams, fit_friction
 from texterity_jax.logs import LogError, load
 from texterity_jax.outputs import write_json
 

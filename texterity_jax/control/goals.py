@@ -23,13 +23,13 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from texterity_jax.closed_loop import Episode, PlantNoise, perturbed_params, resting_start, run_batch
-from texterity_jax.estimator import EstimatorConfig, EstimatorController, Goal
-from texterity_jax.friction import FrictionParams
+from texterity_jax.apps.pipeline import Prepared
+from texterity_jax.control.loop import Episode, PlantNoise, perturbed_params, resting_start, run_batch
+from texterity_jax.estimation.estimator import EstimatorConfig, EstimatorController, Goal
+from texterity_jax.friction.model import FrictionParams
 from texterity_jax.geometry import Floor, compose, wrap_angle
 from texterity_jax.objects import ObjectModel
-from texterity_jax.pipeline import Prepared
-from texterity_jax.tactile.registration import Imprint
+from texterity_jax.perception.registration import Imprint
 
 __all__ = ["Category", "GoalConfig", "GOALS", "PRIOR", "GoalRun", "goals_for", "select", "run_goals"]
 

@@ -27,17 +27,19 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from texterity_jax.closed_loop import goal_reached
-from texterity_jax.estimator import EstimatorController, Goal
-from texterity_jax.friction import DEFAULT_PRIOR, FrictionData, FrictionParams, fit_friction
-from texterity_jax.friction import step as friction_step
+from texterity_jax.apps.pipeline import Prepared, estimate_continuous, estimate_discrete, log_masks, prepare
+from texterity_jax.control.loop import goal_reached
+from texterity_jax.estimation.estimator import EstimatorController, Goal
+from texterity_jax.friction.model import DEFAULT_PRIOR, FrictionData, FrictionParams, fit_friction
+from texterity_jax.friction.model import step as friction_step
 from texterity_jax.geometry import compose, relative
-from texterity_jax.grid import PoseGrid
 from texterity_jax.logs import Log, save
 from texterity_jax.metrics import error_summary, nearest_twin, normalized_error, rotation_error, translation_error
 from texterity_jax.objects import ObjectModel
 from texterity_jax.outputs import write_json
-from texterity_jax.pipeline import Prepared, estimate_continuous, estimate_discrete, log_masks, prepare
+from texterity_jax.perception.grid import PoseGrid
+from texterity_jax.perception.registration import Imprint
+from texterity_jax.sensing.sensor import SensorModel
 from texterity_jax.sharding import Devices
 from texterity_jax.sim.episode import (
     InsertionTask,
@@ -50,8 +52,6 @@ from texterity_jax.sim.episode import (
 )
 from texterity_jax.sim.rollout import validation_logs, validation_starts
 from texterity_jax.sim.scene import Scene, SceneParams, build_scene
-from texterity_jax.tactile.registration import Imprint
-from texterity_jax.tactile.sensor import SensorModel
 
 __all__ = [
     "STAGES",
@@ -356,7 +356,7 @@ def _predict(g, o, c, params, hull, floor):
 
 
 def _plots(out: Path, prep: Prepared, logs: list[Log], per_log: list, report: dict, sim: SimEpisode, goals: Goal):
-    from texterity_jax.plots import plot_error_series, plot_silhouettes
+    from texterity_jax.apps.plots import plot_error_series, plot_silhouettes
 
     obj, sensor, floor_y = prep.obj, prep.sensor, float(prep.floor.height)
     g = np.asarray(logs[0].gripper_poses)

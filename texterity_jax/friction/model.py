@@ -96,6 +96,7 @@ __all__ = [
     "synthetic_data",
     "SWITCH_TOL",
     "CONSISTENCY_RTOL",
+    "CONTACT_BAND",
 ]
 
 SWITCH_TOL = 1e-6

@@ -15,8 +15,8 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from texterity_jax.control import run_control
-from texterity_jax.goals import GOALS, Category
+from texterity_jax.apps.control_run import run_control
+from texterity_jax.control.goals import GOALS, Category
 from texterity_jax.objects import ObjectModel
 
 __all__ = ["DEMO_GOAL", "run_demo"]

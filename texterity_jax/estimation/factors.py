@@ -1,7 +1,7 @@
 """Residual functions of every factor of the continuous estimator-controller (TEXterity, Sec. III-C).
 
 Each factor is one small pure function of single (unbatched) variables followed by its data, in the
-signature :class:`texterity_jax.solver.FactorGroup` expects: ``residual(*variables, *data) -> (r,)``.
+signature :class:`texterity_jax.estimation.solver.FactorGroup` expects: ``residual(*variables, *data) -> (r,)``.
 Variables: gripper pose ``g`` and object pose ``o`` (``(3,)`` SE(2) ``[x, y, theta]`` in W), contact
 point ``c`` (``(2,)`` in W; the contact frame's orientation is the floor's, fixed, so only its position is
 a variable), physics parameters ``v = [log(F_max/M_max), log(mu)]`` (``(2,)``, log so they stay positive).
@@ -20,8 +20,8 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
-from texterity_jax.friction import CONTACT_BAND, FrictionParams
-from texterity_jax.friction import step as friction_step
+from texterity_jax.friction.model import CONTACT_BAND, FrictionParams
+from texterity_jax.friction.model import step as friction_step
 from texterity_jax.geometry import (
     Floor,
     between,
@@ -106,7 +106,7 @@ def friction(
     floor: jax.Array,
 ) -> jax.Array:
     """F_fric (3,): the object pose against the friction model's prediction, ``log(o*^-1 o)`` with
-    ``o* = f(g_{i-1}, o_{i-1}, c_{i-1}, g_i, V)`` (``texterity_jax.friction.step``)."""
+    ``o* = f(g_{i-1}, o_{i-1}, c_{i-1}, g_i, V)`` (``texterity_jax.friction.model.step``)."""
     pred = friction_step(
         g_prev, o_prev, c_prev, g, FrictionParams(ratio=jnp.exp(v[0]), mu=jnp.exp(v[1])), hull, _floor(floor)
     )

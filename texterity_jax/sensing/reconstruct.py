@@ -27,7 +27,7 @@ mask grid:
    ``rgb_upsample x rgb_upsample`` camera pixels are; components smaller than ``min_area`` mask pixels
    are dropped.
 
-The defaults suit :class:`~texterity_jax.tactile.sensor.SensorModel`'s default photometry;
+The defaults suit :class:`~texterity_jax.sensing.sensor.SensorModel`'s default photometry;
 ``tests/test_reconstruct.py`` measures them (IoU against the rendered mask, false contacts).
 """
 
@@ -36,7 +36,7 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
-from texterity_jax.tactile.sensor import DEFAULT_RGB_UPSAMPLE
+from texterity_jax.sensing.sensor import DEFAULT_RGB_UPSAMPLE
 
 __all__ = ["reconstruct_mask", "estimate_noise"]
 

@@ -1,4 +1,4 @@
-"""The same least-squares problem in GTSAM: a :class:`~texterity_jax.solver.Problem` as a factor graph whose
+"""The same least-squares problem in GTSAM: a :class:`~texterity_jax.estimation.solver.Problem` as a factor graph whose
 every factor is a ``gtsam.CustomFactor`` evaluated by its JAX residual function.
 
 For cross-checking the JAX solver against GTSAM's optimisers (tests, benchmarks) and for users who want
@@ -14,7 +14,7 @@ residual along that retraction at ``delta = 0``, computed with ``jax.jacfwd`` th
 retraction ``(t + R(theta) [vx, vy], theta + omega)``, which has the same derivative at zero as ``x *
 Exp(delta)`` (the solver linearises the same way).
 
-Factor mapping. Instance ``m`` of a :class:`~texterity_jax.solver.FactorGroup` becomes one
+Factor mapping. Instance ``m`` of a :class:`~texterity_jax.estimation.solver.FactorGroup` becomes one
 ``CustomFactor`` on the keys of its variables, with ``noiseModel.Diagonal.Sigmas(sigma[m])``, wrapped in
 ``noiseModel.Robust`` with GTSAM's ``Huber`` / ``Cauchy`` m-estimator of threshold ``loss_scale`` where the
 group has a robust loss; the costs are then identical (the solver uses GTSAM's cost convention).
@@ -38,7 +38,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from texterity_jax.solver import SE2, FactorGroup, Problem, Slot, Values
+from texterity_jax.estimation.solver import SE2, FactorGroup, Problem, Slot, Values
 
 __all__ = ["GtsamProblem", "keys_for", "to_gtsam_values", "from_gtsam_values", "custom_factors", "to_gtsam"]
 
@@ -47,7 +47,7 @@ def _gtsam():
     try:
         import gtsam
     except ImportError as exc:  # pragma: no cover - depends on the environment
-        raise ImportError("texterity_jax.gtsam_bridge needs GTSAM: pip install gtsam") from exc
+        raise ImportError("texterity_jax.estimation.gtsam_bridge needs GTSAM: pip install gtsam") from exc
     return gtsam
 
 

@@ -38,8 +38,8 @@ def _cmd_tactile(args) -> int:
     import jax
 
     from texterity_jax.outputs import write_json, write_png
-    from texterity_jax.tactile.reconstruct import reconstruct_mask
-    from texterity_jax.tactile.sensor import SensorModel, reference_image, render_depth, render_mask, render_rgb
+    from texterity_jax.sensing.reconstruct import reconstruct_mask
+    from texterity_jax.sensing.sensor import SensorModel, reference_image, render_depth, render_mask, render_rgb
 
     obj = resolve_object(args.object, args.scale)
     sensor = SensorModel.create(noise_std=args.noise)
@@ -90,10 +90,10 @@ def _cmd_simulate(args) -> int:
     from tqdm import tqdm
 
     from texterity_jax.geometry import Floor
-    from texterity_jax.grid import PoseGrid
     from texterity_jax.logs import save
+    from texterity_jax.perception.grid import PoseGrid
+    from texterity_jax.sensing.sensor import SensorModel
     from texterity_jax.sim.kinematic import episode_log, kinematic_episode
-    from texterity_jax.tactile.sensor import SensorModel
 
     if not args.kinematic:
         return _simulate_mjx(args)
@@ -117,8 +117,8 @@ def _simulate_mjx(args) -> int:
     """``texterity simulate`` without ``--kinematic``: MJX validation episodes in one batched rollout."""
     import jax
 
-    from texterity_jax.tactile.sensor import SensorModel
-    from texterity_jax.validate import simulate_mjx
+    from texterity_jax.apps.validate import simulate_mjx
+    from texterity_jax.sensing.sensor import SensorModel
 
     if args.episodes < 1 or args.steps < 3:
         raise SystemExit(f"simulate: --episodes must be >= 1 and --steps >= 3, got {args.episodes}, {args.steps}")
@@ -147,7 +147,7 @@ def _devices(args):
 def _cmd_validate(args) -> int:
     import jax
 
-    from texterity_jax.validate import print_summary, validate
+    from texterity_jax.apps.validate import print_summary, validate
 
     if args.episodes < 1 or args.steps < 3 or args.closed_loop_steps < 1:
         raise SystemExit(
@@ -170,15 +170,15 @@ def _cmd_validate(args) -> int:
 
 
 def _cmd_estimate(args) -> int:
-    from texterity_jax.estimate_logs import estimate_files
+    from texterity_jax.apps.estimate_logs import estimate_files
 
     estimate_files(args.logs, stage=args.stage, backend=args.backend, out=Path(args.out), devices=_devices(args))
     return 0
 
 
 def _cmd_fit_friction(args) -> int:
-    from texterity_jax.fit_logs import fit_files
-    from texterity_jax.friction import DEFAULT_PRIOR, FrictionParams
+    from texterity_jax.apps.fit_logs import fit_files
+    from texterity_jax.friction.model import DEFAULT_PRIOR, FrictionParams
 
     prior = FrictionParams(
         ratio=DEFAULT_PRIOR.ratio if args.prior_ratio is None else args.prior_ratio,
@@ -196,14 +196,14 @@ def _cmd_fit_friction(args) -> int:
 
 
 def _cmd_control(args) -> int:
-    from texterity_jax.control import run_control
+    from texterity_jax.apps.control_run import run_control
 
     run_control(resolve_object(args.object, args.scale), args.goal, Path(args.out), args.steps, args.seed, args.spread)
     return 0
 
 
 def _cmd_demo(args) -> int:
-    from texterity_jax.demo import run_demo
+    from texterity_jax.apps.demo import run_demo
 
     t0 = time.perf_counter()
     run_demo(Path(args.out), seed=args.seed)

@@ -27,7 +27,7 @@ import jax_dataclasses as jdc
 import numpy as np
 
 from texterity_jax.objects import ObjectModel
-from texterity_jax.tactile.sensor import SensorModel, _Face, _sample_face, pixel_points
+from texterity_jax.sensing.sensor import SensorModel, _Face, _sample_face, pixel_points
 
 __all__ = ["Imprint", "Registration", "register"]
 

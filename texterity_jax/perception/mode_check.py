@@ -25,7 +25,7 @@ import numpy as np
 
 from texterity_jax.discrete.model import DiscreteModel, with_contact
 from texterity_jax.geometry import pose_offset
-from texterity_jax.tactile.registration import Imprint, register
+from texterity_jax.perception.registration import Imprint, register
 
 __all__ = ["MODES", "BONUS", "MAX_RMS", "ModeCheck", "check_modes"]
 

@@ -46,25 +46,12 @@ import jax.numpy as jnp
 import jax_dataclasses as jdc
 import numpy as np
 
-from texterity_jax import factors
 from texterity_jax.discrete import DiscreteModel
 from texterity_jax.discrete.viterbi import FilterState
 from texterity_jax.discrete.viterbi import filter_step as discrete_step
 from texterity_jax.discrete.viterbi import init as discrete_init
-from texterity_jax.friction import FrictionParams
-from texterity_jax.friction import step as friction_step
-from texterity_jax.geometry import (
-    Floor,
-    compose,
-    lowest_point,
-    pose_offset,
-    relative,
-    to_se2,
-    to_xyt,
-    wrap_angle,
-)
-from texterity_jax.metrics import nearest_twin
-from texterity_jax.solver import (
+from texterity_jax.estimation import factors
+from texterity_jax.estimation.solver import (
     DensePrior,
     FactorGroup,
     Linearization,
@@ -77,8 +64,21 @@ from texterity_jax.solver import (
     solve_and_linearize,
     touching,
 )
-from texterity_jax.tactile import mode_check
-from texterity_jax.tactile.registration import Imprint, register
+from texterity_jax.friction.model import FrictionParams
+from texterity_jax.friction.model import step as friction_step
+from texterity_jax.geometry import (
+    Floor,
+    compose,
+    lowest_point,
+    pose_offset,
+    relative,
+    to_se2,
+    to_xyt,
+    wrap_angle,
+)
+from texterity_jax.metrics import nearest_twin
+from texterity_jax.perception import mode_check
+from texterity_jax.perception.registration import Imprint, register
 
 __all__ = [
     "EstimatorConfig",
@@ -349,7 +349,7 @@ class EstimatorController:
         symmetries: ``(M, 3)`` object-frame transforms ``S`` under which the object looks the same
             (``ObjectModel.symmetries``, identity first): the tactile factor takes the twin ``X_map S`` nearest
             the window's prediction, so a filter that hops between twins does not tear the estimate apart.
-        imprint: the object's :class:`~texterity_jax.tactile.registration.Imprint` on the sensor, or
+        imprint: the object's :class:`~texterity_jax.perception.registration.Imprint` on the sensor, or
             ``None``: with it, :meth:`step` given the contact mask registers the MAP to the mask.
     """
 

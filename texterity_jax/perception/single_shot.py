@@ -38,10 +38,10 @@ import jax.numpy as jnp
 import jax_dataclasses as jdc
 import numpy as np
 
-from texterity_jax.grid import PoseGrid, render_in_chunks
 from texterity_jax.objects import ObjectModel
-from texterity_jax.tactile.reconstruct import reconstruct_mask
-from texterity_jax.tactile.sensor import SensorModel, reference_image, render_mask, render_rgb_frames
+from texterity_jax.perception.grid import PoseGrid, render_in_chunks
+from texterity_jax.sensing.reconstruct import reconstruct_mask
+from texterity_jax.sensing.sensor import SensorModel, reference_image, render_mask, render_rgb_frames
 
 __all__ = [
     "SingleShotModel",

@@ -1,7 +1,7 @@
-"""Tactile sensing: render contact depth / masks / RGB images for a relative pose, and RGB -> mask."""
+"""Tactile sensing: render the contact depth, mask and RGB image of a relative pose; RGB -> contact mask."""
 
-from texterity_jax.tactile.reconstruct import estimate_noise, reconstruct_mask
-from texterity_jax.tactile.sensor import (
+from texterity_jax.sensing.reconstruct import estimate_noise, reconstruct_mask
+from texterity_jax.sensing.sensor import (
     DEFAULT_RGB_UPSAMPLE,
     SensorModel,
     pixel_points,

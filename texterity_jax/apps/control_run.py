@@ -13,15 +13,15 @@ from pathlib import Path
 import jax
 import numpy as np
 
-from texterity_jax.closed_loop import episode_summary
+from texterity_jax.apps.pipeline import prepare
+from texterity_jax.apps.plots import animate_silhouettes, plot_error_series, plot_silhouettes
+from texterity_jax.control.goals import PRIOR, run_goals, select
+from texterity_jax.control.loop import episode_summary
 from texterity_jax.geometry import Floor, compose, relative
-from texterity_jax.goals import PRIOR, run_goals, select
 from texterity_jax.metrics import nearest_twin, normalized_error
 from texterity_jax.objects import ObjectModel
 from texterity_jax.outputs import write_json
-from texterity_jax.pipeline import prepare
-from texterity_jax.plots import animate_silhouettes, plot_error_series, plot_silhouettes
-from texterity_jax.tactile.sensor import SensorModel, render_mask
+from texterity_jax.sensing.sensor import SensorModel, render_mask
 
 __all__ = ["run_control"]
 
