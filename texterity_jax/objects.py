@@ -8,6 +8,7 @@ small penetration depth. Everything is stored in metres in the object frame.
 from __future__ import annotations
 
 import warnings
+from importlib import resources
 from pathlib import Path
 
 import cv2
@@ -20,9 +21,21 @@ from scipy.spatial import ConvexHull
 
 from texterity_jax.geometry import Floor, lowest_point
 
-__all__ = ["ObjectModel", "MeshError", "BUILTIN_OBJECTS", "FAR_DEPTH"]
+__all__ = ["ObjectModel", "MeshError", "BUILTIN_OBJECTS", "FAR_DEPTH", "builtin_asset"]
 
-ASSETS_DIR = Path(__file__).resolve().parent.parent / "assets"
+
+def _assets_dir() -> Path:
+    """The folder of the built-in meshes: the package ``texterity_jax.assets`` (``assets/`` of the source tree,
+    shipped in the wheel as package data), else ``assets/`` next to the package (a checkout or an editable
+    install made before that package existed)."""
+    try:
+        return Path(str(resources.files("texterity_jax.assets")))
+    except ModuleNotFoundError:
+        return Path(__file__).resolve().parent.parent / "assets"
+
+
+ASSETS_DIR = _assets_dir()
+"""Folder of the built-in meshes: ``<name>.stl`` and ``<name>_parts/part_<k>.stl`` (mm)."""
 BUILTIN_OBJECTS = ("aux", "pin", "stud", "usb", "allen_key")
 FAR_DEPTH = 0.01
 """Depth (m) stored in the heightmap where there is no surface: far beyond any penetration depth."""
@@ -89,7 +102,7 @@ class ObjectModel:
             raise KeyError(
                 f"unknown object name {name!r}: expected one of {', '.join(BUILTIN_OBJECTS)} or a mesh file path"
             )
-        path = ASSETS_DIR / f"{key}.stl"
+        path = builtin_asset(f"{key}.stl")
         model = cls.from_mesh(path, scale=1e-3, face_res=face_res, name=key)
         return jdc.replace(model, source=key)
 
@@ -179,6 +192,21 @@ def _maps_onto_itself(covered, depth, centre, shape, degrees) -> bool:
     moved_depth = cv2.warpAffine(depth.astype(np.float32), warp, shape, flags=cv2.INTER_NEAREST)
     both = moved & covered
     return float(np.abs(moved_depth[both] - depth[both]).mean()) <= 5e-5
+
+
+def builtin_asset(relative: str) -> Path:
+    """The path of a shipped asset (``"pin.stl"``, ``"pin_parts"``) under ``ASSETS_DIR``.
+
+    Raises:
+        MeshError: the file or folder is missing (a broken install), in one line naming it.
+    """
+    path = ASSETS_DIR / relative
+    if not path.exists():
+        raise MeshError(
+            f"built-in mesh {str(path)!r} is missing from the installed texterity_jax package "
+            "(reinstall it; assets/make_assets.py regenerates the meshes in a source checkout)"
+        )
+    return path
 
 
 def _load_mesh(mesh, name: str | None) -> tuple[trimesh.Trimesh, str]:

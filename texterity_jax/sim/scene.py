@@ -67,7 +67,7 @@ import trimesh
 from mujoco import mjx
 
 from texterity_jax.geometry import Floor
-from texterity_jax.objects import ASSETS_DIR, BUILTIN_OBJECTS, ObjectModel
+from texterity_jax.objects import BUILTIN_OBJECTS, ObjectModel, builtin_asset
 
 __all__ = [
     "SceneParams",
@@ -201,7 +201,7 @@ def object_mesh(obj: ObjectModel) -> trimesh.Trimesh:
             :func:`build_scene` instead.
     """
     if obj.source in BUILTIN_OBJECTS:
-        path, scale = ASSETS_DIR / f"{obj.source}.stl", 1e-3
+        path, scale = builtin_asset(f"{obj.source}.stl"), 1e-3
     else:
         path, scale = Path(obj.source), obj.scale
         if not path.is_file():
@@ -217,7 +217,7 @@ def object_mesh(obj: ObjectModel) -> trimesh.Trimesh:
 def _visual_parts(obj: ObjectModel, mesh: trimesh.Trimesh) -> list[np.ndarray]:
     """``(N_k, 3)`` vertices (m) of the visual convex pieces: a built-in's shipped parts, else the hull."""
     if obj.source in BUILTIN_OBJECTS:
-        files = sorted((ASSETS_DIR / f"{obj.source}_parts").glob("part_*.stl"))
+        files = sorted(builtin_asset(f"{obj.source}_parts").glob("part_*.stl"))
         return [np.asarray(trimesh.load(f, force="mesh").vertices, np.float64) * 1e-3 for f in files]
     return [np.asarray(mesh.convex_hull.vertices, np.float64)]
 
