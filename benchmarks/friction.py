@@ -1,4 +1,4 @@
-"""Benchmark of the limit-surface friction model (:mod:`texterity_jax.friction.model`).
+"""Benchmark of the limit-surface friction model and its fit (:mod:`texterity_jax.friction`).
 
 Measures, on the default JAX device: rollout throughput (one trajectory, and vmapped over many), the
 time to fit ``V = (F_max/M_max, mu)`` to a batch of logs, parameter recovery from a prior off by 2x

@@ -1,4 +1,4 @@
-"""Fit the friction parameters from logged trajectories by gradient.
+"""Fit the friction parameters from logged trajectories by least squares.
 
 Makes logs with the friction model itself at known parameters (1 mm / 1 deg pose noise on the logged
 object poses), fits ``F_max/M_max`` and ``mu`` from a prior off by 2x, and compares with the truth. On
@@ -13,7 +13,7 @@ import argparse
 
 import numpy as np
 
-from texterity_jax.friction.model import FrictionParams, fit_friction, synthetic_data
+from texterity_jax.friction import FrictionParams, fit_friction, synthetic_data
 from texterity_jax.objects import ObjectModel
 
 

@@ -75,7 +75,7 @@ def make_config(theta_x, weights, tilt, step_dir, step_len, step_rot, floor_angl
 
 
 def reference(g_prev, o_prev, c_prev, g_next, ratio, mu, floor_angle, floor_height):
-    """Every mode's solution from the DESIGN's 3x3 linear systems, built column by column (float64).
+    """Every mode's solution from the 3x3 linear systems of the module doc, built column by column (float64).
 
     Returns ``{mode: (consistent, o_next, force_dir)}`` for STICK, SLIDE_POS, SLIDE_NEG, SEPARATE.
     """
@@ -488,9 +488,9 @@ def test_fit_recovers_parameters_without_noise(logs):
     assert float(fit.residual_rms) < 1e-4
     assert 1000 < int(fit.steps) < B * (T - 1)  # steps on a face are left out by default
     hist = np.asarray(fit.loss_history)
-    assert hist.shape == (100 + 50,)
+    assert hist.shape == (2,)  # at the prior, at the optimum
     assert hist[-1] < 0.5  # the prior term 0.5 * 2 * ln(2)^2 = 0.48 is all that is left
-    assert np.all(np.diff(hist[100:]) <= 0)  # Levenberg-Marquardt keeps the best point
+    assert hist[-1] < hist[0]
 
 
 def test_fit_ignores_padding(logs):

@@ -22,7 +22,7 @@ from texterity_jax.apps.cli import main  # noqa: E402
 from texterity_jax.apps.pipeline import prepare  # noqa: E402
 from texterity_jax.control.loop import PlantNoise, goal_reached  # noqa: E402
 from texterity_jax.estimation.estimator import EstimatorController  # noqa: E402
-from texterity_jax.friction.model import DEFAULT_PRIOR  # noqa: E402
+from texterity_jax.friction.model import PRIOR  # noqa: E402
 from texterity_jax.geometry import Floor, compose, relative  # noqa: E402
 from texterity_jax.objects import ObjectModel  # noqa: E402
 from texterity_jax.sensing.sensor import SensorModel  # noqa: E402
@@ -191,7 +191,7 @@ def test_closed_loop_mjx_episode_moves_toward_the_goal():
     prep = prepare(obj, sensor, scene.params.floor, key=jax.random.PRNGKey(0))
     goals, g0s, X0s = regrasp_tasks(obj, sensor, jax.random.PRNGKey(5), 1, np.asarray(prep.grid.poses))
     params = jax.tree.map(lambda a: a[None], EpisodeParams.nominal(scene.params, PlantNoise()))
-    ctrl = EstimatorController.create(prep.discrete, obj.hull, prep.floor, DEFAULT_PRIOR, symmetries=obj.symmetries)
+    ctrl = EstimatorController.create(prep.discrete, obj.hull, prep.floor, PRIOR, symmetries=obj.symmetries)
     sim = run_episodes(scene, ctrl, prep.single_shot, sensor, obj, goals, g0s, X0s, params, 30, jax.random.split(
         jax.random.PRNGKey(6), 1), batch_size=1)  # fmt: skip
     ep, goal = jax.tree.map(lambda a: a[0], (sim, goals))

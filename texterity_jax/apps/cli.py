@@ -178,11 +178,11 @@ def _cmd_estimate(args) -> int:
 
 def _cmd_fit_friction(args) -> int:
     from texterity_jax.apps.fit_logs import fit_files
-    from texterity_jax.friction.model import DEFAULT_PRIOR, FrictionParams
+    from texterity_jax.friction.model import PRIOR, FrictionParams
 
     prior = FrictionParams(
-        ratio=DEFAULT_PRIOR.ratio if args.prior_ratio is None else args.prior_ratio,
-        mu=DEFAULT_PRIOR.mu if args.prior_mu is None else args.prior_mu,
+        ratio=PRIOR.ratio if args.prior_ratio is None else args.prior_ratio,
+        mu=PRIOR.mu if args.prior_mu is None else args.prior_mu,
     )
     for flag, value in (("--prior-ratio", prior.ratio), ("--prior-mu", prior.mu), ("--noise", args.noise)):
         if value is not None and not (np.isfinite(value) and value > 0):

@@ -19,7 +19,7 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
-from texterity_jax.friction.model import DEFAULT_PRIOR, FitStatus, FrictionData, FrictionParams, fit_friction
+from texterity_jax.friction import PRIOR, FitStatus, FrictionData, FrictionParams, fit_friction
 from texterity_jax.logs import LogError, load
 from texterity_jax.outputs import write_json
 
@@ -81,7 +81,7 @@ def fit_files(paths, prior: FrictionParams | None = None, *, out: str | Path | N
 
     Args:
         paths: log files (``.npz``, ``logs.py`` format), each with ``object_poses`` and ``contacts``.
-        prior: prior and start point of every group's fit (default ``DEFAULT_PRIOR``).
+        prior: prior and start point of every group's fit (default ``friction.PRIOR``).
         out: JSON file to write the returned payload to (atomically); ``None`` writes nothing.
         **fit_options: keyword arguments of ``friction.fit_friction`` (``noise``, ``prior_log_std``,
             ``face_tol``, ...); recorded in the payload.
@@ -96,10 +96,10 @@ def fit_files(paths, prior: FrictionParams | None = None, *, out: str | Path | N
         appearance, each with ``object`` (name), ``object_ref`` and ``floor`` (the group key), ``logs``
         (paths), ``n_logs``, ``logged_steps`` (steps ``t -> t+1`` in the logs), ``fitted_steps`` (those
         counted, see ``fit_friction``'s ``face_tol``), ``ratio`` and ``mu`` (each ``prior``, ``fitted``,
-        ``std``, ``identified``; ratio in 1/m), ``status`` (``"converged"`` or ``"max_iters"``),
+        ``std``, ``identified``; ratio in 1/m), ``status`` (``"converged"``, ``"max_iters"`` or ``"failed"``),
         ``iterations``, ``final_loss`` (the objective at the optimum) and ``residual_rms``.
     """
-    prior = DEFAULT_PRIOR if prior is None else prior
+    prior = PRIOR if prior is None else prior
     for name in ("ratio", "mu"):
         value = float(getattr(prior, name))
         if not (np.isfinite(value) and value > 0):

@@ -18,7 +18,7 @@ import numpy as np
 from texterity_jax.discrete import DiscreteConfig, DiscreteModel, decode_batch
 from texterity_jax.estimation.estimator import OFFLINE_LM, EstimatorConfig, EstimatorController, Goal
 from texterity_jax.estimation.solver import Status
-from texterity_jax.friction.model import DEFAULT_PRIOR, FrictionParams
+from texterity_jax.friction.model import PRIOR, FrictionParams
 from texterity_jax.geometry import Floor, wrap_angle
 from texterity_jax.logs import Log
 from texterity_jax.objects import ObjectModel
@@ -258,7 +258,7 @@ def estimate_continuous(
     Args:
         prep: the shared models (same object, sensor and floor as the logs).
         logs: the logs.
-        prior: prior on the friction parameters (default ``friction.DEFAULT_PRIOR``).
+        prior: prior on the friction parameters (default ``friction.PRIOR``).
         masks: optional precomputed ``log_masks`` per log.
         config: optional ``EstimatorConfig`` (default: the defaults with the offline solver settings
             ``estimator.OFFLINE_LM``).
@@ -285,7 +285,7 @@ def estimate_continuous(
         prep.discrete,
         prep.obj.hull,
         prep.floor,
-        DEFAULT_PRIOR if prior is None else prior,
+        PRIOR if prior is None else prior,
         EstimatorConfig(lm=OFFLINE_LM) if config is None else config,
         symmetries=prep.obj.symmetries,
         imprint=Imprint.create(prep.obj, prep.sensor),

@@ -30,7 +30,7 @@ import numpy as np
 from texterity_jax.apps.pipeline import Prepared, estimate_continuous, estimate_discrete, log_masks, prepare
 from texterity_jax.control.loop import goal_reached
 from texterity_jax.estimation.estimator import EstimatorController, Goal
-from texterity_jax.friction.model import DEFAULT_PRIOR, FrictionData, FrictionParams, fit_friction
+from texterity_jax.friction import PRIOR, FrictionData, FrictionParams, fit_friction
 from texterity_jax.friction.model import step as friction_step
 from texterity_jax.geometry import compose, relative
 from texterity_jax.logs import Log, save
@@ -186,7 +186,7 @@ def closed_loop_report(
     *,
     randomization: Randomization = Randomization(),  # noqa: B008 - frozen
     task: InsertionTask = InsertionTask(),  # noqa: B008 - immutable
-    prior: FrictionParams = DEFAULT_PRIOR,
+    prior: FrictionParams = PRIOR,
     batch_size: int | None = 1,
     devices: Devices = None,
 ) -> tuple[dict, SimEpisode, Goal]:
@@ -286,7 +286,7 @@ def friction_report(
     train: list[Log],
     test: list[Log],
     obj: ObjectModel,
-    prior: FrictionParams = DEFAULT_PRIOR,
+    prior: FrictionParams = PRIOR,
     slip: tuple[float, float] = (1e-4, float(np.deg2rad(0.2))),
     **fit_options,
 ) -> dict:

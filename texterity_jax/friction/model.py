@@ -2,11 +2,14 @@
 
 The forward model behind the paper's friction factor ``F_fric``: from the previous gripper, object and
 contact state and the next gripper pose it predicts the next object pose and contact point,
-``o_i* = f(g_{i-1}, o_{i-1}, c_{i-1}, g_i, V)`` with ``V = (F_max/M_max, mu_max)``; plus a ``lax.scan``
-rollout over a gripper trajectory and the fit of ``V`` to logged trajectories.
+``o_i* = f(g_{i-1}, o_{i-1}, c_{i-1}, g_i, V)`` with ``V = (F_max/M_max, mu_max)``, plus a ``lax.scan``
+rollout over a gripper trajectory (``(T, 3)`` poses in, ``(T, ...)`` states out) and the library's one
+default prior on ``V`` (:data:`PRIOR`). Poses are ``(3,)`` ``[x, y, theta]`` and contact points ``(2,)``,
+in W, metres and radians; ``F_max/M_max`` is in 1/m, ``mu`` has no unit.
 
-Model of one step (frames of DESIGN.md: W with y up, floor normal ``n`` and tangent ``t`` from
-``geometry.Floor``; the gripper frame's origin is the sensor pad centre):
+Model of one step (frames as in the package docstring of ``texterity_jax``: W with x horizontal, y up;
+the gripper frame's origin at the sensor pad centre; floor normal ``n`` and tangent ``t`` from
+``geometry.Floor``):
 
 * Limit surface at the grasp (ellipsoid centred at the pad centre): the object's slip twist in the gripper
   frame ``xi = [omega, vx, vy]`` (``vx, vy``: velocity of the object's point at the gripper origin) is
@@ -19,7 +22,8 @@ Model of one step (frames of DESIGN.md: W with y up, floor normal ``n`` and tang
 * Contact kinematics: zero normal velocity ``v_{c,N} = 0``; stick: ``v_{c,T} = 0`` and
   ``|F_T| <= mu F_N``; slide: ``F_T = -mu F_N sign(v_{c,T})`` (on the cone edge, opposing the slip).
 
-The DESIGN's linear systems, solved in closed form. Write ``p = kappa * lambda * (n + beta t)`` (the scaled
+Each mode is a small linear system, solved in closed form (no iterative solve, so the step is cheap to
+vmap and to differentiate). Write ``p = kappa * lambda * (n + beta t)`` (the scaled
 floor force, metres per step). The slip then moves the object's material point at ``c`` by ``A p`` with
 ``A = I + r^2 m m^T`` and ``m = z x l_gc`` (2x2, symmetric positive definite), and it turns the object by
 ``r^2 m . p``. Let ``u`` be the displacement the slip must supply: minus the displacement of ``c`` when the
@@ -69,31 +73,23 @@ References:
 from __future__ import annotations
 
 import enum
-import functools
 from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
 import jax_dataclasses as jdc
-import numpy as np
-import optax
 from jax import lax
 
-from texterity_jax.geometry import Floor, between, contact_vertex, planar_dot, rotate, transform_points, wrap_angle
+from texterity_jax.geometry import Floor, contact_vertex, planar_dot, rotate, transform_points, wrap_angle
 
 __all__ = [
     "Mode",
     "FrictionParams",
-    "DEFAULT_PRIOR",
+    "PRIOR",
     "StepResult",
     "Rollout",
-    "FrictionData",
-    "FitStatus",
-    "FitResult",
     "step",
     "rollout",
-    "fit_friction",
-    "synthetic_data",
     "SWITCH_TOL",
     "CONSISTENCY_RTOL",
     "CONTACT_BAND",
@@ -154,8 +150,8 @@ class FrictionParams:
         return jnp.log(jnp.stack([jnp.asarray(self.ratio), jnp.asarray(self.mu)]))
 
 
-DEFAULT_PRIOR = FrictionParams(ratio=100.0, mu=0.5)
-"""Prior (and start point) on ``V`` when none is given, for the estimator and for fitting:
+PRIOR = FrictionParams(ratio=100.0, mu=0.5)
+"""The library's default prior on ``V`` (and start point of a fit), for the estimator and for fitting:
 ``F_max/M_max = 100`` 1/m (mid-range for grasped objects of a few centimetres, see
 ``FrictionParams.ratio``), ``mu = 0.5``; priors need not be accurate (paper Sec. III)."""
 
@@ -391,487 +387,3 @@ def rollout(
         slip_twist=prepend(jnp.zeros(3), res.slip_twist),
         switched=prepend(False, res.switched),
     )
-
-
-@jdc.pytree_dataclass
-class FrictionData:
-    """Logged trajectories for fitting, padded to a common length. Build with ``from_arrays``."""
-
-    gripper: jax.Array
-    """``(B, T, 3)`` gripper poses in W."""
-    object: jax.Array
-    """``(B, T, 3)`` object poses in W (estimated or measured)."""
-    contact: jax.Array
-    """``(B, T, 2)`` contact points in W."""
-    valid: jax.Array
-    """``(B, T)`` bool; a step ``t -> t+1`` counts when both ends are valid."""
-    hull: jax.Array
-    """``(K, 2)`` object hull in the object frame."""
-    floor: Floor
-    """The floor line."""
-
-    @staticmethod
-    def from_arrays(
-        gripper,
-        object,
-        contact,
-        hull,
-        floor: Floor | None = None,
-        valid=None,
-    ) -> FrictionData:
-        """Validate and pack logs. Entries outside ``valid`` may hold anything (NaN padding included);
-        they are replaced by zeros so that masked steps cannot put NaN into gradients.
-
-        Args:
-            gripper: ``(B, T, 3)`` gripper poses in W.
-            object: ``(B, T, 3)`` object poses in W.
-            contact: ``(B, T, 2)`` contact points in W.
-            hull: ``(K, 2)`` object hull in the object frame, ``K >= 3``.
-            floor: the floor line (default: ``Floor()``, y = 0).
-            valid: ``(B, T)`` bool mask (default: all valid).
-
-        Raises:
-            ValueError: a shape, dtype or value problem; the message names the field.
-        """
-        floor = Floor() if floor is None else floor
-        if not isinstance(floor, Floor):
-            raise ValueError(f"FrictionData.floor: expected a geometry.Floor, got {type(floor).__name__}")
-        g = _as_float("gripper", gripper)
-        if g.ndim != 3 or g.shape[-1] != 3:
-            raise ValueError(f"FrictionData.gripper: expected shape (B, T, 3), got {g.shape}")
-        b, t = g.shape[:2]
-        if t < 2:
-            raise ValueError(f"FrictionData.gripper: need T >= 2 steps per log, got shape {g.shape}")
-        o = _as_float("object", object)
-        c = _as_float("contact", contact)
-        for name, arr, width in (("object", o, 3), ("contact", c, 2)):
-            if arr.shape != (b, t, width):
-                raise ValueError(
-                    f"FrictionData.{name}: expected shape (B, T, {width}) = {(b, t, width)} to match "
-                    f"gripper, got {arr.shape}"
-                )
-        if valid is None:
-            mask = np.ones((b, t), dtype=bool)
-        else:
-            mask = np.asarray(valid)
-            if mask.dtype != np.bool_:
-                raise ValueError(f"FrictionData.valid: expected a bool array, got dtype {mask.dtype}")
-            if mask.shape != (b, t):
-                raise ValueError(f"FrictionData.valid: expected shape (B, T) = {(b, t)}, got {mask.shape}")
-        if not np.any(mask[:, :-1] & mask[:, 1:]):
-            raise ValueError("FrictionData.valid: no two consecutive valid entries, so no step to fit")
-        for name, arr in (("gripper", g), ("object", o), ("contact", c)):
-            bad = ~np.isfinite(arr).all(axis=-1) & mask
-            if bad.any():
-                i, j = np.argwhere(bad)[0]
-                raise ValueError(
-                    f"FrictionData.{name}: non-finite value at log {i}, step {j} (marked valid); "
-                    "mark it invalid or fix the log"
-                )
-        h = _as_float("hull", hull)
-        if h.ndim != 2 or h.shape[1] != 2 or h.shape[0] < 3:
-            raise ValueError(f"FrictionData.hull: expected shape (K, 2) with K >= 3, got {h.shape}")
-        if not np.isfinite(h).all():
-            raise ValueError("FrictionData.hull: non-finite vertex")
-
-        def pack(arr):
-            return jnp.asarray(np.where(mask[..., None], arr, 0.0))
-
-        return FrictionData(
-            gripper=pack(g),
-            object=pack(o),
-            contact=pack(c),
-            valid=jnp.asarray(mask),
-            hull=jnp.asarray(h),
-            floor=floor,
-        )
-
-
-def _as_float(name: str, value) -> np.ndarray:
-    try:
-        arr = np.asarray(value, dtype=np.float64)
-    except (TypeError, ValueError) as exc:
-        raise ValueError(f"FrictionData.{name}: expected a numeric array ({exc})") from exc
-    return arr
-
-
-class FitStatus(enum.IntEnum):
-    """How ``fit_friction`` ended (stored as ``int32``)."""
-
-    CONVERGED = 0
-    """The last Levenberg-Marquardt step was below ``xtol`` (log units)."""
-    MAX_ITERS = 1
-    """``max_iters`` Levenberg-Marquardt iterations ran without that."""
-
-
-class FitResult(NamedTuple):
-    """Result record of ``fit_friction`` (never raises for a bad fit: read ``status``)."""
-
-    params: FrictionParams
-    """The fitted parameters (posterior mode)."""
-    std: FrictionParams
-    """Standard deviation of each parameter in its own units, from the curvature of the objective (data and
-    prior) at the optimum: Gauss-Newton, widened along a parameter whose objective is flatter on one side
-    (probed at +-2 std; a one-sided bound such as ``mu`` on stick-only logs). ``std = value * std_log``
-    (delta method on the log parametrisation). It assumes residuals of std ``noise``."""
-    identified: FrictionParams
-    """Bool leaves: ``std / value < identified_rel_std``. A parameter the data do not inform keeps about
-    ``prior_log_std`` relative spread (1 by default), far above the threshold."""
-    loss_history: jax.Array
-    """``(adam_steps + max_iters,)`` objective after each iteration (Adam: at its iterate;
-    Levenberg-Marquardt: at the best point so far, so never increasing); entries after the last
-    iteration repeat the final value."""
-    status: jax.Array
-    """``()`` int32 ``FitStatus``."""
-    iterations: jax.Array
-    """``()`` int32 Adam steps plus Levenberg-Marquardt iterations run (one objective evaluation each; the
-    four probes for ``std`` come on top)."""
-    residual_rms: jax.Array
-    """``()`` RMS of the scaled residual components over the counted steps at the optimum (compare with
-    ``noise``)."""
-    steps: jax.Array
-    """``()`` int32 steps counted: valid, and not on a face (``face_tol``)."""
-
-
-def _on_face(obj: jax.Array, hull: jax.Array, floor: Floor, face_tol, face_len) -> jax.Array:
-    """``(B, T)`` bool: the object pose lies on a face, i.e. a hull vertex at least ``face_len`` from the
-    lowest one is within ``face_tol`` of its height above the floor."""
-    pts = transform_points(obj[..., None, :], hull)  # (B, T, K, 2)
-    height = floor.signed_distance(pts)
-    low = jnp.take_along_axis(pts, jnp.argmin(height, axis=-1)[..., None, None], axis=-2)
-    far = jnp.sum((pts - low) ** 2, axis=-1) > face_len**2
-    near = height - jnp.min(height, axis=-1, keepdims=True) < face_tol
-    return jnp.any(far & near, axis=-1)
-
-
-def _step_residuals(log_params, data: FrictionData, length_scale, counted) -> jax.Array:
-    """``(B, T-1, 3)`` SE(2) residuals ``log(o_pred^-1 o_logged)`` (jaxlie order ``[vx, vy, omega]``) with
-    translation divided by ``length_scale``; zero where the ``(B, T-1)`` mask ``counted`` is off."""
-    params = FrictionParams.from_log(log_params)
-
-    def one(g0, o0, c0, g1, o1):
-        pred = step(g0, o0, c0, g1, params, data.hull, data.floor).o_next
-        return between(pred, o1)
-
-    res = jax.vmap(jax.vmap(one))(
-        data.gripper[:, :-1],
-        data.object[:, :-1],
-        data.contact[:, :-1],
-        data.gripper[:, 1:],
-        data.object[:, 1:],
-    )
-    res = res * jnp.stack([1.0 / length_scale, 1.0 / length_scale, jnp.ones_like(length_scale)])
-    return jnp.where(counted[..., None], res, 0.0)
-
-
-class _FitState(NamedTuple):
-    it: jax.Array  # objective evaluations so far
-    lm_iters: jax.Array
-    trial: jax.Array  # (2,) log-parameters to evaluate next
-    opt_state: optax.OptState
-    theta: jax.Array  # (2,) best (accepted) log-parameters so far
-    objective: jax.Array
-    hess: jax.Array  # (2, 2) Gauss-Newton Hessian at theta (data and prior)
-    grad: jax.Array  # (2,) gradient at theta
-    rss: jax.Array  # sum of squared scaled residuals at theta
-    lam: jax.Array  # Levenberg-Marquardt damping
-    converged: jax.Array
-    probe: jax.Array  # -1 while optimising, then 0..4: the probes of the objective around theta
-    rise: jax.Array  # (4,) objective rise at theta +- 2 std_j e_j
-    history: jax.Array
-
-
-def _probe_offsets(hess: jax.Array) -> jax.Array:
-    """``(4, 2)``: ``+2 std_j e_j`` then ``-2 std_j e_j`` with the Gauss-Newton std of ``hess``."""
-    steps = 2.0 * jnp.sqrt(jnp.diag(jnp.linalg.inv(hess)))
-    return jnp.concatenate([jnp.diag(steps), -jnp.diag(steps)])
-
-
-def _one_sided_std(hess: jax.Array, rise: jax.Array) -> jax.Array:
-    """``(2,)`` std of the log-parameters: Gauss-Newton, widened where the objective is flatter on one side.
-
-    A parameter the data bound from one side only (``mu`` on logs that only stick, fitted from a prior
-    below the truth, ends on the edge ``mu = max |beta|``) has a steep Gauss-Newton curvature from the
-    bounding side and none from the other. With ``rise`` the objective's rise at ``+-2`` Gauss-Newton std
-    along each axis, where the flatter side's secant curvature is below ``H_jj`` the std grows by
-    ``sqrt(H_jj / secant)``; for a quadratic objective nothing changes.
-    """
-    std_gn = jnp.sqrt(jnp.diag(jnp.linalg.inv(hess)))
-    secant = 2.0 * jnp.minimum(rise[:2], rise[2:]) / (2.0 * std_gn) ** 2
-    flatter = jnp.diag(hess) / jnp.maximum(secant, jnp.finfo(secant.dtype).tiny)
-    return std_gn * jnp.sqrt(jnp.maximum(flatter, 1.0))
-
-
-@functools.partial(jax.jit, static_argnames=("adam_steps", "max_iters"))
-def _fit(
-    theta_prior,
-    data,
-    counted,
-    noise,
-    prior_log_std,
-    length_scale,
-    adam_lr,
-    xtol,
-    rel_std,
-    *,
-    adam_steps: int,
-    max_iters: int,
-):
-    """Adam, then Levenberg-Marquardt, then four probes of the objective (for ``_one_sided_std``), all in
-    one ``while_loop`` with a single evaluation per iteration (residuals and their forward-mode Jacobian
-    at ``trial``), which keeps the compiled program small. Levenberg-Marquardt acceptance is deferred:
-    the step proposed in one iteration is evaluated in the next and kept there if it lowers the objective.
-    """
-    opt = optax.adam(adam_lr)
-    dtype = theta_prior.dtype
-
-    def residuals(theta):
-        r = _step_residuals(theta, data, length_scale, counted).reshape(-1)
-        return r, r
-
-    def body(state: _FitState) -> _FitState:
-        jac, r = jax.jacfwd(residuals, has_aux=True)(state.trial)
-        prior_res = (state.trial - theta_prior) / prior_log_std
-        rss = r @ r
-        objective = 0.5 * (rss / noise**2 + prior_res @ prior_res)
-        hess = jac.T @ jac / noise**2 + jnp.eye(2, dtype=dtype) / prior_log_std**2
-        grad = jac.T @ r / noise**2 + prior_res / prior_log_std
-        adam = state.it < adam_steps
-        probing = state.probe >= 0
-        lm = ~adam & ~probing
-        # Adam always moves on; Levenberg-Marquardt keeps the trial only if it is better; probes never.
-        accept = adam | (lm & (objective < state.objective))
-        keep = lambda new, old: jnp.where(accept, new, old)  # noqa: E731
-        theta, best, hess, grad, rss = (
-            keep(state.trial, state.theta),
-            keep(objective, state.objective),
-            keep(hess, state.hess),
-            keep(grad, state.grad),
-            keep(rss, state.rss),
-        )
-        rise = jnp.where(probing, state.rise.at[jnp.maximum(state.probe, 0)].set(objective - best), state.rise)
-        lam = jnp.where(lm, jnp.clip(jnp.where(accept, 0.3, 10.0) * state.lam, 1e-9, 1e9), state.lam)
-        delta = -jnp.linalg.solve(hess + lam * jnp.diag(jnp.diag(hess)), grad)
-        updates, opt_state = opt.update(grad, state.opt_state)
-        lm_iters = state.lm_iters + lm
-        converged = state.converged | (lm & (jnp.max(jnp.abs(delta)) < xtol))
-        probe = jnp.where(probing, state.probe + 1, jnp.where(~adam & (converged | (lm_iters >= max_iters)), 0, -1))
-        offsets = _probe_offsets(hess)
-        trial = jnp.where(
-            adam,
-            optax.apply_updates(theta, updates),
-            jnp.where(probe >= 0, theta + offsets[jnp.clip(probe, 0, 3)], theta + delta),
-        )
-        history = state.history.at[state.it].set(best, mode="drop")  # probes land past the end or get reset
-        return _FitState(
-            state.it + 1, lm_iters, trial, opt_state, theta, best, hess, grad, rss, lam, converged, probe, rise, history
-        )
-
-    def cond(state: _FitState) -> jax.Array:
-        return state.probe < 4
-
-    inf = jnp.asarray(jnp.inf, dtype)
-    init = _FitState(
-        it=jnp.asarray(0),
-        lm_iters=jnp.asarray(0),
-        trial=theta_prior,
-        opt_state=opt.init(theta_prior),
-        theta=theta_prior,
-        objective=inf,
-        hess=jnp.eye(2, dtype=dtype),
-        grad=jnp.zeros(2, dtype),
-        rss=inf,
-        lam=jnp.asarray(1e-3, dtype),
-        converged=jnp.asarray(False),
-        probe=jnp.asarray(-1),
-        rise=jnp.zeros(4, dtype),
-        history=jnp.zeros(adam_steps + max_iters, dtype),
-    )
-    final = lax.while_loop(cond, body, init)
-    iterations = adam_steps + final.lm_iters
-    history = jnp.where(jnp.arange(adam_steps + max_iters) < iterations, final.history, final.objective)
-    std_log = _one_sided_std(final.hess, final.rise)
-    value = jnp.exp(final.theta)
-    n_res = 3 * jnp.sum(counted)
-    return FitResult(
-        params=FrictionParams.from_log(final.theta),
-        std=FrictionParams(ratio=value[0] * std_log[0], mu=value[1] * std_log[1]),
-        identified=FrictionParams(ratio=std_log[0] < rel_std, mu=std_log[1] < rel_std),
-        loss_history=history,
-        status=jnp.where(final.converged, FitStatus.CONVERGED, FitStatus.MAX_ITERS).astype(jnp.int32),
-        iterations=iterations.astype(jnp.int32),
-        residual_rms=jnp.sqrt(final.rss / n_res),
-        steps=jnp.sum(counted).astype(jnp.int32),
-    )
-
-
-def fit_friction(
-    data: FrictionData,
-    prior: FrictionParams,
-    *,
-    prior_log_std: float = 1.0,
-    noise: float = 0.02,
-    length_scale: float | None = None,
-    adam_steps: int = 100,
-    adam_lr: float = 0.05,
-    max_iters: int = 50,
-    xtol: float = 1e-5,
-    identified_rel_std: float = 0.2,
-    face_tol: float | None = 2e-3,
-    face_len: float = 3e-3,
-) -> FitResult:
-    """Fit ``V = (F_max/M_max, mu)`` to logged trajectories by one-step prediction.
-
-    Objective (a negative log-posterior in ``theta = [log ratio, log mu]``, so both stay positive)::
-
-        0.5 * sum_valid |r_bt / noise|^2 + 0.5 * |(theta - log prior) / prior_log_std|^2,
-        r_bt = log(step(g_bt, o_bt, c_bt, g_b,t+1).o_next^-1 o_b,t+1)  with [vx, vy] / length_scale.
-
-    Dividing translation by ``length_scale`` (default ``l_obj / 2`` from the hull, as in the paper's
-    normalised error ``e_rot + e_trn / (l_obj / 2)``) makes a rotation error of one radian and a
-    displacement of half the object weigh the same. ``adam_steps`` of optax Adam (robust from a far
-    prior; the residuals are only piecewise smooth in ``theta`` where modes switch) are followed by
-    Levenberg-Marquardt (the 2x2 Gauss-Newton system with forward-mode Jacobians) to convergence, then
-    four probes of the objective for the std (see ``FitResult.std``); all in one jitted ``while_loop``.
-    This function validates its arguments on the host and is not itself jittable; vmap over logs by
-    stacking them into ``data``.
-
-    ``identified`` uses ``std / value < identified_rel_std`` (default 0.2: the data pin the value to 20 %
-    at one std); with the default weak prior a parameter the data do not inform reports about 100 %.
-
-    Args:
-        data: the logs (``FrictionData.from_arrays``).
-        prior: prior parameters (also the start point).
-        prior_log_std: prior std of each log-parameter (1.0: weak, a factor e).
-        noise: std of one scaled residual component (radians, or length_scale units), e.g. 0.02 for about
-            1 deg / 0.4 mm on a 4 cm object; it weighs the data against the prior and scales ``std``.
-        length_scale: metres per radian in the residual (default ``l_obj / 2``).
-        adam_steps, adam_lr: the Adam warm-up (log units).
-        max_iters, xtol: Levenberg-Marquardt limit and step tolerance (log units).
-        identified_rel_std: a parameter is ``identified`` when ``std / value`` is below this.
-        face_tol, face_len: leave out steps where the logged object lies on a face at either end (a hull
-            vertex at least ``face_len`` (m) from the lowest one within ``face_tol`` (m) of its height);
-            ``None`` counts every valid step. There the point contact holds only through the geometric
-            projection of ``StepResult.switched``, not through friction, and pose noise of 1 mm / 1 deg
-            biased the fitted ratio by 9-31 % on the built-in objects when such steps counted.
-
-    Raises:
-        ValueError: a non-positive or non-finite prior, or no step left to count.
-
-    Returns:
-        ``FitResult``.
-    """
-    for name in ("ratio", "mu"):
-        value = np.asarray(getattr(prior, name))
-        if not (np.all(np.isfinite(value)) and np.all(value > 0)):
-            raise ValueError(f"fit_friction: prior.{name} must be positive and finite, got {value}")
-    if length_scale is None:
-        hull = data.hull
-        length_scale = 0.5 * jnp.max(jnp.linalg.norm(hull[:, None] - hull[None], axis=-1))
-    counted = data.valid[:, :-1] & data.valid[:, 1:]
-    if face_tol is not None:
-        face = _on_face(data.object, data.hull, data.floor, face_tol, face_len)
-        counted = counted & ~face[:, :-1] & ~face[:, 1:]
-    if not bool(jnp.any(counted)):
-        raise ValueError(
-            "fit_friction: no valid step off a face is left to fit; check data.valid or pass face_tol=None"
-        )
-    dtype = data.object.dtype
-    return _fit(
-        prior.to_log().astype(dtype),
-        data,
-        counted,
-        jnp.asarray(noise, dtype),
-        jnp.asarray(prior_log_std, dtype),
-        jnp.asarray(length_scale, dtype),
-        jnp.asarray(adam_lr, dtype),
-        jnp.asarray(xtol, dtype),
-        jnp.asarray(identified_rel_std, dtype),
-        adam_steps=adam_steps,
-        max_iters=max_iters,
-    )
-
-
-def synthetic_data(
-    seed: int | np.random.Generator,
-    params: FrictionParams,
-    hull,
-    n_logs: int,
-    n_steps: int,
-    floor: Floor | None = None,
-    *,
-    grasp_depth: tuple[float, float] = (0.01, 0.04),
-    step_length: float = 1e-3,
-    step_angle: float = float(np.deg2rad(1.0)),
-    lift: float = 0.25,
-    noise_trn: float = 0.0,
-    noise_rot: float = 0.0,
-) -> tuple[FrictionData, Rollout]:
-    """Logs made by the model itself: for tests, benchmarks, and for checking that a planned motion
-    identifies the parameters before recording it. Inputs are drawn on the host (NumPy); the rollouts
-    run as one vmapped ``rollout``.
-
-    Each log starts with a random grasp: the gripper tilted by up to 0.3 rad from the floor, the object
-    at a uniform orientation in the grasp with its lowest point on the floor, and the pad centre a random
-    point inside the silhouette about ``grasp_depth`` above the floor (the best of 32 draws). The gripper
-    then moves by i.i.d. steps in the floor frame: tangential ``U(-1, 1) * step_length``, normal
-    ``U(-1, lift) * step_length`` (mostly pressing), rotation ``U(-1, 1) * step_angle``.
-
-    Args:
-        seed: NumPy seed or generator.
-        params: the true parameters.
-        hull: ``(K, 2)`` object hull in the object frame.
-        n_logs, n_steps: ``B`` logs of ``T`` poses each.
-        floor: the floor line (default ``Floor()``).
-        grasp_depth: range of the pad centre's height above the floor at the start (m).
-        step_length, step_angle: gripper step scale (m, rad).
-        lift: largest upward normal step, as a fraction of ``step_length``.
-        noise_trn, noise_rot: std of the Gaussian noise put on the logged object poses (m on x, y; rad on
-            theta) and on the logged contacts (m, along the floor).
-
-    Returns:
-        ``(data, truth)``: the (noisy) ``FrictionData`` and the noise-free ``Rollout`` with ``(B, T, ...)``
-        leaves.
-    """
-    rng = np.random.default_rng(seed)
-    floor = Floor() if floor is None else floor
-    hull_np = np.asarray(hull, dtype=np.float64)
-    angle, height = float(floor.normal_angle), float(floor.height)
-    n, t = np.array([np.cos(angle), np.sin(angle)]), np.array([np.sin(angle), -np.cos(angle)])
-    n_draws = 32
-
-    theta_g = angle - np.pi / 2 + rng.uniform(-0.3, 0.3, n_logs)
-    theta_o = theta_g[:, None] + rng.uniform(-np.pi, np.pi, (n_logs, n_draws))
-    turned = np.stack([np.zeros_like(theta_o), np.zeros_like(theta_o), theta_o], axis=-1)
-    rotated = np.asarray(transform_points(turned[..., None, :], hull_np), dtype=np.float64)  # (B, draws, K, 2)
-    lowest = np.take_along_axis(rotated, np.argmin(rotated @ n, axis=-1)[..., None, None], axis=2)[:, :, 0]
-    offset = height * n - lowest  # puts the lowest point on the floor
-    weights = rng.dirichlet(np.ones(len(hull_np)), (n_logs, n_draws))
-    pad = np.einsum("bdk,bdkx->bdx", weights, rotated) + offset
-    depth = pad @ n - height
-    best = np.argmin(np.abs(depth - rng.uniform(*grasp_depth, (n_logs, 1))), axis=1)
-    pick = np.arange(n_logs), best
-    o0 = np.concatenate([offset[pick], theta_o[pick][:, None]], axis=-1)
-    c0 = lowest[pick] + offset[pick]
-
-    inc = (
-        np.stack([rng.uniform(-1, 1, (n_logs, n_steps - 1)), rng.uniform(-1, lift, (n_logs, n_steps - 1))], axis=-1)
-        * step_length
-    )
-    xy = pad[pick][:, None] + np.concatenate(
-        [np.zeros((n_logs, 1, 2)), np.cumsum(inc[..., :1] * t + inc[..., 1:] * n, axis=1)], axis=1
-    )
-    turn = np.cumsum(rng.uniform(-1, 1, (n_logs, n_steps - 1)) * step_angle, axis=1)
-    theta = theta_g[:, None] + np.concatenate([np.zeros((n_logs, 1)), turn], axis=1)
-    gripper = np.concatenate([xy, theta[..., None]], axis=-1)
-    truth = _rollout_batch(jnp.asarray(gripper), jnp.asarray(o0), jnp.asarray(c0), params, jnp.asarray(hull_np), floor)
-
-    obj = np.asarray(truth.object) + np.array([noise_trn, noise_trn, noise_rot]) * rng.standard_normal(
-        (n_logs, n_steps, 3)
-    )
-    con = np.asarray(truth.contact) + noise_trn * rng.standard_normal((n_logs, n_steps, 1)) * t
-    return FrictionData.from_arrays(gripper, obj, con, hull_np, floor), truth
-
-
-_rollout_batch = jax.jit(jax.vmap(rollout, in_axes=(0, 0, 0, None, None, None)))
-"""``rollout`` vmapped over (gripper trajectory, o0, c0)."""
