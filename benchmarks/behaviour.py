@@ -24,13 +24,12 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 import estimator as bench_estimator  # noqa: E402
 from common import RESULTS_DIR  # noqa: E402
 
-from texterity_jax.apps.pipeline import prepare  # noqa: E402
-from texterity_jax.apps.validate import closed_loop_report, estimation_report, simulate_mjx  # noqa: E402
-from texterity_jax.control.goals import GOALS, PRIOR, run_goals  # noqa: E402
+from texterity_jax.control.goals import GOALS, PLANT_NOMINAL, run_goals  # noqa: E402
+from texterity_jax.control.loop import update  # noqa: E402
 from texterity_jax.geometry import Floor  # noqa: E402
 from texterity_jax.objects import ObjectModel  # noqa: E402
+from texterity_jax.perception.prepare import prepare  # noqa: E402
 from texterity_jax.sensing.sensor import SensorModel  # noqa: E402
-from texterity_jax.sim.scene import build_scene  # noqa: E402
 
 PATH = RESULTS_DIR / "behaviour.npz"
 
@@ -41,18 +40,18 @@ def _flat(prefix: str, tree) -> dict[str, np.ndarray]:
 
 
 def estimator_logs() -> dict[str, np.ndarray]:
-    """Online updates with plans on the estimator benchmark's logs."""
+    """Online updates with plans on the estimator benchmark's logs (front-end and estimator, no masks)."""
     logs = bench_estimator.make_logs(3, 40)
     model = bench_estimator.lattice_model()
-    ctrl = bench_estimator.controller(model)
-    step = jax.jit(type(ctrl).step)
+    frontend, ctrl = bench_estimator.frontend(model), bench_estimator.controller()
+    step = jax.jit(update)
     out = {}
     for b in range(3):
         goal = bench_estimator.goal_for(logs, b)
         evidence = bench_estimator.evidence_for(model, logs["X_noisy"][b])
-        s, rows = ctrl.empty_state(), []
+        fs, s, rows = frontend.empty_state(), ctrl.empty_state(), []
         for t in range(logs["g"].shape[1]):
-            s, est = step(ctrl, s, logs["g"][b, t], evidence[t], goal)
+            fs, s, _, est = step(frontend, ctrl, fs, s, logs["g"][b, t], evidence[t], goal)
             rows.append((est.relative, est.object, est.contact, est.plan, est.params.ratio, est.params.mu))
         names = ("relative", "object", "contact", "plan", "ratio", "mu")
         for name, arr in zip(names, zip(*rows, strict=True), strict=True):
@@ -69,7 +68,7 @@ def friction_closed_loop() -> dict[str, np.ndarray]:
         k_prep, k_run = jax.random.split(key)
         prep = prepare(obj, sensor, floor, key=k_prep)
         configs = [gc for gc in GOALS if gc.object == name]
-        run = run_goals(prep, PRIOR, configs, 1, 30, k_run)
+        run = run_goals(prep, PLANT_NOMINAL, configs, 1, 30, k_run)
         ep = run.episodes
         for field in ("gripper", "object", "contact", "estimate", "discrete", "single_shot", "params"):
             out[f"closed_loop/{name}/{field}"] = np.asarray(getattr(ep, field))
@@ -78,6 +77,9 @@ def friction_closed_loop() -> dict[str, np.ndarray]:
 
 def mjx_tables() -> dict[str, np.ndarray]:
     """MJX Table I estimates and Table II closed-loop episodes of the aux connector."""
+    from texterity_jax.apps.validate import closed_loop_report, estimation_report, simulate_mjx
+    from texterity_jax.sim.scene import build_scene
+
     obj, sensor = ObjectModel.builtin("aux"), SensorModel.create()
     key = jax.random.PRNGKey(5)
     k_prep, k_sim, k_loop = jax.random.split(key, 3)

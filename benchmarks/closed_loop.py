@@ -22,11 +22,11 @@ import numpy as np
 from tqdm import tqdm
 
 from benchmarks.common import write_result
-from texterity_jax.apps.pipeline import prepare
-from texterity_jax.control.goals import GOALS, PRIOR, GoalConfig, run_goals
+from texterity_jax.control.goals import GOALS, PLANT_NOMINAL, GoalConfig, run_goals
 from texterity_jax.control.loop import episode_summary
 from texterity_jax.geometry import Floor
 from texterity_jax.objects import BUILTIN_OBJECTS, ObjectModel
+from texterity_jax.perception.prepare import prepare
 from texterity_jax.sensing.sensor import SensorModel
 
 PAPER = {"continuous": 0.10, "discrete": 0.20, "single_shot": 1.52}
@@ -41,7 +41,7 @@ def evaluate_object(
     k_prep, k_run = jax.random.split(key)
     prep = prepare(obj, sensor, floor, key=k_prep)
     prepare_s = time.perf_counter() - t0
-    run = run_goals(prep, PRIOR, [gc for _, gc in configs], seeds, steps, k_run, timed=True)
+    run = run_goals(prep, PLANT_NOMINAL, [gc for _, gc in configs], seeds, steps, k_run, timed=True)
     index = {gc: i for i, gc in configs}
     rows = []
     for b, (gc, seed) in enumerate(run.cases):
@@ -125,7 +125,7 @@ def main() -> None:
         {
             "seeds": seeds,
             "steps": steps,
-            "prior": {"ratio": float(PRIOR.ratio), "mu": float(PRIOR.mu)},
+            "prior": {"ratio": float(PLANT_NOMINAL.ratio), "mu": float(PLANT_NOMINAL.mu)},
             "plant_spread": 0.3,
             "overall": _overall(rows),
             "timings": timings,

@@ -65,6 +65,7 @@ from texterity_jax.estimation.estimator import EstimatorConfig, EstimatorControl
 from texterity_jax.estimation.factors import ESTIMATION_FACTORS, measured_step  # noqa: E402
 from texterity_jax.estimation.solver import DensePrior, Problem, solve  # noqa: E402
 from texterity_jax.geometry import Floor, compose, lowest_point, relative  # noqa: E402
+from texterity_jax.perception.frontend import TactileFrontend  # noqa: E402
 
 HULL = np.array([[-0.025, -0.005], [0.0, -0.008], [0.025, -0.004], [0.027, 0.005], [0.0, 0.008], [-0.024, 0.006]])
 """The object: a convex hexagon, 5.2 x 1.6 cm, in the object frame (m) (``tests/test_friction.py``'s)."""
@@ -110,8 +111,13 @@ def evidence_for(model: DiscreteModel, X_noisy: np.ndarray) -> np.ndarray:
     return ll.reshape(*np.shape(X_noisy)[:-1], len(cells)).astype(np.float32)
 
 
-def controller(model: DiscreteModel, past: int = PAST, future: int = FUTURE) -> EstimatorController:
-    return EstimatorController.create(model, HULL, Floor(), PRIOR, EstimatorConfig(past=past, future=future))
+def controller(past: int = PAST, future: int = FUTURE) -> EstimatorController:
+    return EstimatorController.create(HULL, Floor(), PRIOR, EstimatorConfig(past=past, future=future))
+
+
+def frontend(model: DiscreteModel) -> TactileFrontend:
+    """The tactile front-end of the lattice model: synthetic evidence, no masks (no registration)."""
+    return TactileFrontend.create(model)
 
 
 def goal_for(logs: dict, b: int = 0) -> Goal:

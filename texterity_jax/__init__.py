@@ -31,7 +31,8 @@ Subpackages, in the order data flows (import modules directly; this package impo
 A minimal offline estimate from log files (see ``examples/`` for more):
 
     from texterity_jax.logs import load
-    from texterity_jax.apps.pipeline import estimate_discrete, prepare
+    from texterity_jax.apps.pipeline import estimate_discrete
+    from texterity_jax.perception.prepare import prepare
 
     logs = [load(p) for p in sorted(log_dir.glob("*.npz"))]
     prep = prepare(logs[0].object_model(log_dir), logs[0].sensor_model(), logs[0].floor_model())

@@ -2,7 +2,8 @@
 
 The goal comes from ``goals.GOALS`` (by index, or the first configuration of a category, preferring one
 made for the object); its start grasp and objective are applied to the given object. The plant's friction
-parameters are drawn off the estimator's prior (``goals.PRIOR``) by up to ``spread``.
+parameters are drawn around ``goals.PLANT_NOMINAL`` by up to ``spread``; the estimator starts from the
+library's friction prior (``friction.PRIOR``) unless ``prior`` is given.
 """
 
 from __future__ import annotations
@@ -13,21 +14,29 @@ from pathlib import Path
 import jax
 import numpy as np
 
-from texterity_jax.apps.pipeline import prepare
 from texterity_jax.apps.plots import animate_silhouettes, plot_error_series, plot_silhouettes
-from texterity_jax.control.goals import PRIOR, run_goals, select
+from texterity_jax.control.goals import run_goals, select
 from texterity_jax.control.loop import episode_summary
+from texterity_jax.friction.model import PRIOR, FrictionParams
 from texterity_jax.geometry import Floor, compose, relative
 from texterity_jax.metrics import nearest_twin, normalized_error
 from texterity_jax.objects import ObjectModel
 from texterity_jax.outputs import write_json
+from texterity_jax.perception.prepare import prepare
 from texterity_jax.sensing.sensor import SensorModel, render_mask
 
 __all__ = ["run_control"]
 
 
 def run_control(
-    obj: ObjectModel, goal: str, out: Path, steps: int = 80, seed: int = 0, spread: float = 0.3, gif: bool = False
+    obj: ObjectModel,
+    goal: str,
+    out: Path,
+    steps: int = 80,
+    seed: int = 0,
+    spread: float = 0.3,
+    gif: bool = False,
+    prior: FrictionParams = PRIOR,
 ) -> dict:
     """Run one episode of goal ``goal`` (category name or index) on ``obj``; write ``silhouettes.png``
     (gripper pad, true and estimated object, goal, in W), ``errors.png`` (normalized error per step of the
@@ -48,7 +57,7 @@ def run_control(
     t0 = time.perf_counter()
     prep = prepare(obj, sensor, floor, key=jax.random.fold_in(key, 0))
     prepare_s = time.perf_counter() - t0
-    run = run_goals(prep, PRIOR, [gc], 1, steps, jax.random.fold_in(key, 1), spread=spread)
+    run = run_goals(prep, prior, [gc], 1, steps, jax.random.fold_in(key, 1), spread=spread)
     ep = jax.tree.map(lambda a: a[0], run.episodes)
     target = run.goals[0]
     summary = {
@@ -56,7 +65,7 @@ def run_control(
         "goal": gc.name,
         "category": gc.category.value,
         "plant": {"ratio": float(run.plants.ratio[0]), "mu": float(run.plants.mu[0])},
-        "prior": {"ratio": float(PRIOR.ratio), "mu": float(PRIOR.mu)},
+        "prior": {"ratio": float(prior.ratio), "mu": float(prior.mu)},
         **episode_summary(ep, target, obj, floor),
         "final_params": {"ratio": float(ep.params[-1, 0]), "mu": float(ep.params[-1, 1])},
         "timings": {"prepare_s": prepare_s, "episode_s": run.run_s},

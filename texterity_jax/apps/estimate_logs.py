@@ -8,11 +8,12 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
-from texterity_jax.apps.pipeline import estimate_continuous, estimate_discrete, log_masks, prepare
+from texterity_jax.apps.pipeline import estimate_continuous, estimate_discrete, log_masks
 from texterity_jax.geometry import relative
 from texterity_jax.logs import load
 from texterity_jax.metrics import error_summary
 from texterity_jax.outputs import write_json
+from texterity_jax.perception.prepare import prepare
 
 __all__ = ["STAGES", "estimate_files"]
 

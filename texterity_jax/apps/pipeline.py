@@ -1,13 +1,12 @@
-"""Offline estimation on logs: masks -> single shot -> discrete MAP -> continuous (``estimator``).
+"""Offline estimation on logs: masks -> evidence -> discrete MAP -> continuous smoothing, batched over logs.
 
-``prepare`` builds, once per (object, sensor, floor), everything the stages share: the PoseGrid, the
-single-shot model with its temperature calibrated on simulated frames, and the discrete model. The
-stages then run batched over logs (padded to a common length).
+``perception.prepare`` builds, once per (object, sensor, floor), what the stages share; its tactile
+front-end (``Prepared.frontend``) turns masks into evidence and tactile measurements. The stages run
+batched over logs (padded to a common length, split over devices).
 """
 
 from __future__ import annotations
 
-import functools
 import time
 from typing import Literal, NamedTuple
 
@@ -15,29 +14,21 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from texterity_jax.discrete import DiscreteConfig, DiscreteModel, decode_batch
+from texterity_jax.discrete import DiscreteModel, decode_batch
 from texterity_jax.estimation.estimator import OFFLINE_LM, EstimatorConfig, EstimatorController, Goal
 from texterity_jax.estimation.solver import Status
 from texterity_jax.friction.model import PRIOR, FrictionParams
-from texterity_jax.geometry import Floor, wrap_angle
+from texterity_jax.geometry import wrap_angle
 from texterity_jax.logs import Log
 from texterity_jax.objects import ObjectModel
-from texterity_jax.perception import mode_check
-from texterity_jax.perception.grid import PoseGrid
-from texterity_jax.perception.registration import Imprint, register
-from texterity_jax.perception.single_shot import (
-    SingleShotModel,
-    calibrate_temperature,
-    log_likelihood,
-    simulate_observations,
-)
+from texterity_jax.perception.frontend import FrontendConfig, TactileFrontend
+from texterity_jax.perception.prepare import Prepared
+from texterity_jax.perception.registration import register
+from texterity_jax.perception.single_shot import log_likelihood
 from texterity_jax.sensing.reconstruct import reconstruct_mask
-from texterity_jax.sensing.sensor import SensorModel
 from texterity_jax.sharding import Devices, replicate, shard_batch, unpad
 
 __all__ = [
-    "Prepared",
-    "prepare",
     "log_masks",
     "DiscreteEstimate",
     "checked_evidence",
@@ -49,44 +40,6 @@ __all__ = [
 
 _EXCLUDED = -1e6
 """Log-likelihood of an excluded cell: finite (the decode's normalisations stay finite), far below any frame's."""
-
-
-class Prepared(NamedTuple):
-    """What the estimation stages share for one object, sensor and floor."""
-
-    obj: ObjectModel
-    sensor: SensorModel
-    floor: Floor
-    grid: PoseGrid
-    single_shot: SingleShotModel
-    discrete: DiscreteModel
-    calibration: dict
-
-
-def prepare(
-    obj: ObjectModel,
-    sensor: SensorModel,
-    floor: Floor,
-    *,
-    key: jax.Array | None = None,
-    trans_res: float = 5e-3,
-    rot_res: float = np.deg2rad(10.0),
-    calibration_frames: int = 200,
-    config: DiscreteConfig | None = None,
-    subcells: Literal["mixture", "occupancy"] = "mixture",
-) -> Prepared:
-    """Build the grid, the calibrated single-shot model and the discrete model (host-side, seconds).
-
-    ``subcells`` picks the single-shot model (``single_shot`` module docstring): the sub-cell mixture
-    (default, more accurate) or the 9x cheaper occupancy template (for tight online budgets on a CPU).
-    """
-    key = jax.random.PRNGKey(0) if key is None else key
-    grid = PoseGrid.build(obj, sensor, trans_res=trans_res, rot_res=rot_res)
-    single_shot = SingleShotModel.build(grid, obj, sensor, subcells=subcells)
-    _, cells, masks = simulate_observations(grid, obj, sensor, key, calibration_frames)
-    single_shot, report = calibrate_temperature(single_shot, masks, cells)
-    discrete = DiscreteModel.from_grid(grid, obj, floor, config)
-    return Prepared(obj, sensor, floor, grid, single_shot, discrete, report)
 
 
 def log_masks(log: Log) -> np.ndarray:
@@ -107,41 +60,22 @@ def pad_logs(arrays: list[np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
 
 
 def checked_evidence(
-    prep: Prepared,
-    logs: list[Log],
-    masks: list[np.ndarray],
-    evidence: list[np.ndarray],
-    modes: int = mode_check.MODES,
-    bonus: float = mode_check.BONUS,
-    max_rms: float = mode_check.MAX_RMS,
+    frontend: TactileFrontend, logs: list[Log], masks: list[np.ndarray], evidence: list[np.ndarray]
 ) -> list[np.ndarray]:
-    """Each log's ``(T, S)`` single-shot evidence with its strongest hypotheses checked by registration
-    to the ``(T, rows, cols)`` masks (``tactile.mode_check``; ``modes=0``: unchanged), frame by frame."""
-    if modes == 0:
+    """Each log's ``(T, S)`` evidence as the front-end's discrete stage takes it (``TactileFrontend.check``:
+    the strongest hypotheses checked by registration to the ``(T, rows, cols)`` masks), frame by frame."""
+    if frontend.config.check_modes == 0 or frontend.imprint is None:
         return evidence
-    imprint = Imprint.create(prep.obj, prep.sensor)
     return [
-        np.asarray(
-            _check_frames(
-                prep.discrete,
-                imprint,
-                jnp.asarray(e),
-                jnp.asarray(m),
-                jnp.asarray(log.gripper_poses, jnp.float32),
-                modes,
-                bonus,
-                max_rms,
-            )
-        )
+        np.asarray(_check_frames(frontend, jnp.asarray(e), jnp.asarray(m), jnp.asarray(log.gripper_poses, jnp.float32)))
         for log, m, e in zip(logs, masks, evidence, strict=True)
     ]
 
 
-@functools.partial(jax.jit, static_argnames=("modes",))
-def _check_frames(discrete, imprint, evidence, masks, gripper_poses, modes, bonus, max_rms):
-    """:func:`mode_check.check_modes` over a log's ``(T, ...)`` frames (one compilation per shape)."""
-    one = lambda e, m, g: mode_check.check_modes(discrete, imprint, e, m, g, modes, bonus, max_rms).evidence  # noqa: E731
-    return jax.vmap(one)(evidence, masks, gripper_poses)
+@jax.jit
+def _check_frames(frontend: TactileFrontend, evidence, masks, gripper_poses):
+    """:meth:`TactileFrontend.check` over a log's ``(T, ...)`` frames (one compilation per shape)."""
+    return jax.vmap(frontend.check)(evidence, masks, gripper_poses)
 
 
 class DiscreteEstimate(NamedTuple):
@@ -166,7 +100,7 @@ def estimate_discrete(
     backend: Literal["native", "pgmax"] = "native",
     masks=None,
     devices: Devices = None,
-    check_modes: int = mode_check.MODES,
+    frontend: FrontendConfig | None = None,
 ) -> list[DiscreteEstimate]:
     """Single-shot and discrete MAP estimates of several logs at once.
 
@@ -178,9 +112,9 @@ def estimate_discrete(
         masks: optional precomputed ``log_masks`` per log.
         devices: the native decode's batch of logs is split over these (``sharding.Devices``; default every
             local device), padded to a multiple of their number.
-        check_modes: the decode takes the evidence with this many hypotheses per frame checked by
-            registration (:func:`checked_evidence`); 0: the single-shot evidence as it is. The single-shot
-            estimate is always the raw evidence's best cell.
+        frontend: the tactile front-end's settings (default ``FrontendConfig()``): the decode takes the
+            evidence as the front-end checks it (:func:`checked_evidence`). The single-shot estimate is
+            always the raw evidence's best cell.
     """
     if backend not in ("native", "pgmax"):
         raise ValueError(f"backend: expected 'native' or 'pgmax', got {backend!r}")
@@ -190,7 +124,7 @@ def estimate_discrete(
     raw = [np.asarray(log_likelihood(prep.single_shot, jnp.asarray(m))) for m in masks]
     poses = np.asarray(prep.grid.poses)
     t0 = time.perf_counter()
-    evidence = checked_evidence(prep, logs, masks, raw, check_modes)
+    evidence = checked_evidence(prep.frontend(frontend), logs, masks, raw)
     if backend == "native":
         ev, valid = pad_logs(evidence)
         gp, _ = pad_logs([np.asarray(log.gripper_poses, np.float32) for log in logs])
@@ -246,9 +180,10 @@ def estimate_continuous(
     logs: list[Log],
     prior: FrictionParams | None = None,
     masks=None,
-    config=None,
+    config: EstimatorConfig | None = None,
     devices: Devices = None,
     smoothed: bool = True,
+    frontend: FrontendConfig | None = None,
     half_turn_check: bool = True,
 ) -> list[ContinuousEstimate]:
     """The full pipeline's last stage on several logs at once: the estimator-controller run over each log
@@ -264,53 +199,47 @@ def estimate_continuous(
             ``estimator.OFFLINE_LM``).
         devices: the batch of logs is split over these (``sharding.Devices``; default every local device),
             padded to a multiple of their number.
-        smoothed: the tactile factors take the whole log's Viterbi path (``discrete.decode_batch``, on the
-            evidence checked by registration as ``config.check_modes`` says: :func:`checked_evidence`), as
-            an offline smoother may; ``False``: the discrete filter's MAP of each step, as online.
+        smoothed: the tactile factors take the whole log's Viterbi path (``discrete.decode_batch`` on the
+            front-end's evidence, :func:`checked_evidence`), as an offline smoother may; ``False``: the
+            discrete filter's MAP of each step, as online.
+        frontend: the tactile front-end's settings (default ``FrontendConfig()``).
         half_turn_check: with ``smoothed``, for an object without a half-turn symmetry: also decode the best
             path whose every step lies over a quarter turn from the MAP path's (:func:`_other_half_turn`), run
             the estimator on it too, and keep, per log, the run that explains the log better
             (:func:`_half_turn_wins`). The sensed part of a grasp often looks the same turned by half a turn,
             and the twin's other end reaches the floor as well; the friction model's fit tells them apart.
-            At a step where the mask registers within ``registration_max_rms`` from both paths' cells
-            (:func:`_both_register`), the two cells' single-shot evidence is left out of the comparison:
-            there its difference is the grid's offset from the pose, not what the mask shows
-            (``tactile.mode_check``), and every frame of a steady grasp repeats it.
+            At a step where the mask registers from both paths' cells (:func:`_both_register`), the two
+            cells' single-shot evidence is left out of the comparison: there its difference is the grid's
+            offset from the pose, not what the mask shows, and every frame of a steady grasp repeats it.
     """
     if not logs:
         raise ValueError("estimate_continuous: no logs given")
     masks = [log_masks(log) for log in logs] if masks is None else masks
     evidence = [np.asarray(log_likelihood(prep.single_shot, jnp.asarray(m))) for m in masks]
+    fe = prep.frontend(frontend)
     ctrl = EstimatorController.create(
-        prep.discrete,
         prep.obj.hull,
         prep.floor,
         PRIOR if prior is None else prior,
         EstimatorConfig(lm=OFFLINE_LM) if config is None else config,
         symmetries=prep.obj.symmetries,
-        imprint=Imprint.create(prep.obj, prep.sensor),
     )
     t0 = time.perf_counter()
     if smoothed:  # the steps take the decode's path, so the decode's evidence is checked here, once
-        cfg = ctrl.config
-        evidence = checked_evidence(
-            prep, logs, masks, evidence, cfg.check_modes, cfg.check_bonus, cfg.registration_max_rms
-        )
+        evidence = checked_evidence(fe, logs, masks, evidence)
     ev, valid = pad_logs(evidence)
     gp, _ = pad_logs([np.asarray(log.gripper_poses, np.float32) for log in logs])
     mk, _ = pad_logs([np.asarray(m, bool) for m in masks])
     (gp, ev, mk, valid), n_logs = shard_batch((gp, ev, mk, valid), devices)
-    ctrl, goal = replicate((ctrl, Goal.create()), devices)
-    path = decode_batch(ctrl.discrete, ev, gp, valid) if smoothed else None
-    out = _run_estimator(ctrl, goal, gp, ev, mk, valid, path)
+    fe, ctrl, goal = replicate((fe, ctrl, Goal.create()), devices)
+    path = decode_batch(fe.discrete, ev, gp, valid) if smoothed else None
+    out = _run_estimator(fe, ctrl, goal, gp, ev, mk, valid, path)
     flipped = np.zeros(len(logs), bool)
     if smoothed and half_turn_check and not _has_half_turn(prep.obj):
-        ev_other = _other_half_turn(ctrl.discrete, ev, path.path)
-        other = decode_batch(ctrl.discrete, ev_other, gp, valid)
-        out_other = _run_estimator(ctrl, goal, gp, ev, mk, valid, other)
-        tie = valid & _both_register(
-            ctrl.discrete, ctrl.imprint, mk, path.path, other.path, ctrl.config.registration_max_rms
-        )
+        ev_other = _other_half_turn(fe.discrete, ev, path.path)
+        other = decode_batch(fe.discrete, ev_other, gp, valid)
+        out_other = _run_estimator(fe, ctrl, goal, gp, ev, mk, valid, other)
+        tie = valid & _both_register(fe, mk, path.path, other.path)
         score = path.score - _evidence_along(ev, path.path, tie)
         score_other = other.score - _evidence_along(ev_other, other.path, tie)
         cost, cost_other = out[-1].final_cost, out_other[-1].final_cost
@@ -353,12 +282,13 @@ def _other_half_turn(discrete: DiscreteModel, evidence: jax.Array, cells: jax.Ar
 
 
 @jax.jit
-def _both_register(discrete: DiscreteModel, imprint: Imprint, masks, cells, cells_other, max_rms) -> jax.Array:
+def _both_register(frontend: TactileFrontend, masks, cells, cells_other) -> jax.Array:
     """``(B, T)`` bool: the ``(B, T, rows, cols)`` masks fit when registered from the poses of both ``(B, T)``
-    cell paths (``Registration.fits`` within ``max_rms`` (m), as ``tactile.mode_check`` judges a fit)."""
+    cell paths (``Registration.fits`` within the front-end's ``registration_max_rms``)."""
+    poses, max_rms = frontend.discrete.poses, frontend.config.registration_max_rms
 
     def fits(mask, cell):
-        return register(imprint, mask, discrete.poses[cell]).fits(max_rms)
+        return register(frontend.imprint, mask, poses[cell]).fits(max_rms)
 
     both = jax.vmap(jax.vmap(lambda m, a, b: fits(m, a) & fits(m, b)))
     return both(masks, cells, cells_other)
@@ -381,22 +311,28 @@ def _half_turn_wins(score, cost, score_other, cost_other, valid, past: int) -> j
 
 
 @jax.jit
-def _run_estimator(ctrl, goal, gripper_poses, evidence, masks, valid, path=None):
+def _run_estimator(frontend, ctrl, goal, gripper_poses, evidence, masks, valid, path=None):
     """``(B, T, 3)``, ``(B, T, S)``, ``(B, T, rows, cols)``, ``(B, T)`` and optionally the Viterbi paths
     (``DecodeResult``, ``(B, T)`` cells and confidences) -> per-step estimates of every log."""
     cells = jnp.zeros(valid.shape, jnp.int32) if path is None else path.path
     confidence = jnp.ones(valid.shape) if path is None else path.confidence
 
     def one(g_log, e_log, m_log, ok_log, cell_log, conf_log):
-        def body(state, xs):
+        def body(carry, xs):
+            fstate, state = carry
             g, e, m, ok, cell, conf = xs
-            smoothed = None if path is None else (ctrl.discrete.poses[cell], conf)
-            new, est = ctrl.step(state, g, e, goal, plan=False, mask=m, discrete_estimate=smoothed)
-            state = jax.tree.map(lambda n, o: jnp.where(ok, n, o), new, state)
+            predicted = ctrl.predict(state, g)
+            if path is None:
+                new_f, meas = frontend.step(fstate, g, e, m, predicted)
+            else:
+                new_f, meas = frontend.smoothed(fstate, cell, conf, m, predicted)
+            new, est = ctrl.step(state, g, meas, goal, plan=False)
+            carry = jax.tree.map(lambda n, o: jnp.where(ok, n, o), (new_f, new), carry)
             params = jnp.stack([est.params.ratio, est.params.mu])
-            return state, (est.relative, est.object, est.contact, params, est.status)
+            return carry, (est.relative, est.object, est.contact, params, est.status)
 
-        _, out = jax.lax.scan(body, ctrl.empty_state(), (g_log, e_log, m_log, ok_log, cell_log, conf_log))
+        init = (frontend.empty_state(), ctrl.empty_state())
+        _, out = jax.lax.scan(body, init, (g_log, e_log, m_log, ok_log, cell_log, conf_log))
         return out
 
     return jax.vmap(one)(gripper_poses, evidence, masks, valid, cells, confidence)

@@ -27,8 +27,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from texterity_jax.apps.pipeline import Prepared, estimate_continuous, estimate_discrete, log_masks, prepare
-from texterity_jax.control.loop import goal_reached
+from texterity_jax.apps.pipeline import estimate_continuous, estimate_discrete, log_masks
+from texterity_jax.control.loop import Episode, goal_reached, run_episodes
 from texterity_jax.estimation.estimator import EstimatorController, Goal
 from texterity_jax.friction import PRIOR, FrictionData, FrictionParams, fit_friction
 from texterity_jax.friction.model import step as friction_step
@@ -38,20 +38,13 @@ from texterity_jax.metrics import error_summary, nearest_twin, normalized_error,
 from texterity_jax.objects import ObjectModel
 from texterity_jax.outputs import write_json
 from texterity_jax.perception.grid import PoseGrid
-from texterity_jax.perception.registration import Imprint
+from texterity_jax.perception.prepare import Prepared, prepare
 from texterity_jax.sensing.sensor import SensorModel
 from texterity_jax.sharding import Devices
-from texterity_jax.sim.episode import (
-    InsertionTask,
-    Randomization,
-    SimEpisode,
-    insertion_errors,
-    insertion_success,
-    regrasp_tasks,
-    run_episodes,
-)
+from texterity_jax.sim.plant import MjxPlant
 from texterity_jax.sim.rollout import validation_logs, validation_starts
 from texterity_jax.sim.scene import Scene, SceneParams, build_scene
+from texterity_jax.sim.tasks import InsertionTask, Randomization, insertion_errors, insertion_success, regrasp_tasks
 
 __all__ = [
     "STAGES",
@@ -136,7 +129,7 @@ def estimation_report(
     """Run single shot, discrete and continuous estimation on logs with ground truth and score them.
 
     Args:
-        prep: the shared models (``pipeline.prepare``) of the logs' object, sensor and floor.
+        prep: the shared models (``perception.prepare.prepare``) of the logs' object, sensor and floor.
         logs: logs with ``object_poses``.
         masks: optional precomputed ``pipeline.log_masks`` per log (else reconstructed from the RGB frames).
         devices: the batch of logs is split over these (``sharding.Devices``; default every local device).
@@ -189,42 +182,38 @@ def closed_loop_report(
     prior: FrictionParams = PRIOR,
     batch_size: int | None = 1,
     devices: Devices = None,
-) -> tuple[dict, SimEpisode, Goal]:
-    """Closed-loop regrasp episodes on the MJX plant (``sim.episode``), scored.
+) -> tuple[dict, Episode, Goal]:
+    """Closed-loop regrasp episodes on the MJX plant (``sim.plant.MjxPlant`` in ``control.loop``), scored.
 
-    Each episode: a regrasp goal of the paper's first category (``sim.episode.regrasp_tasks``), conditions
+    Each episode: a regrasp goal of the paper's first category (``sim.tasks.regrasp_tasks``), conditions
     drawn from ``randomization`` around ``scene.params``, the estimator-controller built on ``prep`` with
     the friction ``prior``, the nominal floor and the object's symmetries, ``steps`` control steps. Then an
-    insertion planned from the final continuous estimate (``sim.episode.insertion_errors``) at each of
+    insertion planned from the final continuous estimate (``sim.tasks.insertion_errors``) at each of
     ``task.clearances``. Episodes run ``batch_size`` at a time (rounded up to a multiple of the number of
-    ``devices``), each chunk split over ``devices`` (``sim.episode.run_episodes``).
+    ``devices``), each chunk split over ``devices`` (``control.loop.run_episodes``).
 
     Returns:
-        ``(report, episodes, goals)``: ``report`` with ``goal_success_rate`` (``closed_loop.goal_reached``:
+        ``(report, episodes, goals)``: ``report`` with ``goal_success_rate`` (``control.loop.goal_reached``:
         final relative angle within 3 deg of the goal), ``insertion_success`` ``{"1mm": rate, ...}``,
         ``insertion`` (depth and per-clearance limits, mm / deg), the closed-loop estimation errors per
         stage, per-episode ``rows`` (start, goal, final errors, conditions, flags) and timings; the
-        :class:`~texterity_jax.sim.episode.SimEpisode` batch and the :class:`Goal` batch.
+        :class:`~texterity_jax.control.loop.Episode` batch and the :class:`Goal` batch.
     """
     obj, sensor = prep.obj, prep.sensor
     k_task, k_params, k_run = jax.random.split(key, 3)
     goals, g0s, X0s = regrasp_tasks(obj, sensor, k_task, episodes, np.asarray(prep.grid.poses))
     params = randomization.sample(k_params, episodes, scene.params)
-    ctrl = EstimatorController.create(
-        prep.discrete, obj.hull, prep.floor, prior, symmetries=obj.symmetries, imprint=Imprint.create(obj, sensor)
-    )
+    ctrl = EstimatorController.create(obj.hull, prep.floor, prior, symmetries=obj.symmetries)
     t0 = time.perf_counter()
     sim = jax.block_until_ready(
         run_episodes(
-            scene,
+            MjxPlant.create(scene, obj, sensor),
+            prep.frontend(),
             ctrl,
-            prep.single_shot,
-            sensor,
-            obj,
             goals,
+            params,
             g0s,
             X0s,
-            params,
             steps,
             jax.random.split(k_run, episodes),
             batch_size=batch_size,
@@ -355,7 +344,7 @@ def _predict(g, o, c, params, hull, floor):
     return jax.vmap(jax.vmap(one))(g[:, :-1], o[:, :-1], c[:, :-1], g[:, 1:])
 
 
-def _plots(out: Path, prep: Prepared, logs: list[Log], per_log: list, report: dict, sim: SimEpisode, goals: Goal):
+def _plots(out: Path, prep: Prepared, logs: list[Log], per_log: list, report: dict, sim: Episode, goals: Goal):
     from texterity_jax.apps.plots import plot_error_series, plot_silhouettes
 
     obj, sensor, floor_y = prep.obj, prep.sensor, float(prep.floor.height)
@@ -414,7 +403,7 @@ def validate(
         key: PRNG key (default ``PRNGKey(0)``).
         sensor: the tactile sensor (default ``SensorModel.create()``).
         object_ref: the logs' object entry (default the scene's).
-        batch_size: closed-loop episodes vmapped together (``sim.episode.run_episodes``).
+        batch_size: closed-loop episodes vmapped together (``control.loop.run_episodes``).
         progress: progress bars.
         devices: the batches of episodes and logs are split over these (``sharding.Devices``; default every
             local device); the closed loop's ``batch_size`` is rounded up to a multiple of their number.

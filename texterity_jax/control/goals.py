@@ -1,7 +1,7 @@
 """The closed-loop goal set: the paper's four goal categories (TEXterity Sec. IV-A) over the built-in
 objects, 18 configurations, each a start grasp plus an objective.
 
-Every configuration starts with the object resting on the floor (``closed_loop.resting_start``) below a
+Every configuration starts with the object resting on the floor (``plants.resting_start``) below a
 gripper at angle ``gripper_angle`` in W, at relative pose ``start`` (object in the gripper frame,
 ``[x, y, theta]``, m and rad), its long axis pointing down and tilted off the vertical so that pushing
 into the floor turns it in the grasp. The objectives are relative to that start (``turn``: change of the
@@ -23,18 +23,19 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from texterity_jax.apps.pipeline import Prepared
-from texterity_jax.control.loop import Episode, PlantNoise, perturbed_params, resting_start, run_batch
+from texterity_jax.control.loop import Episode, run_episodes
+from texterity_jax.control.plants import FrictionPlant, PlantNoise, perturbed_params, resting_start
 from texterity_jax.estimation.estimator import EstimatorConfig, EstimatorController, Goal
 from texterity_jax.friction.model import FrictionParams
 from texterity_jax.geometry import Floor, compose, wrap_angle
 from texterity_jax.objects import ObjectModel
-from texterity_jax.perception.registration import Imprint
+from texterity_jax.perception.frontend import FrontendConfig
+from texterity_jax.perception.prepare import Prepared
 
-__all__ = ["Category", "GoalConfig", "GOALS", "PRIOR", "GoalRun", "goals_for", "select", "run_goals"]
+__all__ = ["Category", "GoalConfig", "GOALS", "PLANT_NOMINAL", "GoalRun", "goals_for", "select", "run_goals"]
 
-PRIOR = FrictionParams(ratio=150.0, mu=0.5)
-"""The estimator's friction prior the goal set is evaluated with (plants scatter around it)."""
+PLANT_NOMINAL = FrictionParams(ratio=150.0, mu=0.5)
+"""The friction parameters the goal set's plants scatter around (``run_goals``' ``spread``)."""
 
 
 class Category(enum.StrEnum):
@@ -173,7 +174,7 @@ class GoalRun(NamedTuple):
     plants: FrictionParams
     """``(B,)`` leaves: the plant's true parameters."""
     compile_s: float
-    """seconds to compile the batch (``nan`` unless ``timed``)."""
+    """seconds the first run took beyond the second (its compilation; ``nan`` unless ``timed``)."""
     run_s: float
     """seconds to run it (compilation included unless ``timed``)."""
 
@@ -189,42 +190,50 @@ def run_goals(
     noise: PlantNoise = PlantNoise(),  # noqa: B008 - immutable
     spread: float = 0.3,
     timed: bool = False,
+    nominal: FrictionParams = PLANT_NOMINAL,
+    frontend: FrontendConfig | None = None,
 ) -> GoalRun:
-    """Closed-loop episodes of ``configs`` x ``seeds`` on ``prep.obj`` as one vmapped batch
-    (:func:`closed_loop.run_batch`: one compilation per object, batch size and ``steps``).
+    """Closed-loop episodes of ``configs`` x ``seeds`` on ``prep.obj`` on the friction-model plant, as one
+    vmapped batch (``loop.run_episodes``: one compilation per object, batch size and ``steps``).
 
-    Episode ``(configs[i], seed)`` draws its plant parameters (:func:`closed_loop.perturbed_params`;
-    ``spread=0``: the prior itself) and its measurement noise from ``fold_in(fold_in(key, i), seed)``.
-    ``timed``: compile ahead of the run to time both (that executable is not reused by later calls).
+    Episode ``(configs[i], seed)`` draws its plant parameters around ``nominal`` (``plants.perturbed_params``;
+    ``spread=0``: ``nominal`` itself) and its measurement noise from ``fold_in(fold_in(key, i), seed)``; the
+    estimator starts from ``prior``. ``timed``: run the batch twice, so that ``compile_s`` is the first
+    run's extra time and ``run_s`` the second's.
     """
     floor = prep.floor
-    ctrl = EstimatorController.create(
-        prep.discrete, prep.obj.hull, floor, prior, config, prep.obj.symmetries, Imprint.create(prep.obj, prep.sensor)
-    )
+    ctrl = EstimatorController.create(prep.obj.hull, floor, prior, config, prep.obj.symmetries)
+    plant = FrictionPlant(prep.obj, prep.sensor, ctrl.floor, noise)  # the estimator's float32 floor
     cases = [(gc, seed) for gc in configs for seed in range(seeds)]
     keys = jnp.stack(
         [jax.random.fold_in(jax.random.fold_in(key, i), seed) for i, gc in enumerate(configs) for seed in range(seeds)]
     )
     k_plant, k_noise = jax.vmap(jax.random.split, out_axes=1)(keys)
-    plants = jax.vmap(lambda k: perturbed_params(prior, k, spread))(k_plant)
+    plants = jax.vmap(lambda k: perturbed_params(nominal, k, spread))(k_plant)
     goals = [gc.goal(prep.obj, floor) for gc, _ in cases]
-    args = (
-        ctrl,
-        prep.single_shot,
-        prep.sensor,
-        prep.obj,
-        plants,
-        jax.tree.map(lambda *a: jnp.stack(a), *goals),
-        jnp.stack([gc.gripper_start() for gc, _ in cases]),
-        jnp.asarray([gc.start for gc, _ in cases], jnp.float32),
-    )
-    compile_s = float("nan")
+
+    def run() -> Episode:
+        return jax.block_until_ready(
+            run_episodes(
+                plant,
+                prep.frontend(frontend),
+                ctrl,
+                jax.tree.map(lambda *a: jnp.stack(a), *goals),
+                plants,
+                jnp.stack([gc.gripper_start() for gc, _ in cases]),
+                jnp.asarray([gc.start for gc, _ in cases], jnp.float32),
+                steps,
+                k_noise,
+            )
+        )
+
     t0 = time.perf_counter()
+    episodes = run()
+    first_s = time.perf_counter() - t0
+    compile_s, run_s = float("nan"), first_s
     if timed:
-        compiled = run_batch.lower(*args, steps=steps, keys=k_noise, noise=noise).compile()
-        compile_s = time.perf_counter() - t0
         t0 = time.perf_counter()
-        episodes = jax.block_until_ready(compiled(*args, keys=k_noise, noise=noise))
-    else:
-        episodes = jax.block_until_ready(run_batch(*args, steps=steps, keys=k_noise, noise=noise))
-    return GoalRun(cases, episodes, goals, plants, compile_s, time.perf_counter() - t0)
+        episodes = run()
+        run_s = time.perf_counter() - t0
+        compile_s = first_s - run_s
+    return GoalRun(cases, episodes, goals, plants, compile_s, run_s)

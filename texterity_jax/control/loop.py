@@ -1,41 +1,40 @@
-"""Closed loop on the friction-model plant: the estimator-controller drives a simulated gripper.
+"""The closed loop: sense -> estimate -> command, one function for every plant.
 
-The plant is ``friction.step`` with its own (true) parameters, which differ from the estimator's prior.
-Each step the plan's first step is commanded (``next_command``: relative to the estimated gripper pose,
-clipped to a per-step motion limit; held still while the estimate is within half the success tolerances
-of the goal, ``estimate_at_goal``), the plant moves the object, the sensor renders the contact mask of
-the true relative pose (with pixel flips as noise), the single-shot model turns it into evidence, and the
-estimator absorbs the noisy gripper pose and the evidence. The whole episode is one ``lax.scan``: jit it,
-vmap it over episodes.
+Each control step the plant (``control.plants``) shows its tactile frame and the measured gripper pose; the
+tactile front-end (``perception.frontend``) turns the frame into a tactile measurement, using the
+estimator's prediction to pick a symmetric twin; the estimator-controller absorbs it and re-plans; the
+plan's first step, relative to the estimated gripper pose and clipped to per-step motion limits
+(:func:`next_command`; held while the estimate is at the goal, :func:`estimate_at_goal`) goes to the plant.
+:func:`run_episodes` runs a batch of episodes, ``vmap``-ed: as one ``lax.scan`` per episode where the
+plant allows (``Plant.scan``), else stepped from the host with two jitted calls per control step (the MJX
+plant: one scan holding physics and estimator compiles for minutes).
 """
 
 from __future__ import annotations
 
 import functools
-from typing import NamedTuple
+from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-from texterity_jax.estimation.estimator import Estimate, EstimatorController, Goal, goal_twin
+from texterity_jax.control.plants import Plant
+from texterity_jax.estimation.estimator import Estimate, EstimatorController, EstimatorState, Goal, goal_twin
 from texterity_jax.estimation.solver import SolveStatus
-from texterity_jax.friction.model import FrictionParams
-from texterity_jax.friction.model import step as plant_step
-from texterity_jax.geometry import Floor, between, compose, lowest_point, relative, to_se2, to_xyt, wrap_angle
+from texterity_jax.geometry import Floor, between, relative, to_se2, to_xyt, wrap_angle
 from texterity_jax.metrics import error_summary
 from texterity_jax.objects import ObjectModel
-from texterity_jax.perception.single_shot import SingleShotModel, log_likelihood
-from texterity_jax.sensing.sensor import SensorModel, render_mask
+from texterity_jax.perception.frontend import FrontendState, TactileFrontend, TactileMeasurement
+from texterity_jax.sharding import Devices, batch_mesh, padded_size, replicate, shard_batch
 
 __all__ = [
-    "PlantNoise",
     "Episode",
-    "resting_start",
+    "update",
+    "online_update",
+    "control_step",
+    "run_episodes",
     "next_command",
-    "run_episode",
-    "run_batch",
-    "perturbed_params",
     "TOL_TRN",
     "TOL_ROT",
     "HOLD_FRACTION",
@@ -46,26 +45,21 @@ __all__ = [
 ]
 
 
-class PlantNoise(NamedTuple):
-    """Measurement noise: gripper pose std ``(3,)`` (m, m, rad) and mask pixel flip probability."""
-
-    gripper: jax.Array = jnp.array([1e-4, 1e-4, 1e-3])
-    flip: float = 0.01
-
-
 class Episode(NamedTuple):
-    """A closed-loop episode, ``T`` steps (poses in W; relative poses in the gripper frame).
+    """Closed-loop episodes, ``(B, T, ...)`` leaves (``(T, ...)`` for one; poses in W, relative poses in
+    the gripper frame).
 
-    gripper / object / contact: true states ``(T, 3) / (T, 3) / (T, 2)``; estimate: ``(T, 3)`` continuous
-    relative-pose estimate; discrete: ``(T, 3)`` discrete-filter MAP; single_shot: ``(T, 3)`` single-shot
-    MAP; estimate_object: ``(T, 3)`` estimated object pose in W; params: ``(T, 2)`` estimated
-    ``[F_max/M_max, mu]``; status / plan_status: the estimation and planning solves' statuses (``(T,)``
-    leaves).
+    gripper / object / contact: true states at each observation, ``(T, 3) / (T, 3) / (T, 2)``; in_contact:
+    ``(T,)`` the object touches the floor; estimate: ``(T, 3)`` continuous relative-pose estimate;
+    discrete: ``(T, 3)`` discrete MAP; single_shot: ``(T, 3)`` single-shot MAP cell; estimate_object:
+    ``(T, 3)`` estimated object pose in W; params: ``(T, 2)`` estimated ``[F_max/M_max, mu]``; status /
+    plan_status: the estimation and planning solves' statuses (``(T,)`` leaves).
     """
 
     gripper: jax.Array
     object: jax.Array
     contact: jax.Array
+    in_contact: jax.Array
     estimate: jax.Array
     discrete: jax.Array
     single_shot: jax.Array
@@ -75,16 +69,74 @@ class Episode(NamedTuple):
     plan_status: SolveStatus
 
 
-def resting_start(obj: ObjectModel, floor: Floor, gripper_pose: jax.Array, X: jax.Array):
-    """Shift the gripper along the floor normal so the object at relative pose ``X`` rests on the floor.
+def update(
+    frontend: TactileFrontend,
+    ctrl: EstimatorController,
+    fstate: FrontendState,
+    state: EstimatorState,
+    gripper_pose: jax.Array,
+    evidence: jax.Array,
+    goal: Goal,
+    mask: jax.Array | None = None,
+    plan: bool = True,
+) -> tuple[FrontendState, EstimatorState, TactileMeasurement, Estimate]:
+    """One online update: the front-end measures the frame (``(S,)`` evidence, optional ``(rows, cols)``
+    mask) with the estimator's prediction for the measured ``(3,)`` gripper pose, then the estimator
+    absorbs the measurement and re-plans toward ``goal`` (``plan``: static bool)."""
+    predicted = ctrl.predict(state, gripper_pose)
+    fstate, measurement = frontend.step(fstate, gripper_pose, evidence, mask, predicted)
+    state, estimate = ctrl.step(state, gripper_pose, measurement, goal, plan)
+    return fstate, state, measurement, estimate
 
-    Returns ``(g0, o0, c0)``: gripper pose, object pose (``(3,)`` in W) and contact point ``(2,)``.
-    """
-    o = compose(gripper_pose, X)
-    d, _ = lowest_point(o, obj.hull, floor)
-    shift = jnp.concatenate([-d * floor.normal(), jnp.zeros(1)])
-    g0, o0 = gripper_pose + shift, o + shift
-    return g0, o0, lowest_point(o0, obj.hull, floor)[1]
+
+def online_update(frontend: TactileFrontend, ctrl: EstimatorController, plan: bool = True):
+    """:func:`update` jitted with the front-end and the controller compiled in (behind an optimization
+    barrier, so it computes exactly as with them as arguments): a
+    ``(fstate, state, gripper_pose, evidence, goal, mask=None) -> (fstate, state, measurement, estimate)``
+    for an online loop, where each call then passes only what changes. Build it once and reuse it."""
+
+    def bound(fstate, state, gripper_pose, evidence, goal, mask=None):
+        fe, c = jax.lax.optimization_barrier((frontend, ctrl))
+        return update(fe, c, fstate, state, gripper_pose, evidence, goal, mask, plan)
+
+    return jax.jit(bound)
+
+
+def control_step(
+    plant: Plant,
+    frontend: TactileFrontend,
+    ctrl: EstimatorController,
+    goal: Goal,
+    conditions: Any,
+    plant_state: Any,
+    fstate: FrontendState,
+    state: EstimatorState,
+    key: jax.Array,
+    max_trn,
+    max_rot,
+) -> tuple[FrontendState, EstimatorState, Episode, jax.Array]:
+    """Sense, estimate and command for one episode: ``(front-end state, estimator state, this step's
+    record (an :class:`Episode` of scalars), (3,) gripper command)``."""
+    truth = plant.truth(conditions, plant_state)
+    obs = plant.observe(conditions, plant_state, key)
+    evidence = frontend.raw_evidence(obs.mask)
+    fstate, state, meas, est = update(frontend, ctrl, fstate, state, obs.gripper, evidence, goal, obs.mask)
+    hold = estimate_at_goal(est, goal, ctrl.floor, ctrl.symmetries)
+    g_cmd = next_command(truth.gripper, est, max_trn, max_rot, hold)
+    record = Episode(
+        gripper=truth.gripper,
+        object=truth.object,
+        contact=truth.contact,
+        in_contact=truth.in_contact,
+        estimate=est.relative,
+        discrete=meas.discrete,
+        single_shot=frontend.discrete.poses[jnp.argmax(evidence)],
+        estimate_object=est.object,
+        params=jnp.stack([est.params.ratio, est.params.mu]),
+        status=est.status,
+        plan_status=est.plan_status,
+    )
+    return fstate, state, record, g_cmd
 
 
 def next_command(
@@ -150,59 +202,6 @@ def estimate_at_goal(
     return _within(errors, fraction * TOL_TRN, fraction * TOL_ROT)
 
 
-def run_episode(
-    ctrl: EstimatorController,
-    single_shot: SingleShotModel,
-    sensor: SensorModel,
-    obj: ObjectModel,
-    plant: FrictionParams,
-    goal: Goal,
-    g0: jax.Array,
-    X0: jax.Array,
-    steps: int,
-    key: jax.Array,
-    noise: PlantNoise = PlantNoise(),  # noqa: B008 - immutable
-    max_trn: float = 1e-3,
-    max_rot: float = 0.035,
-) -> Episode:
-    """Run ``steps`` closed-loop steps from the object at relative pose ``X0`` resting on the floor below
-    gripper pose ``g0`` (only its x and angle matter: its height is solved)."""
-    floor = ctrl.floor
-    g, o, c = resting_start(obj, floor, g0, X0)
-
-    def observe(g_true, o_true, k):
-        k_g, k_m = jax.random.split(k)
-        mask = render_mask(sensor, obj, relative(g_true, o_true))
-        mask = mask ^ (jax.random.uniform(k_m, mask.shape) < noise.flip)
-        g_meas = g_true + jax.random.normal(k_g, (3,)) * noise.gripper
-        return g_meas, log_likelihood(single_shot, mask), mask
-
-    cells = ctrl.discrete.poses
-
-    def body(carry, k):
-        g, o, c, est_state = carry
-        g_meas, ev, mask = observe(g, o, k)
-        est_state, est = ctrl.step(est_state, g_meas, ev, goal, mask=mask)
-        out = (
-            g,
-            o,
-            c,
-            est.relative,
-            est.discrete,
-            cells[jnp.argmax(ev)],
-            est.object,
-            jnp.stack([est.params.ratio, est.params.mu]),
-            est.status,
-            est.plan_status,
-        )
-        g_cmd = next_command(g, est, max_trn, max_rot, estimate_at_goal(est, goal, floor, ctrl.symmetries))
-        res = plant_step(g, o, c, g_cmd, plant, obj.hull, floor)
-        return (g_cmd, res.o_next, res.c_next, est_state), out
-
-    _, out = jax.lax.scan(body, (g, o, c, ctrl.empty_state()), jax.random.split(key, steps))
-    return Episode(*out)
-
-
 def goal_reached(
     ep: Episode,
     goal: Goal,
@@ -246,33 +245,124 @@ def episode_summary(ep: Episode, goal: Goal, obj: ObjectModel, floor: Floor) -> 
     }
 
 
+def _episode_scan(plant, frontend, ctrl, goal, conditions, g0, X0, key, max_trn, max_rot, *, steps: int) -> Episode:
+    """One whole episode as a ``lax.scan`` (plants with ``scan``)."""
+
+    def body(carry, k):
+        plant_state, fstate, state = carry
+        fstate, state, record, g_cmd = control_step(
+            plant, frontend, ctrl, goal, conditions, plant_state, fstate, state, k, max_trn, max_rot
+        )
+        return (plant.advance(conditions, plant_state, g_cmd), fstate, state), record
+
+    init = (plant.start(conditions, g0, X0), frontend.empty_state(), ctrl.empty_state())
+    _, records = jax.lax.scan(body, init, jax.random.split(key, steps))
+    return records
+
+
 @functools.partial(jax.jit, static_argnames=("steps",))
-def run_batch(
+def _scan_batch(plant, frontend, ctrl, goals, conditions, g0s, X0s, keys, max_trn, max_rot, *, steps):
+    one = functools.partial(_episode_scan, steps=steps)
+    axes = (None, None, None, 0, 0, 0, 0, 0, None, None)
+    return jax.vmap(one, in_axes=axes)(plant, frontend, ctrl, goals, conditions, g0s, X0s, keys, max_trn, max_rot)
+
+
+@jax.jit
+def _start_batch(plant, conditions, g0s, X0s):
+    return jax.vmap(plant.start)(conditions, g0s, X0s)
+
+
+@jax.jit
+def _step_batch(plant, frontend, ctrl, goals, conditions, plant_state, fstate, state, keys, max_trn, max_rot):
+    axes = (None, None, None, 0, 0, 0, 0, 0, 0, None, None)
+    return jax.vmap(control_step, in_axes=axes)(
+        plant, frontend, ctrl, goals, conditions, plant_state, fstate, state, keys, max_trn, max_rot
+    )
+
+
+@jax.jit
+def _advance_batch(plant, conditions, plant_state, g_cmd):
+    return jax.vmap(plant.advance)(conditions, plant_state, g_cmd)
+
+
+def run_episodes(
+    plant: Plant,
+    frontend: TactileFrontend,
     ctrl: EstimatorController,
-    single_shot: SingleShotModel,
-    sensor: SensorModel,
-    obj: ObjectModel,
-    plants: FrictionParams,
     goals: Goal,
+    conditions: Any,
     g0s: jax.Array,
     X0s: jax.Array,
     steps: int,
     keys: jax.Array,
-    noise: PlantNoise = PlantNoise(),  # noqa: B008 - immutable
+    *,
     max_trn: float = 1e-3,
     max_rot: float = 0.035,
+    batch_size: int | None = None,
+    devices: Devices = None,
 ) -> Episode:
-    """:func:`run_episode` vmapped over ``B`` episodes of one object: ``plants`` and ``goals`` with
-    ``(B, ...)`` leaves, ``g0s`` / ``X0s`` ``(B, 3)``, ``keys`` ``(B, 2)``; returns ``(B, T, ...)`` leaves.
-    One compilation per (object, sensor, grid, ``B``, ``steps``)."""
-    one = lambda p, goal, g0, X0, k: run_episode(  # noqa: E731
-        ctrl, single_shot, sensor, obj, p, goal, g0, X0, steps, k, noise, max_trn, max_rot
-    )
-    return jax.vmap(one)(plants, goals, g0s, X0s, keys)
+    """Run ``B`` closed-loop episodes on ``plant``, vmapped over episodes.
+
+    Args:
+        plant: the plant (``control.plants.FrictionPlant``, ``sim.plant.MjxPlant``, ...).
+        frontend: the tactile front-end of the object and sensor.
+        ctrl: the estimator-controller (its floor is the estimator's prior).
+        goals: a :class:`Goal` with ``(B, ...)`` leaves.
+        conditions: the plant's per-episode conditions, ``(B, ...)`` leaves.
+        g0s: ``(B, 3)`` gripper poses in W before the start; only x and angle matter (the height is solved so
+            the object at ``X0`` rests on the floor).
+        X0s: ``(B, 3)`` initial relative poses.
+        steps: control steps ``T``.
+        keys: ``(B, 2)`` PRNG keys (measurement noise).
+        max_trn, max_rot: per-step gripper motion limits (m, rad).
+        batch_size: episodes vmapped together (default all ``B``); the rest run chunk after chunk, each
+            padded to the same size (no recompilation).
+        devices: each chunk is split over these (``sharding.Devices``; default every local device).
+
+    Returns:
+        An :class:`Episode` with ``(B, T, ...)`` leaves.
+    """
+    g0s, X0s = jnp.asarray(g0s, jnp.float32), jnp.asarray(X0s, jnp.float32)
+    B = g0s.shape[0] if g0s.ndim == 2 else -1
+    if g0s.shape != (B, 3) or X0s.shape != (B, 3) or keys.shape[0] != B:
+        raise ValueError(
+            f"run_episodes: expected g0s, X0s (B, 3) and keys (B, 2), got {g0s.shape}, {X0s.shape}, {keys.shape}"
+        )
+    if steps < 1:
+        raise ValueError(f"run_episodes steps: expected >= 1, got {steps}")
+    mesh = batch_mesh(devices)
+    size = padded_size(B if batch_size is None else max(1, min(int(batch_size), B)), mesh.size)
+    limits = (jnp.float32(max_trn), jnp.float32(max_rot))
+    plant, frontend, ctrl = replicate((plant, frontend, ctrl), mesh)
+    chunks = []
+    for lo in range(0, B, size):
+        # the last chunk is padded with copies of its last episode (same shapes: no recompilation)
+        idx = jnp.minimum(jnp.arange(lo, lo + size), B - 1)
+        take = lambda a, idx=idx: a[idx]  # noqa: E731
+        (goal_c, cond_c, key_c, g0_c, X0_c), _ = shard_batch(
+            tuple(jax.tree.map(take, t) for t in (goals, conditions, keys, g0s, X0s)), mesh
+        )
+        if plant.scan:
+            records = _scan_batch(plant, frontend, ctrl, goal_c, cond_c, g0_c, X0_c, key_c, *limits, steps=steps)
+        else:
+            records = _host_loop(plant, frontend, ctrl, goal_c, cond_c, g0_c, X0_c, key_c, limits, steps, size, mesh)
+        keep = min(size, B - lo)
+        chunks.append(jax.tree.map(lambda a, keep=keep: a[:keep], records))
+    return jax.tree.map(lambda *a: jnp.concatenate(a), *chunks)
 
 
-def perturbed_params(prior: FrictionParams, key: jax.Array, spread: float = 0.3) -> FrictionParams:
-    """Plant parameters off the prior: each of ``ratio`` and ``mu`` times an independent factor drawn
-    uniformly in ``[1 - spread, 1 + spread]`` (scalar leaves; vmap the key for a batch)."""
-    f = jax.random.uniform(key, (2,), minval=1.0 - spread, maxval=1.0 + spread)
-    return FrictionParams(ratio=prior.ratio * f[0], mu=prior.mu * f[1])
+def _host_loop(plant, frontend, ctrl, goals, conditions, g0s, X0s, keys, limits, steps, size, mesh) -> Episode:
+    """A chunk of episodes stepped from the host: per control step one jitted sense + estimate + plan and
+    one jitted plant advance (compiled apart, a new ``steps`` costs no compilation)."""
+    batched = lambda tree: jax.tree.map(lambda a: jnp.broadcast_to(a, (size, *a.shape)), tree)  # noqa: E731
+    (fstate, state), _ = shard_batch((batched(frontend.empty_state()), batched(ctrl.empty_state())), mesh)
+    plant_state = _start_batch(plant, conditions, g0s, X0s)
+    step_keys = jax.vmap(lambda k: jax.random.split(k, steps), out_axes=1)(keys)  # (T, size, 2)
+    records = []
+    for t in range(steps):
+        fstate, state, record, g_cmd = _step_batch(
+            plant, frontend, ctrl, goals, conditions, plant_state, fstate, state, step_keys[t], *limits
+        )
+        plant_state = _advance_batch(plant, conditions, plant_state, g_cmd)
+        records.append(record)
+    return jax.tree.map(lambda *a: jnp.stack(a, axis=1), *records)

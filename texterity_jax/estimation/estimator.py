@@ -6,31 +6,25 @@ Window layout (fixed shapes, so sliding never recompiles): ``N = past + future``
 ``F_max/M_max`` and log ``mu``). Slots ``0 .. past-1`` are measured steps, slot ``past-1`` is the current
 step ``t``; slots ``past .. N-1`` are the plan ``t+1 .. t+future``. The window is right-aligned: at the
 start of an episode the slots before the first step are *unfilled* and only tie themselves to their
-successor. Each step the window slides by one: the oldest state is marginalised (Schur complement,
-``solver.marginalize``) into a Gaussian prior on the next-oldest state and ``v``, then the new
-measurement fills slot ``past-1`` and the plan shifts forward, warm-starting the solve
-(:meth:`EstimatorController._warm_start`: the new slot's object pose is the friction model's prediction for
-the measured gripper pose, so a gripper that did not follow the plan does not start the solve off it).
+successor. Each step the window slides by one: the oldest state is marginalised (Schur complement) into a
+Gaussian prior on the next-oldest state and ``v``, the new measurement fills slot ``past-1`` and the plan
+shifts forward, warm-starting the solve.
 
-Factors (``factors.py``): past slots carry F_gp (proprioception), F_tac (the discrete filter's MAP every
-``discrete_every`` steps, Cauchy-robust, its sigma scaled by ``1/sqrt(confidence)``), F_cp (floor prior on
-the episode's first contact), F_vp (prior on ``V``; it touches no dropped state, so it is never
-marginalised and stays one factor of every window); every consecutive pair carries F_fric, F_cc and every
-slot F_oc; the current slot carries the F_floor hinge (its contact not above the known floor). Future pairs
-carry F_fric, F_cc, F_oc, F_motion and the F_cm hinge; the last slot carries the switchable goals
-F_goal,go / F_goal,o / F_goal,c.
+Touch enters only as a :class:`~texterity_jax.perception.frontend.TactileMeasurement` per step (the
+discrete MAP and the mask registered from it): the estimator runs no tactile stage itself. Its
+:meth:`EstimatorController.predict` gives the front-end the predicted relative pose that picks a symmetric
+twin.
 
-Each step solves two problems: the estimation problem over the past slots and ``v``
-(:meth:`EstimatorController.window_problem`), whose solution is the estimate, then the plan
-(:meth:`EstimatorController.plan_window`: the current slot held at the estimate, the planned slots free,
-the goals on), conditioned on that estimate. (One joint solve lets a goal that the plan cannot reach within
-the horizon pull the estimate toward the goal.) Until this version the estimation problem also held the
-goal-free future (F_fric, F_motion and the F_cm hinge on the planned steps): its solve ran 4.9 instead of
-3.4 iterations, each on 242 instead of 162 unknowns. That future's F_cm hinge also kept the current contact
-from floating above the known floor. Without it (F_cp holds only the first contact, at 1 mm), the estimate
-of an Allen key held still at its goal drifted 0.9 mm up the grasp in 12 steps, and the plan then pushed the
-key off the goal (friction-model closed loop, relative-pose goal: 0/3 seeds). F_floor on the current slot
-keeps that anchor (3/3).
+Factors (``factors.py``): past slots carry F_gp (proprioception), F_tac (the discrete MAP, Cauchy-robust,
+its sigma scaled by ``1/sqrt(confidence)``) and the registered tactile factor, F_cp (floor prior on the
+episode's first contact), F_vp (prior on ``V``; it touches no dropped state, so it is never marginalised);
+every consecutive pair carries F_fric, F_cc and every slot F_oc; the current slot carries the F_floor hinge.
+Future pairs carry F_fric, F_cc, F_oc, F_motion and the F_cm hinge; the last slot carries the switchable
+goals F_goal,go / F_goal,o / F_goal,c.
+
+Each step solves two problems: the estimation problem over the past slots and ``v``, whose solution is the
+estimate, then the plan with the current slot held at the estimate, so that a goal the plan cannot reach
+within the horizon does not pull the estimate toward it.
 
 References: TEXterity Sec. III-C; Kim et al., "Simultaneous tactile estimation and control of extrinsic
 contact" (2023) for F_cc, F_oc, F_gp, F_motion.
@@ -46,10 +40,6 @@ import jax.numpy as jnp
 import jax_dataclasses as jdc
 import numpy as np
 
-from texterity_jax.discrete import DiscreteModel
-from texterity_jax.discrete.viterbi import FilterState
-from texterity_jax.discrete.viterbi import filter_step as discrete_step
-from texterity_jax.discrete.viterbi import init as discrete_init
 from texterity_jax.estimation import factors
 from texterity_jax.estimation.solver import (
     DensePrior,
@@ -70,15 +60,12 @@ from texterity_jax.geometry import (
     Floor,
     compose,
     lowest_point,
-    pose_offset,
     relative,
     to_se2,
     to_xyt,
     wrap_angle,
 )
-from texterity_jax.metrics import nearest_twin
-from texterity_jax.perception import mode_check
-from texterity_jax.perception.registration import Imprint, register
+from texterity_jax.perception.frontend import TWIN_LENGTH, TactileMeasurement
 
 __all__ = [
     "EstimatorConfig",
@@ -93,15 +80,10 @@ __all__ = [
 
 OFFLINE_LM = LMConfig(max_iterations=12, cost_rtol=1e-5)
 """The estimation solve's settings for offline estimation, which has no deadline (``EstimatorConfig(lm=
-OFFLINE_LM)``, the default of ``pipeline.estimate_continuous``): up to 12 iterations and the tight 1e-5 of the
-plan. The last window of a 200-step log then ends 0.06 mm / 0.08 deg from the full batch
-(``tests/test_estimator_window.py``, tolerance 0.2 mm / 0.2 deg). Measured with the whole window estimated (the
-estimation problem held the planned slots until this version): 0.05 mm / 0.16 deg; capped at 6 iterations
-0.08 mm / 0.23 deg, at 8 0.09 mm / 0.26 deg, at 20 with 1e-6 0.05 mm / 0.16 deg."""
+OFFLINE_LM)``): more iterations and a tighter stop than online, so the last window of a long log ends
+within a fraction of a millimetre of the full batch solution."""
 _OFF = 1e6
 """Sigma of a switched-off goal component (its residual then weighs nothing)."""
-_TWIN_LENGTH = 0.02
-"""Object length (m) in the normalized error by which a symmetric twin is picked: 1 rad counts like 1 cm."""
 
 
 def _window_slots(values: Values, slots: slice) -> Values:
@@ -128,58 +110,27 @@ class EstimatorConfig:
     Attributes:
         past: measured steps in the window (the current one included).
         future: planned steps.
-        discrete_every: the discrete MAP enters the tactile factor every this many steps.
-        refine_map: the tactile factor takes the MAP refined below the cell size (the message-weighted mean
-            of its neighbourhood, :meth:`EstimatorController._refined_map`) instead of the cell centre.
+        sigma_gp / sigma_tac / sigma_oc / sigma_cc / sigma_cp / sigma_vp / sigma_motion: noise of
+            proprioception, the discrete MAP, contact-on-object, contact continuity, the first contact's floor
+            prior, the prior on ``[log ratio, log mu]`` and the planned motion's smoothness.
+        tac_loss_scale: Cauchy scale of the tactile factors (in sigmas): a wrong MAP costs little.
         sigma_fric / sigma_fric_plan: F_fric noise ``[x, y, theta]`` on measured steps (model mismatch) and
             on planned steps (how far a plan may depart from the model).
-        registration_weight / registration_max_rms: with a contact mask and an imprint, the MAP is also
-            registered to the mask (``tactile.registration``); where the rim fits within
-            ``registration_max_rms`` (m) a second tactile factor holds the registered pose with the
-            registration's information scaled by ``registration_weight`` (rim pixels are not independent)
-            and by the MAP's confidence.
-        check_modes / check_bonus: with a contact mask and an imprint, the frame's ``check_modes`` strongest
-            hypotheses are registered to the mask and the cells near each that fits within
-            ``registration_max_rms`` gain ``check_bonus`` in the evidence before the discrete filter takes it
-            (``tactile.mode_check``: the grid's likelihood can prefer a look-alike); 0 switches it off.
-        cm_epsilon: the F_cm margin: the plan pushes the contact at least this far into the floor per step.
-            Every step of push slides the object along the grasp, so it is small (0.03 mm; 0.2 mm shoved
-            the object 12 mm up the grasp in 60 steps).
-        sigma_cm: F_cm's sigma (m). On the MJX plant, where lifting the gripper lifts the object off the
-            floor, the 0.2 mm it had before let the plan trade a lift of a few hundredths of a millimetre per
-            step for the goal (the estimate then explains the lift as the object sliding down the grasp).
-            With the whole window estimated (until this version), an aux regrasp kept the floor contact on 3
-            of 30 steps and turned 0.2 of its 11.8 deg; at 5e-5 it kept it on all 30 and ended 2.9 deg from
-            the goal (at 1e-4: 28 of 30, 0.8 deg), and the friction-model closed loop reached 52 of the 54
-            goals at 5e-5, 50 at 1e-4, 53 at 2e-4. With the past slots estimated alone: 29 of 30, 0.4 deg.
-        sigma_goal_contact: F_goal,c: a sixteenth of the 2 mm contact tolerance (the goal angle's sigma is a
-            tenth of its 3 deg). At 0.5 mm, a quarter, the plan settled 2.1 mm short of a 5 mm slide on the
-            pin: the relative-angle goal won the trade.
-        lm: the estimation solve's settings. Six iterations: each step warm-starts from the last, so the
-            receding horizon needs no full convergence per step (on the friction-model closed loop, aux, stud
-            and pin goals, 2 seeds x 80 steps, 6 reached every goal that 15 did, with the same estimation
-            error). A relative decrease of 1e-3 ends it: past the second iteration the steps of a full
-            window gain 1e-4 .. 5e-4 of the cost or are rejected, and at 1e-5 93 % of the updates on the
-            estimator benchmark's logs ran all 6.
-        plan_lm: the planning solve's settings: the 1e-5 that the closed loop was validated with. The looser
-            1e-3 was only tried together with a plan started from the goal-free future, which lost the
-            sliding-contact goals on its own, so what 1e-3 does to the plan is not known. Every plan starts
-            from ``lambda_init``: starting each from the last plan's final damping instead reached 53 of the
-            friction-model closed loop's 54 goals (51-52 from 1e-4, as the round-off falls) but 34 of MJX
-            Table II's 60 (40-43 from 1e-4; stud 4 of 10 against 9), so it was dropped. A rejected step
-            raises the damping by ``lambda_up`` = 10 (then 20, 40, ...), not 2 (4, 8, ...): each plan still
-            tries the full Gauss-Newton step first, but reaches a damping that its step survives in fewer
-            rejections, so more of its 6 iterations move the plan (on the estimator benchmark's logs 2.8
-            accepted steps per update instead of 1.6). On the friction-model closed loop that took the
-            sliding-contact goals from 10 of 12 to 12 of 12 and all goals from 51 to 54 of 54. A larger
-            start instead (``lambda_init`` 1e-2 / 1e-1, on the code before the estimation factors were
-            stacked: 52 / 49 of 54) froze pin rotations that need the full first step.
+        registration_weight: the registered tactile factor holds the registration's information scaled by
+            this (rim pixels are not independent) and by the MAP's confidence.
+        cm_epsilon: the F_cm margin: the plan pushes the contact at least this far into the floor per step;
+            small, because every step of push slides the object along the grasp.
+        sigma_cm: sigma of the F_cm hinge and of the F_floor hinge on the current contact; tight, so the
+            plan cannot trade a lift off the floor for the goal.
+        sigma_goal_relative / sigma_goal_orientation / sigma_goal_contact: goal sigmas, a tenth to a
+            sixteenth of the success tolerances so the goals win against motion smoothness.
+        sigma_tie: the tie of unfilled slots to their successor.
+        lm: the estimation solve's settings: few iterations, since each step warm-starts from the last.
+        plan_lm: the planning solve's settings; a rejected step raises the damping by ``lambda_up``.
     """
 
     past: jdc.Static[int] = 20
     future: jdc.Static[int] = 10
-    discrete_every: jdc.Static[int] = 1
-    refine_map: jdc.Static[bool] = True
     sigma_gp: jax.Array = jdc.field(default_factory=lambda: jnp.array([2e-4, 2e-4, 2e-3]))
     sigma_tac: jax.Array = jdc.field(default_factory=lambda: jnp.array([2.5e-3, 2.5e-3, 0.08]))
     tac_loss_scale: jax.Array | float = 2.0
@@ -191,9 +142,6 @@ class EstimatorConfig:
     sigma_vp: jax.Array = jdc.field(default_factory=lambda: jnp.array([0.5, 0.5]))
     sigma_motion: jax.Array = jdc.field(default_factory=lambda: jnp.array([2e-3, 2e-3, 0.03]))
     registration_weight: jax.Array | float = 0.25
-    registration_max_rms: jax.Array | float = mode_check.MAX_RMS
-    check_modes: jdc.Static[int] = mode_check.MODES
-    check_bonus: jax.Array | float = mode_check.BONUS
     cm_epsilon: jax.Array | float = 3e-5
     sigma_cm: jax.Array | float = 5e-5
     sigma_goal_relative: jax.Array = jdc.field(default_factory=lambda: jnp.array([5e-4, 5e-4, 5e-3]))
@@ -244,11 +192,11 @@ class EstimatorState(NamedTuple):
     g_measured: jax.Array
     """``(P, 3)`` measured gripper poses of the past slots."""
     X_map: jax.Array
-    """``(P, 3)`` discrete MAP relative poses fed to F_tac."""
+    """``(P, 3)`` discrete MAP relative poses fed to F_tac (``TactileMeasurement.X_map``)."""
     map_weight: jax.Array
     """``(P,)`` confidence of each MAP in [0, 1]; 0 = no tactile factor at that slot."""
     X_reg: jax.Array
-    """``(P, 3)`` the MAP registered to each slot's mask (``tactile.registration``)."""
+    """``(P, 3)`` the MAP registered to each slot's mask (``TactileMeasurement.X_reg``)."""
     reg_sqrt_info: jax.Array
     """``(P, 3, 3)`` upper Cholesky factor of each registration's weighted information; zero where the
     slot's mask was not registered (its registered tactile factor is then off)."""
@@ -258,8 +206,6 @@ class EstimatorState(NamedTuple):
     """int32 slot of the episode's first step (carries F_cp), -1 once marginalised."""
     prior: DensePrior
     """marginal prior on slot 0 (``g, o, c``) and ``v``."""
-    discrete: FilterState
-    """the discrete filter's state."""
     count: jax.Array
     """int32 steps absorbed."""
     marginal: Linearization
@@ -271,9 +217,8 @@ class Estimate(NamedTuple):
     """The current estimate and plan (poses in W unless said otherwise).
 
     gripper, object: ``(3,)``; relative: ``(3,)`` ``X = g^-1 o``; contact: ``(2,)``; params: the estimated
-    friction parameters; plan: ``(future, 3)`` planned gripper poses ``t+1 ..``; discrete: ``(3,)`` the
-    discrete filter's current MAP relative pose; status: the estimation solve; plan_status: the planning
-    solve (future slots only, conditioned on the estimate).
+    friction parameters; plan: ``(future, 3)`` planned gripper poses ``t+1 ..``; status: the estimation
+    solve; plan_status: the planning solve (future slots only, conditioned on the estimate).
     """
 
     gripper: jax.Array
@@ -282,7 +227,6 @@ class Estimate(NamedTuple):
     contact: jax.Array
     params: FrictionParams
     plan: jax.Array
-    discrete: jax.Array
     status: SolveStatus
     plan_status: SolveStatus
 
@@ -298,7 +242,7 @@ def _step_variables(to: jax.Array) -> list[tuple[str, jax.Array]]:
 def registered_sqrt_info(X_reg: jax.Array, information: jax.Array, weight, sigma_tac: jax.Array) -> jax.Array:
     """``(3, 3)`` upper factor ``L^T`` whitening ``factors.tactile_registered`` at the registered pose ``X_reg``.
 
-    ``information`` (``tactile.registration.Registration.information``) is in ``[x, y, theta]`` of the
+    ``information`` (``TactileMeasurement.information``) is in ``[x, y, theta]`` of the
     gripper frame; the factor's residual ``log(X_reg^-1 X)`` is in the frame of ``X_reg``, so it is rotated
     there: ``|L^T log(X_reg^-1 X)|^2 ~ weight * d^T information d`` for a small gripper-frame offset ``d``
     of ``X``. A ridge of ``(100 sigma_tac)^-2`` keeps directions the rim does not fix factorisable.
@@ -324,7 +268,7 @@ def goal_twin(goal: Goal, symmetries: jax.Array, g: jax.Array, o: jax.Array) -> 
     mask = goal.relative_mask
     dist = (
         mask[2] * jnp.abs(wrap_angle(twins[:, 2] - X[2]))
-        + jnp.linalg.norm(mask[:2] * (twins[:, :2] - X[:2]), axis=1) / (0.5 * _TWIN_LENGTH)
+        + jnp.linalg.norm(mask[:2] * (twins[:, :2] - X[:2]), axis=1) / (0.5 * TWIN_LENGTH)
         + goal.use_orientation * jnp.abs(wrap_angle(turned - o[2]))
     )
     k = jnp.argmin(dist)
@@ -338,41 +282,33 @@ _DROP_SLOTS = (("g", 0), ("o", 0), ("c", 0))
 
 @jdc.pytree_dataclass
 class EstimatorController:
-    """The estimator-controller for one object, floor and discrete model (a pytree: jit/vmap freely).
+    """The estimator-controller for one object and floor (a pytree: jit/vmap freely).
 
     Attributes:
         config: window sizes and noise.
         hull: ``(K, 2)`` object hull in the object frame.
         floor_params: ``(2,)`` ``[height, normal_angle]`` of the floor prior.
         v_prior: ``(2,)`` prior ``[log F_max/M_max, log mu]``.
-        discrete: the discrete model (its ``poses`` are the grid cells).
         symmetries: ``(M, 3)`` object-frame transforms ``S`` under which the object looks the same
-            (``ObjectModel.symmetries``, identity first): the tactile factor takes the twin ``X_map S`` nearest
-            the window's prediction, so a filter that hops between twins does not tear the estimate apart.
-        imprint: the object's :class:`~texterity_jax.perception.registration.Imprint` on the sensor, or
-            ``None``: with it, :meth:`step` given the contact mask registers the MAP to the mask.
+            (``ObjectModel.symmetries``, identity first): the goal's twin nearest the estimate is pursued.
     """
 
     config: EstimatorConfig
     hull: jax.Array
     floor_params: jax.Array
     v_prior: jax.Array
-    discrete: DiscreteModel
     symmetries: jax.Array
-    imprint: Imprint | None = None
 
     @staticmethod
     def create(
-        discrete: DiscreteModel,
         hull,
         floor: Floor,
         prior: FrictionParams,
         config: EstimatorConfig | None = None,
         symmetries=None,
-        imprint: Imprint | None = None,
     ) -> EstimatorController:
-        """``symmetries``: the object's ``(M, 3)`` ``ObjectModel.symmetries`` (default: none); ``imprint``:
-        ``tactile.registration.Imprint.create(obj, sensor)`` for sub-cell tactile measurements."""
+        """``hull``: ``(K, 2)`` in the object frame; ``symmetries``: the object's ``(M, 3)``
+        ``ObjectModel.symmetries`` (default: none)."""
         hull = jnp.asarray(hull, jnp.float32)
         return EstimatorController(
             config=EstimatorConfig() if config is None else config,
@@ -381,9 +317,7 @@ class EstimatorController:
                 [jnp.asarray(floor.height, jnp.float32), jnp.asarray(floor.normal_angle, jnp.float32)]
             ),
             v_prior=FrictionParams(jnp.float32(prior.ratio), jnp.float32(prior.mu)).to_log(),
-            discrete=discrete,
             symmetries=jnp.zeros((1, 3), jnp.float32) if symmetries is None else jnp.asarray(symmetries, jnp.float32),
-            imprint=imprint,
         )
 
     @property
@@ -548,28 +482,6 @@ class EstimatorController:
         )
 
     # ------------------------------------------------------------------ online
-    def _map(self, fstate: FilterState) -> tuple[jax.Array, jax.Array]:
-        """The filter's MAP cell pose ``(3,)`` and its confidence (the MAP's share of the message)."""
-        best = jnp.argmax(fstate.log_msg)
-        confidence = 1.0 / jnp.sum(jnp.exp(fstate.log_msg - fstate.log_msg[best]))
-        return self.discrete.poses[best], confidence
-
-    def _refined_map(self, fstate: FilterState) -> jax.Array:
-        """``(3,)`` sub-cell tactile measurement: the MAP cell moved to the mean of its one-step neighbourhood
-        (``DiscreteModel.successors``, the MAP included, duplicates of the padding counted once) weighted
-        by ``softmax(log_msg)``; angles are averaged as offsets from the MAP's. With
-        ``EstimatorConfig.refine_map`` off: the MAP cell itself."""
-        best = jnp.argmax(fstate.log_msg)
-        X_best = self.discrete.poses[best]
-        if not self.config.refine_map:
-            return X_best
-        nbrs = self.discrete.successors[best]
-        first = ~jnp.any(jnp.tril(nbrs[:, None] == nbrs[None, :], k=-1), axis=1)
-        logits = jnp.where(first, fstate.log_msg[nbrs], -jnp.inf)
-        w = jax.nn.softmax(logits)
-        X = self.discrete.poses[nbrs]
-        return X_best + w @ pose_offset(X, X_best)
-
     def _warm_start(self, values: Values, gripper_pose: jax.Array) -> Values:
         """The last solution slid by a step, as the next solve's start. The new current slot ``P-1``: the
         measured gripper pose, the object pose that the friction model predicts for it from the last current
@@ -619,34 +531,30 @@ class EstimatorController:
             filled=jnp.zeros(P, bool),
             first_slot=jnp.int32(P),
             prior=DensePrior.create(values, _PRIOR_SLOTS),
-            discrete=discrete_init(self.discrete, jnp.zeros(self.discrete.num_cells), jnp.zeros(3)),
             count=jnp.int32(0),
             marginal=Linearization(jnp.float32(0), jnp.zeros(D), jnp.zeros((D, D))),
         )
 
     def init(
-        self, gripper_pose: jax.Array, evidence: jax.Array, goal: Goal, plan: bool = True, mask: jax.Array | None = None
+        self, gripper_pose: jax.Array, measurement: TactileMeasurement, goal: Goal, plan: bool = True
     ) -> tuple[EstimatorState, Estimate]:
-        """Start an episode from the first measurement: gripper pose ``(3,)``, evidence ``(S,)`` and
-        optionally the contact mask (see :meth:`step`)."""
-        return self.step(self.empty_state(), gripper_pose, evidence, goal, plan, mask)
+        """Start an episode from the first measurement (see :meth:`step`)."""
+        return self.step(self.empty_state(), gripper_pose, measurement, goal, plan)
 
     def online_step(self, plan: bool = True) -> Callable[..., tuple[EstimatorState, Estimate]]:
         """:meth:`step` compiled with this controller bound in, for an online loop: a jitted
-        ``(state, gripper_pose, evidence, goal, mask=None) -> (state, estimate)`` (``plan`` as in :meth:`step`).
+        ``(state, gripper_pose, measurement, goal) -> (state, estimate)`` (``plan`` as in :meth:`step`).
 
-        Its results are bit-identical to ``jax.jit(EstimatorController.step)``'s, and each call passes only
-        the state, the measurement and the goal: the controller's arrays (the discrete model, the hull, the
-        noise settings: some 60) are compiled into the step, behind an optimization barrier so that XLA
-        computes with them exactly as with arguments instead of folding them. On a 2-core CPU that makes an
-        update about a tenth faster (1.78 against 1.97 ms, ``benchmarks/README.md``, Estimator). Build it once
-        per controller and reuse it: each call of this method returns a new function, compiled at its first
-        use; :meth:`step` stays the one to ``vmap``, ``scan`` or differentiate.
+        Bit-identical to ``jax.jit(EstimatorController.step)``; each call passes only the state, the
+        measurement and the goal. The controller's arrays are compiled in behind an optimization barrier,
+        so that XLA computes with them exactly as with arguments instead of folding them. Build it once per
+        controller (each call of this method compiles anew); :meth:`step` stays the one to ``vmap``,
+        ``scan`` or differentiate.
         """
         ctrl = self
 
-        def bound(s: EstimatorState, gripper_pose, evidence, goal: Goal, mask=None):
-            return jax.lax.optimization_barrier(ctrl).step(s, gripper_pose, evidence, goal, plan, mask)
+        def bound(s: EstimatorState, gripper_pose, measurement: TactileMeasurement, goal: Goal):
+            return jax.lax.optimization_barrier(ctrl).step(s, gripper_pose, measurement, goal, plan)
 
         return jax.jit(bound)
 
@@ -672,7 +580,6 @@ class EstimatorController:
             values = values.set(**{name: values[name].at[P:].set(future[name][1:]) for name in ("g", "o", "c")})
         s = s._replace(values=values, marginal=marginal)
         g, o = values["g"][P - 1], values["o"][P - 1]
-        X_disc, _ = self._map(s.discrete)
         est = Estimate(
             gripper=g,
             object=o,
@@ -680,36 +587,36 @@ class EstimatorController:
             contact=values["c"][P - 1],
             params=FrictionParams.from_log(values["v"][0]),
             plan=values["g"][P:],
-            discrete=X_disc,
             status=status,
             plan_status=plan_status,
         )
         return s, est
+
+    def predict(self, s: EstimatorState, gripper_pose: jax.Array) -> jax.Array:
+        """``(3,)`` the relative pose that the friction model predicts for the measured ``(3,)`` gripper pose
+        from the last estimate (meaningless before the first step): the front-end's choice of twin."""
+        return relative(gripper_pose, self._warm_start(s.values, gripper_pose)["o"][self.config.past - 1])
 
     @full_precision
     def step(
         self,
         s: EstimatorState,
         gripper_pose: jax.Array,
-        evidence: jax.Array,
+        measurement: TactileMeasurement,
         goal: Goal,
         plan: bool = True,
-        mask: jax.Array | None = None,
-        discrete_estimate: tuple[jax.Array, jax.Array] | None = None,
     ) -> tuple[EstimatorState, Estimate]:
-        """Absorb one measurement (gripper pose ``(3,)`` in W, evidence ``(S,)``), slide, re-solve.
+        """Absorb one step (measured gripper pose ``(3,)`` in W, the front-end's tactile measurement), slide,
+        re-solve.
 
-        ``plan`` (static): also solve for the plan toward ``goal``; ``False`` for pure estimation (half the
-        solver work, e.g. offline smoothing of logs with the goal off). ``mask``: the ``(rows, cols)``
-        contact mask the evidence came from; with an ``imprint`` the evidence's strongest hypotheses are
-        then checked by registration before the filter takes it (``EstimatorConfig.check_modes``) and the
-        tactile measurement is the MAP registered to the mask (``EstimatorConfig.registration_*``).
-        ``discrete_estimate``: ``((3,) pose, confidence)`` to take instead of the filter's MAP, e.g. the
-        Viterbi path of the whole log offline (``discrete.decode``), which knows the future steps the filter
-        has not seen yet; the evidence is then taken as it is (check it with the decode's, as
-        ``pipeline.checked_evidence`` does)."""
+        ``plan`` (static under ``jax.jit(..., static_argnames="plan")``; a Python bool): also solve for the
+        plan toward ``goal``; ``False`` for pure estimation (half the solver work, e.g. offline smoothing)."""
+        if not isinstance(plan, bool):
+            raise TypeError(
+                "EstimatorController.step: plan must be a Python bool (static); under jax.jit pass "
+                f"static_argnames='plan' or use online_step(plan), got {type(plan).__name__}"
+            )
         cfg = self.config
-        P = cfg.past
         full = s.filled[0]
         prior = jax.lax.cond(
             full,
@@ -719,52 +626,26 @@ class EstimatorController:
             lambda: s.prior,
         )
         fresh = s.count == 0
-        if mask is not None and self.imprint is not None and cfg.check_modes > 0 and discrete_estimate is None:
-            evidence = mode_check.check_modes(
-                self.discrete,
-                self.imprint,
-                evidence,
-                mask,
-                gripper_pose,
-                cfg.check_modes,
-                cfg.check_bonus,
-                cfg.registration_max_rms,
-            ).evidence
-        fstate = jax.lax.cond(
-            fresh,
-            lambda: discrete_init(self.discrete, evidence, gripper_pose),
-            lambda: discrete_step(self.discrete, s.discrete, evidence, gripper_pose),
-        )
         v = self._warm_start(s.values, gripper_pose)
-        X_pred = relative(gripper_pose, v["o"][P - 1])  # the model's prediction of this step
-        if discrete_estimate is None:
-            X_ref, (_, conf) = self._refined_map(fstate), self._map(fstate)
-        else:
-            X_ref, conf = discrete_estimate
-        X_map = jnp.where(fresh, X_ref, nearest_twin(X_pred, X_ref, _TWIN_LENGTH, self.symmetries))
-        X_reg, reg_sqrt_info = X_map, jnp.zeros((3, 3))
-        if mask is not None and self.imprint is not None:
-            reg = register(self.imprint, mask, X_map)
-            upper = registered_sqrt_info(reg.X, reg.information, cfg.registration_weight, cfg.sigma_tac)
-            ok = (reg.rms <= cfg.registration_max_rms) & (reg.rim > 0) & jnp.all(jnp.isfinite(upper))
-            X_reg = jnp.where(ok, reg.X, X_map)
-            reg_sqrt_info = jnp.where(ok, upper, 0.0)
+        m = measurement
+        upper = registered_sqrt_info(m.X_reg, m.information, cfg.registration_weight, cfg.sigma_tac)
+        ok = m.registered & jnp.all(jnp.isfinite(upper))
+        X_reg = jnp.where(ok, m.X_reg, m.X_map)
+        reg_sqrt_info = jnp.where(ok, upper, 0.0)
         o_new = compose(gripper_pose, X_reg)
         c_new = lowest_point(o_new, self.hull, self.floor)[1]
         start = lambda a, x: jnp.where(fresh, jnp.broadcast_to(x, a.shape), a)  # noqa: E731
         values = v.set(g=start(v["g"], gripper_pose), o=start(v["o"], o_new), c=start(v["c"], c_new))
-        use_map = (s.count % cfg.discrete_every) == 0
         s = EstimatorState(
             values=values,
             g_measured=_push(s.g_measured, gripper_pose),
-            X_map=_push(s.X_map, X_map),
-            map_weight=_push(s.map_weight, jnp.where(use_map, conf, 0.0)),
+            X_map=_push(s.X_map, m.X_map),
+            map_weight=_push(s.map_weight, m.confidence),
             X_reg=_push(s.X_reg, X_reg),
             reg_sqrt_info=_push(s.reg_sqrt_info, reg_sqrt_info),
             filled=_push(s.filled, True),
             first_slot=jnp.where(s.first_slot >= 0, s.first_slot - 1, -1).astype(jnp.int32),
             prior=prior,
-            discrete=fstate,
             count=s.count + 1,
             marginal=s.marginal,
         )

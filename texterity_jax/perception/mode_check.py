@@ -27,7 +27,7 @@ from texterity_jax.discrete.model import DiscreteModel, with_contact
 from texterity_jax.geometry import pose_offset
 from texterity_jax.perception.registration import Imprint, register
 
-__all__ = ["MODES", "BONUS", "MAX_RMS", "ModeCheck", "check_modes"]
+__all__ = ["MODES", "BONUS", "MAX_RMS", "ModeCheck", "check_modes", "distinct_modes"]
 
 MODES = 10
 """Default number of hypotheses registered per frame. At the Allen key's look-alike start grasp the
@@ -60,7 +60,7 @@ class ModeCheck(NamedTuple):
     cells: jax.Array
 
 
-def _distinct_modes(model: DiscreteModel, score: jax.Array, modes: int) -> jax.Array:
+def distinct_modes(model: DiscreteModel, score: jax.Array, modes: int) -> jax.Array:
     """``(modes,)`` cells of the ``modes`` best ``score`` values, each at least 1.5 cells from the others on
     some axis (greedy). Not only local maxima: at the Allen key's look-alike grasp the cell whose start
     registered to the true pose was the shoulder of a peak whose own start missed the basin."""
@@ -103,7 +103,7 @@ def check_modes(
     Returns:
         :class:`ModeCheck`. Works under jit and vmap.
     """
-    cells = _distinct_modes(model, with_contact(model, evidence, gripper_pose), modes)
+    cells = distinct_modes(model, with_contact(model, evidence, gripper_pose), modes)
     regs = jax.vmap(lambda X: register(imprint, mask, X))(model.poses[cells])
     good = regs.fits(max_rms)
     poses = model.poses

@@ -1,12 +1,12 @@
-"""Synthetic data: kinematic sliding trajectories (no physics) and MuJoCo MJX rollouts and closed-loop episodes.
+"""Synthetic data: kinematic sliding trajectories (no physics), MuJoCo MJX rollouts and the MJX plant.
 
 Modules: :mod:`~texterity_jax.sim.kinematic` (kinematic episodes, NumPy/JAX only),
 :mod:`~texterity_jax.sim.scene` (the MuJoCo / MJX scene of any ``ObjectModel``),
 :mod:`~texterity_jax.sim.rollout` (batched rollouts of prescribed gripper paths, validation trajectories,
-logs) and :mod:`~texterity_jax.sim.episode` (closed-loop episodes with the estimator-controller in the
-loop, domain randomisation, simulated insertion).
+logs), :mod:`~texterity_jax.sim.plant` (MJX as the closed loop's plant) and :mod:`~texterity_jax.sim.tasks`
+(domain randomisation, the regrasp goals, simulated insertion).
 
-The public names below are re-exported lazily (``from texterity_jax.sim import build_scene, run_episodes``):
+The public names below are re-exported lazily (``from texterity_jax.sim import build_scene, MjxPlant``):
 MuJoCo is the optional ``[sim]`` extra, so ``texterity_jax.sim.kinematic`` must import without it. The
 function ``rollout`` is not among them: its name is the submodule's (``from texterity_jax.sim.rollout
 import rollout``).
@@ -42,15 +42,14 @@ _EXPORTS = {
     "GRASP_CENTRE": "rollout",
     "GRASP_TILT": "rollout",
     "GRASP_REACH": "rollout",
-    "EpisodeParams": "episode",
-    "Randomization": "episode",
-    "SimEpisode": "episode",
-    "randomized_model": "episode",
-    "run_episodes": "episode",
-    "regrasp_tasks": "episode",
-    "InsertionTask": "episode",
-    "insertion_errors": "episode",
-    "insertion_success": "episode",
+    "EpisodeParams": "tasks",
+    "Randomization": "tasks",
+    "randomized_model": "tasks",
+    "MjxPlant": "plant",
+    "regrasp_tasks": "tasks",
+    "InsertionTask": "tasks",
+    "insertion_errors": "tasks",
+    "insertion_success": "tasks",
 }
 
 __all__ = list(_EXPORTS)

@@ -34,7 +34,7 @@ class KinematicEpisode(NamedTuple):
     contacts: np.ndarray
 
 
-def _start_candidates(obj: ObjectModel, sensor: SensorModel, grid_poses: np.ndarray, margin: float) -> np.ndarray:
+def start_candidates(obj: ObjectModel, sensor: SensorModel, grid_poses: np.ndarray, margin: float) -> np.ndarray:
     """Relative poses whose mask is non-empty and whose object sticks out below the pad by ``margin``."""
     pts = np.asarray(jax.vmap(lambda X: transform_points(X, obj.hull))(jnp.asarray(grid_poses)))
     return grid_poses[pts[..., 1].min(axis=1) < -float(sensor.pad_height) / 2 - margin]
@@ -79,7 +79,7 @@ def kinematic_episode(
     """
     if steps < 1:
         raise ValueError(f"kinematic_episode steps: expected >= 1, got {steps}")
-    cands = _start_candidates(obj, sensor, np.asarray(start_poses, np.float64), margin=2e-3)
+    cands = start_candidates(obj, sensor, np.asarray(start_poses, np.float64), margin=2e-3)
     if len(cands) == 0:
         raise ValueError(f"kinematic_episode: no start pose of {obj.name!r} sticks out below the sensor pad")
     half = np.array([float(sensor.pad_width), float(sensor.pad_height)]) / 2

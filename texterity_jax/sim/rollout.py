@@ -28,7 +28,7 @@ from texterity_jax.logs import Log, sensor_to_dict
 from texterity_jax.objects import ObjectModel
 from texterity_jax.sensing.sensor import SensorModel, render_masks
 from texterity_jax.sharding import Devices, replicate, shard_batch, unpad
-from texterity_jax.sim.kinematic import _start_candidates, observe
+from texterity_jax.sim.kinematic import observe, start_candidates
 from texterity_jax.sim.scene import CONTACT_RADIUS, GRIPPER_DOFS, Scene, qpos_from_poses, relative_from_qpos
 
 __all__ = [
@@ -84,8 +84,9 @@ def _floor_contact(o: jax.Array, hull: jax.Array, floor: Floor) -> tuple[jax.Arr
     return jnp.where(touching, mean, points[jnp.argmin(gap)]), touching
 
 
-def _record(d: mjx.Data, hull: jax.Array, floor: Floor) -> tuple:
-    """The per-step record (one sample) of MJX state ``d``."""
+def floor_record(d: mjx.Data, hull: jax.Array, floor: Floor) -> tuple:
+    """The true state of MJX state ``d``: gripper pose, object pose, relative pose ``(3,)``, floor contact point
+    ``(2,)`` (all in W but the relative pose), touching flag and total floor normal force (N)."""
     g = d.qpos[GRIPPER_DOFS]
     X = relative_from_qpos(d.qpos)
     o = compose(g, X)
@@ -125,7 +126,7 @@ def _simulate(
 
     def control(d, pair):
         d = control_step(model, d, *pair, substeps)
-        return d, _record(d, hull, floor)
+        return d, floor_record(d, hull, floor)
 
     # Control step 0 holds the gripper at g_0 (the object settles); step t moves it from g_{t-1} to g_t.
     _, records = lax.scan(control, d, (jnp.concatenate([gripper[:1], gripper[:-1]]), gripper))
@@ -424,7 +425,7 @@ def validation_starts(
     cands = np.asarray(grid_poses, np.float32)
     scale = np.array([jitter[0], jitter[0], jitter[1]], np.float32)
     cands = cands + np.asarray(jax.random.uniform(k_jitter, cands.shape, minval=-1.0, maxval=1.0)) * scale
-    cands = _start_candidates(obj, sensor, cands, margin)
+    cands = start_candidates(obj, sensor, cands, margin)
     if centre is not None and len(cands):
         mid = np.asarray(transform_points(jnp.asarray(cands), jnp.mean(obj.silhouette, axis=0)))
         (x_lo, x_hi), (y_lo, y_hi) = centre
