@@ -17,10 +17,11 @@ import numpy as np
 from tqdm import tqdm
 
 from benchmarks.common import write_result
-from texterity_jax.apps.pipeline import estimate_discrete, prepare
+from texterity_jax.apps.pipeline import estimate_discrete
 from texterity_jax.geometry import Floor, relative
 from texterity_jax.metrics import error_summary
 from texterity_jax.objects import BUILTIN_OBJECTS, ObjectModel
+from texterity_jax.perception.prepare import prepare
 from texterity_jax.sensing.sensor import SensorModel
 from texterity_jax.sim.kinematic import episode_log, kinematic_episode
 

@@ -31,9 +31,9 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from common import machine_info, median_time, write_result  # noqa: E402
 
-from texterity_jax.apps.pipeline import prepare  # noqa: E402
 from texterity_jax.apps.validate import closed_loop_report  # noqa: E402
 from texterity_jax.objects import ObjectModel  # noqa: E402
+from texterity_jax.perception.prepare import prepare  # noqa: E402
 from texterity_jax.sensing import SensorModel  # noqa: E402
 from texterity_jax.sim.rollout import rollout, rollout_mujoco, validation_trajectories  # noqa: E402
 from texterity_jax.sim.scene import build_scene, qpos_from_poses  # noqa: E402

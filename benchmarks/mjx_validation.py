@@ -40,7 +40,6 @@ import trimesh
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from common import RESULTS_DIR, write_result  # noqa: E402
 
-from texterity_jax.apps.pipeline import prepare  # noqa: E402
 from texterity_jax.apps.validate import (  # noqa: E402
     STAGES,
     closed_loop_report,
@@ -49,6 +48,7 @@ from texterity_jax.apps.validate import (  # noqa: E402
     simulate_mjx,
 )
 from texterity_jax.objects import BUILTIN_OBJECTS, ObjectModel  # noqa: E402
+from texterity_jax.perception.prepare import prepare  # noqa: E402
 from texterity_jax.sensing.sensor import SensorModel  # noqa: E402
 from texterity_jax.sim.scene import build_scene  # noqa: E402
 

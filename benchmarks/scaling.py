@@ -45,11 +45,12 @@ import numpy as np  # noqa: E402
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from common import machine_info, write_result  # noqa: E402
 
-from texterity_jax.apps.pipeline import estimate_continuous, estimate_discrete, prepare  # noqa: E402
+from texterity_jax.apps.pipeline import estimate_continuous, estimate_discrete  # noqa: E402
 from texterity_jax.geometry import Floor  # noqa: E402
 from texterity_jax.logs import Log, sensor_to_dict  # noqa: E402
 from texterity_jax.objects import ObjectModel  # noqa: E402
 from texterity_jax.perception.grid import PoseGrid  # noqa: E402
+from texterity_jax.perception.prepare import prepare  # noqa: E402
 from texterity_jax.sensing.sensor import SensorModel, render_masks  # noqa: E402
 from texterity_jax.sim.kinematic import kinematic_episode  # noqa: E402
 from texterity_jax.sim.rollout import rollout, validation_starts, validation_trajectories  # noqa: E402

@@ -16,12 +16,13 @@ from pathlib import Path
 import jax
 import numpy as np
 
-from texterity_jax.apps.pipeline import estimate_discrete, prepare
+from texterity_jax.apps.pipeline import estimate_discrete
 from texterity_jax.geometry import Floor, relative
 from texterity_jax.logs import load, save
 from texterity_jax.metrics import error_summary
 from texterity_jax.objects import ObjectModel
 from texterity_jax.perception.grid import PoseGrid
+from texterity_jax.perception.prepare import prepare
 from texterity_jax.sensing.sensor import SensorModel
 from texterity_jax.sim.kinematic import episode_log, kinematic_episode
 

@@ -12,7 +12,6 @@ import numpy as np
 import pytest
 
 from texterity_jax.apps.cli import main
-from texterity_jax.apps.pipeline import prepare
 from texterity_jax.control.goals import GOALS, PRIOR, Category, GoalConfig, run_goals, select
 from texterity_jax.control.loop import Episode, PlantNoise, estimate_at_goal, goal_reached, next_command
 from texterity_jax.estimation.estimator import Estimate, Goal, goal_twin
@@ -20,6 +19,7 @@ from texterity_jax.estimation.solver import SolveStatus, Status
 from texterity_jax.friction.model import FrictionParams
 from texterity_jax.geometry import Floor, compose, relative
 from texterity_jax.objects import ObjectModel
+from texterity_jax.perception.prepare import prepare
 from texterity_jax.sensing.sensor import SensorModel, render_mask
 
 STEPS = 30

@@ -93,11 +93,11 @@ def test_cli_rejects_a_device_count_beyond_the_local_devices(tmp_path):
 
 
 def _prepared(obj, floor):
-    """``pipeline.Prepared`` on a coarse grid (10 mm / 20 deg cells) with the occupancy single-shot model and
-    no temperature calibration: the models of ``pipeline.prepare`` in a few seconds."""
-    from texterity_jax.apps.pipeline import Prepared
+    """``perception.prepare.Prepared`` on a coarse grid (10 mm / 20 deg cells) with the occupancy single-shot model and
+    no temperature calibration: the models of ``perception.prepare.prepare`` in a few seconds."""
     from texterity_jax.discrete import DiscreteModel
     from texterity_jax.perception.grid import PoseGrid
+    from texterity_jax.perception.prepare import Prepared
     from texterity_jax.perception.single_shot import SingleShotModel
     from texterity_jax.sensing.sensor import SensorModel
 

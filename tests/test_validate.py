@@ -17,15 +17,6 @@ import trimesh
 
 pytest.importorskip("mujoco.mjx")
 
-from texterity_jax import logs  # noqa: E402
-from texterity_jax.apps.cli import main  # noqa: E402
-from texterity_jax.apps.pipeline import prepare  # noqa: E402
-from texterity_jax.control.loop import PlantNoise, goal_reached  # noqa: E402
-from texterity_jax.estimation.estimator import EstimatorController  # noqa: E402
-from texterity_jax.friction.model import PRIOR  # noqa: E402
-from texterity_jax.geometry import Floor, compose, relative  # noqa: E402
-from texterity_jax.objects import ObjectModel  # noqa: E402
-from texterity_jax.sensing.sensor import SensorModel  # noqa: E402
 from texterity_jax.sim.episode import (  # noqa: E402
     EpisodeParams,
     InsertionTask,
@@ -36,6 +27,16 @@ from texterity_jax.sim.episode import (  # noqa: E402
     regrasp_tasks,
     run_episodes,
 )
+
+from texterity_jax import logs  # noqa: E402
+from texterity_jax.apps.cli import main  # noqa: E402
+from texterity_jax.control.loop import PlantNoise, goal_reached  # noqa: E402
+from texterity_jax.estimation.estimator import EstimatorController  # noqa: E402
+from texterity_jax.friction.model import PRIOR  # noqa: E402
+from texterity_jax.geometry import Floor, compose, relative  # noqa: E402
+from texterity_jax.objects import ObjectModel  # noqa: E402
+from texterity_jax.perception.prepare import prepare  # noqa: E402
+from texterity_jax.sensing.sensor import SensorModel  # noqa: E402
 from texterity_jax.sim.scene import SceneParams, build_scene  # noqa: E402
 
 DEG = np.pi / 180

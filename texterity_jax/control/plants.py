@@ -143,9 +143,7 @@ class FrictionPlant:
         return noisy_observation(self.sensor, self.obj, truth, key, self.noise.gripper, self.noise.flip)
 
     def advance(self, conditions: FrictionParams, state: FrictionState, g_cmd: jax.Array) -> FrictionState:
-        res = friction_step(
-            state.gripper, state.object, state.contact, g_cmd, conditions, self.obj.hull, self.floor
-        )
+        res = friction_step(state.gripper, state.object, state.contact, g_cmd, conditions, self.obj.hull, self.floor)
         return FrictionState(g_cmd, res.o_next, res.c_next, res.mode)
 
 
