@@ -25,7 +25,8 @@ from texterity_jax.estimation.solver import SolveStatus
 from texterity_jax.geometry import Floor, between, relative, to_se2, to_xyt, wrap_angle
 from texterity_jax.metrics import error_summary
 from texterity_jax.objects import ObjectModel
-from texterity_jax.perception.frontend import FrontendState, TactileFrontend, TactileMeasurement
+from texterity_jax.perception.frontend import FrontendState, TactileFrontend
+from texterity_jax.perception.measurement import TactileMeasurement
 from texterity_jax.sharding import Devices, batch_mesh, padded_size, replicate, shard_batch
 
 __all__ = [

@@ -65,7 +65,7 @@ from texterity_jax.geometry import (
     to_xyt,
     wrap_angle,
 )
-from texterity_jax.perception.frontend import TWIN_LENGTH, TactileMeasurement
+from texterity_jax.perception.measurement import TWIN_LENGTH, TactileMeasurement
 
 __all__ = [
     "EstimatorConfig",
