@@ -2,8 +2,9 @@
 
 Each object is a union of convex parts. The script writes ``<name>.stl`` (the watertight union, what
 ``ObjectModel.builtin`` loads) and ``<name>_parts/part_<k>.stl`` (the convex pieces, for collision
-geometry in simulation). Mesh convention (DESIGN.md): the grasp plane is x-y, +z points toward the
-tactile finger; the long axis of every object lies along x, its silhouette is centred at the origin.
+geometry in simulation). Mesh convention (``texterity_jax.objects``, ``docs/architecture.md``): the
+grasp plane is x-y, +z points toward the tactile finger; the long axis of every object lies along x,
+its silhouette is centred at the origin.
 
     python assets/make_assets.py            # needs trimesh and manifold3d (pip install manifold3d)
 """

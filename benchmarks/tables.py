@@ -1,13 +1,15 @@
-"""Headline benchmark tables generated from ``benchmarks/results/*.json``, written into the READMEs.
+"""Benchmark tables generated from ``benchmarks/results/*.json``, written into the READMEs.
 
 Every number comes from a results file (CPU runs ``<name>.json``, GPU runs ``<name>_gpu.json``), with the
 machine record of the file it came from; a missing file (or a file without the fields a row needs) leaves
-its rows out. The block sits between ``<!-- benchmarks:begin -->`` and ``<!-- benchmarks:end -->`` in
-``README.md`` and ``benchmarks/README.md`` and is replaced atomically (temp file + ``os.replace``).
+its rows out. The block sits between ``<!-- benchmarks:begin -->`` and ``<!-- benchmarks:end -->`` and is
+replaced atomically (temp file + ``os.replace``). It has two renderings: ``benchmarks/README.md`` gets the
+full tables, the top-level ``README.md`` the summary (``render(summary=True)``: the speed rows against PGMax
+and GTSAM, and Table I / Table II against the paper), so that the README stays a five-minute read.
 
-    python -m benchmarks.tables            # rewrite the block in both READMEs
-    python -m benchmarks.tables --check    # exit 1 if a README's block differs from the results
-    python -m benchmarks.tables --print    # print the block
+    python -m benchmarks.tables                      # rewrite the block in both READMEs
+    python -m benchmarks.tables --check              # exit 1 if a README's block differs from the results
+    python -m benchmarks.tables --print [--summary]  # print the full (or summary) block
 
 Standard library only (no JAX): ``tests/test_readme_table.py`` regenerates the block and compares.
 """
@@ -25,6 +27,8 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 RESULTS_DIR = ROOT / "benchmarks" / "results"
 TARGETS = (ROOT / "README.md", ROOT / "benchmarks" / "README.md")
+SUMMARY = {TARGETS[0]: True, TARGETS[1]: False}
+"""Which rendering each README gets (``True``: the summary)."""
 BEGIN = "<!-- benchmarks:begin -->"
 END = "<!-- benchmarks:end -->"
 DASH = "–"
@@ -357,9 +361,17 @@ def mjx_rows(res: Results) -> list[tuple[str, Callable[[dict], str | None], str]
     return rows
 
 
-def speed_table(res: Results) -> list[str]:
-    """Markdown lines of the speed table (CPU column from ``<name>.json``, GPU from ``<name>_gpu.json``)."""
+def is_headline_speed(label: str) -> bool:
+    """A speed row of the summary: ours against the PGMax and GTSAM references."""
+    return "PGMax" in label or "GTSAM" in label
+
+
+def speed_table(res: Results, summary: bool = False) -> list[str]:
+    """Markdown lines of the speed table (CPU column from ``<name>.json``, GPU from ``<name>_gpu.json``);
+    ``summary``: only the rows against PGMax and GTSAM."""
     specs = [*discrete_rows(res), *estimator_rows(res), *friction_rows(res), *mjx_rows(res)]
+    if summary:
+        specs = [spec for spec in specs if is_headline_speed(spec[0])]
     lines = []
     for label, cell, name in specs:
         cells, files = [], []
@@ -387,11 +399,14 @@ def speed_table(res: Results) -> list[str]:
 # Accuracy and closed-loop tables: one row per experiment
 
 
-def accuracy_table(res: Results) -> list[str]:
-    """Mean normalized error per stage (single shot, discrete, continuous) per experiment."""
+def accuracy_table(res: Results, summary: bool = False) -> list[str]:
+    """Mean normalized error per stage (single shot, discrete, continuous) per experiment; ``summary``: the
+    paper's Table I and the MJX episodes of the paper's objects only."""
     rows = []
 
-    def add(label, errs, data, file):
+    def add(label, errs, data, file, headline=False):
+        if summary and not headline:
+            return
         cells = [DASH if errs.get(s) is None else fmt_err(errs[s]) for s in ("single_shot", "discrete", "continuous")]
         tag = DASH if data is None else res.machine_tag(data)
         quick = " (quick)" if data is not None and data.get("quick") else ""
@@ -408,7 +423,7 @@ def accuracy_table(res: Results) -> list[str]:
     if val is not None:
         paper = val[0].get("paper", {}).get("table_i", {}).get("overall")
         if paper:
-            add("paper (TEXterity Table I, 4 objects)", paper, None, f"`{val[1]}` (paper record)")
+            add("paper (TEXterity Table I, 4 objects)", paper, None, f"`{val[1]}` (paper record)", headline=True)
 
     def synthetic_frames():
         d, file = res.first("single_shot")
@@ -437,13 +452,13 @@ def accuracy_table(res: Results) -> list[str]:
         steps = {r["table_i"]["sizes"]["steps"] for r in d["objects"] if "table_i" in r}
         steps_txt = f" x {steps.pop()} steps" if len(steps) == 1 else ""
         label = f"MJX open-loop episodes: {logs}{steps_txt}, {len(o['objects'])} objects ({what})"
-        add(label, o["normalized_error"], d, f"`{file}`")
+        add(label, o["normalized_error"], d, f"`{file}`", headline=key == "paper_objects")
 
-    if res.first("single_shot"):
+    if res.first("single_shot") and not summary:
         guarded(synthetic_frames)
-    if res.first("discrete_accuracy"):
+    if res.first("discrete_accuracy") and not summary:
         guarded(synthetic_episodes)
-    if res.first("closed_loop"):
+    if res.first("closed_loop") and not summary:
         guarded(closed_loop)
     if val is not None:
         guarded(lambda: mjx("all", "all"))
@@ -454,8 +469,9 @@ def accuracy_table(res: Results) -> list[str]:
     return [head, "|---|---|---|---|---|---|", *rows]
 
 
-def closed_loop_table(res: Results) -> list[str]:
-    """Closed-loop goal success (and simulated insertion on MJX) per experiment."""
+def closed_loop_table(res: Results, summary: bool = False) -> list[str]:
+    """Closed-loop goal success (and simulated insertion on MJX) per experiment; ``summary``: the paper's
+    Table II and the MJX episodes of the paper's objects only."""
     rows = []
 
     def guarded(fn):
@@ -504,10 +520,11 @@ def closed_loop_table(res: Results) -> list[str]:
 
     if val is not None:
         guarded(paper)
-    if res.first("closed_loop"):
+    if res.first("closed_loop") and not summary:
         guarded(friction_plant)
     if val is not None:
-        guarded(lambda: mjx("all", "all"))
+        if not summary:
+            guarded(lambda: mjx("all", "all"))
         guarded(lambda: mjx("paper_objects", "the paper's"))
     if not rows or (val is not None and len(rows) == 1):
         return []
@@ -519,34 +536,43 @@ def closed_loop_table(res: Results) -> list[str]:
 # The block and the READMEs
 
 
-def render(folder: Path = RESULTS_DIR) -> str:
-    """The generated block, markers included (no trailing newline)."""
+def render(folder: Path = RESULTS_DIR, summary: bool = False) -> str:
+    """The generated block, markers included (no trailing newline); ``summary``: the headline rows only
+    (the top-level README's rendering), else every table (``benchmarks/README.md``'s)."""
     res = Results(folder)
-    speed, accuracy, closed = speed_table(res), accuracy_table(res), closed_loop_table(res)
+    speed = speed_table(res, summary)
+    accuracy, closed = accuracy_table(res, summary), closed_loop_table(res, summary)
     out = [BEGIN, "<!-- generated by `python -m benchmarks.tables` from benchmarks/results/*.json; do not edit -->", ""]
     if speed:
+        what = "against the reference implementations, " if summary else ""
         out += [
-            "Speed (medians after warm-up; `[A]` etc. name the machine, listed below; `–`: not measured there):",
+            f"Speed ({what}medians after warm-up; `[A]` etc. name the machine, listed below; `–`: not measured there):",
             "",
             *speed,
             "",
         ]
     if accuracy:
+        table_i = "the paper's Table I; " if summary else ""
         out += [
-            "Accuracy (normalized error: |rotation error| in rad + translation error / half the object length, "
-            "as the paper's):",
+            f"Accuracy ({table_i}normalized error: |rotation error| in rad + translation error / half the object "
+            "length, as the paper's):",
             "",
             *accuracy,
             "",
         ]
     if closed:
-        out += ["Closed loop:", "", *closed, ""]
+        out += [
+            "Closed loop (the paper's Table II: regrasp, then a simulated insertion):" if summary else "Closed loop:"
+        ]
+        out += ["", *closed, ""]
     if res.machines:
         out += ["Machines:", ""]
         out += [f"- [{chr(ord('A') + i)}] {describe_machine(k)}" for i, k in enumerate(res.machines)]
         out += [""]
     if not (speed or accuracy or closed):
         out += ["No results in `benchmarks/results/` yet.", ""]
+    elif summary:
+        out += ["Every table, the scripts and how each number was measured: `benchmarks/README.md`.", ""]
     out.append(END)
     return "\n".join(out)
 
@@ -586,16 +612,17 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--check", action="store_true", help="exit 1 if a README's block is out of date")
     parser.add_argument("--print", action="store_true", help="print the block, touch nothing")
+    parser.add_argument("--summary", action="store_true", help="with --print: the top-level README's summary")
     parser.add_argument("--results", type=Path, default=RESULTS_DIR, help="results folder")
     args = parser.parse_args(argv)
-    block = render(args.results)
     if args.print:
-        print(block)
+        print(render(args.results, args.summary))
         return 0
+    blocks = {summary: render(args.results, summary) for summary in (False, True)}
     stale = []
     for path in TARGETS:
         text = path.read_text(encoding="utf-8")
-        new = splice(text, block, path)
+        new = splice(text, blocks[SUMMARY[path]], path)
         if new == text:
             continue
         if args.check:

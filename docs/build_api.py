@@ -3,10 +3,11 @@
     python docs/build_api.py [--out DIR]
 
 The same as ``pdoc --docformat google -o docs/api texterity_jax <every submodule>``: pdoc follows a
-package's ``__all__`` when it looks for submodules, and the subpackages' ``__all__`` (``discrete``,
-``sim``, ``tactile``) list functions, not their modules, so every module is named explicitly here.
-Modules whose optional dependencies are not installed (``sim`` needs the ``[sim]`` extra) are left out
-with a warning.
+package's ``__all__`` when it looks for submodules, and the ``__all__`` of ``discrete``, ``sensing``,
+``friction`` and ``sim`` list their functions and classes, not their modules, so every module (the
+subpackages' own included, ``texterity_jax.estimation.estimator`` -> ``texterity_jax/estimation/
+estimator.html``) is named explicitly here. Modules whose optional dependencies are not installed (``sim``
+needs the ``[sim]`` extra) are left out with a warning.
 """
 
 from __future__ import annotations

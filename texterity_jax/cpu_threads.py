@@ -4,11 +4,10 @@ XLA runs a jitted program's kernels on an intra-op pool of one worker per CPU th
 It sizes the pool once, from the process's CPU affinity, when JAX starts its backends; JAX has no setting
 for it (``taskset -c 0 python ...`` is the usual workaround, which also confines the Python thread to that
 CPU). An online update of the estimator-controller is about two thousand kernels of a few microseconds
-each, so how the pool's workers hand them over matters: on a 2-core virtual machine, in 8 alternating pairs of fresh
-processes, the same update took 1.8-1.9 ms in 5 and 2.8-3.0 ms in 3 with the default pool of two (decided as
-each process starts), and 1.78-1.91 ms in all 8 with a pool of one (``benchmarks/estimator.py`` times both:
-``online_step_processes`` in ``estimator.json``). :func:`limit_intra_op_threads` starts the backends with a
-smaller pool and leaves the process on every CPU it had.
+each, so how the pool's workers hand them over matters: with the default pool a process may settle, as it
+starts, into a mode where every update is markedly slower, and a pool of one worker avoids that mode
+(``benchmarks/README.md``, Design history). :func:`limit_intra_op_threads` starts the backends with a smaller
+pool and leaves the process on every CPU it had.
 """
 
 from __future__ import annotations

@@ -1,10 +1,12 @@
 """Planar geometry: SE(2) poses as ``(x, y, theta)`` arrays, the floor line.
 
-Frames (DESIGN.md): world W has x horizontal and y up. ``g`` is the gripper pose in W (origin at the
-centre of the sensor pad), ``o`` the object pose in W and ``X = g^-1 o`` the relative pose (object in
-the gripper frame). At the library's API boundary a pose is a ``(..., 3)`` array ``[x, y, theta]``
-(metres, radians). The group operations that residuals, the friction model and the solver's retraction
-differentiate or run in their loops (:func:`compose`, :func:`relative`, :func:`between`, :func:`retract`,
+Frames, the same in every module (``docs/architecture.md``): world W has x horizontal and y up. ``g`` is
+the gripper pose in W (origin at the centre of the sensor pad, x along the pad's width, y up), ``o`` the
+object pose in W and ``X = g^-1 o`` the relative pose (object in the gripper frame). At the library's API
+boundary a pose is a ``(..., 3)`` array ``[x, y, theta]`` (metres, radians).
+
+The group operations that residuals, the friction model and the solver's retraction differentiate or run
+in their loops (:func:`compose`, :func:`relative`, :func:`between`, :func:`retract`,
 :func:`transform_points`, :func:`rotate`) are written out in ``cos`` / ``sin`` arithmetic: jaxlie's ``SE2``
 multiplies 2 x 2 matrices, and under ``vmap`` and forward-mode Jacobians each product becomes a batched
 ``dot`` that XLA cannot fuse with its neighbours (on a CPU every such kernel costs microseconds of launch

@@ -1,8 +1,9 @@
 """Object models: a mesh -> the 2-D silhouette, the contact-face heightmap and ``l_obj``.
 
-Mesh convention (DESIGN.md): the grasp plane is the mesh's x-y plane and +z points toward the tactile
-finger. The contact face is the part of the surface with the largest z; the sensor sees it within a
-small penetration depth. Everything is stored in metres in the object frame.
+Mesh convention (also in ``docs/architecture.md``): the grasp plane is the mesh's x-y plane and +z points
+toward the tactile finger. The object's silhouette is the projection on x-y; its contact face is the part
+of the surface with the largest z, which the sensor sees within a small penetration depth. Everything is
+stored in metres in the object frame; a mesh in other units is loaded with ``scale`` (``1e-3`` for mm).
 """
 
 from __future__ import annotations
@@ -120,7 +121,8 @@ class ObjectModel:
 
         Args:
             mesh: a path trimesh can read (STL, OBJ, PLY, GLB, ...) or a ``trimesh.Trimesh``, in the mesh
-                convention of DESIGN.md (grasp plane = x-y, +z toward the tactile finger).
+                convention of this module (grasp plane = x-y, +z toward the tactile finger, contact face
+                = largest z).
             scale: multiplies the vertices to give metres (``1e-3`` for a mesh in millimetres).
             face_res: contact-face heightmap pixel size (m); coarsened for very large objects so the
                 map stays within 1024 pixels a side.

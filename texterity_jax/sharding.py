@@ -1,8 +1,8 @@
 """Data parallelism over this process's devices: a 1-D ``batch`` mesh, padding, sharding and unpadding.
 
-The batched entry points (``pipeline.estimate_discrete`` / ``estimate_continuous``, ``sim.rollout.rollout``,
-``sim.episode.run_episodes``) run one jitted, vmapped program over a leading axis of independent items
-(logs, episodes). Given a ``devices`` argument they call:
+The batched entry points (``apps.pipeline.estimate_discrete`` / ``estimate_continuous``,
+``sim.rollout.rollout``, ``control.loop.run_episodes``) run one jitted, vmapped program over a leading axis
+of independent items (logs, episodes). Given a ``devices`` argument they call:
 
 * :func:`batch_mesh`: a 1-D :class:`jax.sharding.Mesh` with axis ``"batch"`` over the chosen devices
   (default every local device, ``jax.local_devices()``);
@@ -23,7 +23,7 @@ host device, and deadlock when every device is busy.
 
 Several hosts: start every process with ``jax.distributed.initialize()`` and let each run its own share
 of the items (:func:`process_share`) on its local devices; the items are independent, so no data crosses
-hosts (README, "Several GPUs").
+hosts (``docs/architecture.md``, "Batches, devices and threads").
 """
 
 from __future__ import annotations

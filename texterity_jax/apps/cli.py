@@ -4,9 +4,9 @@ texterity demo [--out DIR]
 texterity tactile --object NAME|MESH --pose X Y THETA --out DIR
 texterity simulate [--kinematic] --object NAME|MESH --episodes N --steps T --out DIR
 texterity validate --object NAME|MESH --episodes N --out DIR [--steps T] [--closed-loop-steps T] [--devices N]
-texterity estimate LOG... --stage discrete|continuous --backend native|pgmax --out FILE.json [--devices N]
+texterity estimate LOG... [--stage discrete|continuous] [--backend native|pgmax] --out FILE.json [--devices N]
 texterity fit-friction LOG... --out FILE.json [--prior-ratio R --prior-mu MU] [--noise SIGMA]
-texterity control --object NAME|MESH --goal CATEGORY|INDEX --out DIR [--steps T] [--seed S]
+texterity control --object NAME|MESH --goal CATEGORY|INDEX --out DIR [--steps T] [--spread F] [--seed S]
 """
 
 from __future__ import annotations
@@ -215,6 +215,7 @@ DEVICES_HELP = "split the batch over the first N local devices (default: all of 
 
 
 def build_parser() -> argparse.ArgumentParser:
+    """The ``texterity`` argument parser, one subparser per command."""
     parser = argparse.ArgumentParser(prog="texterity", description="Tactile extrinsic dexterity in JAX")
     sub = parser.add_subparsers(dest="command", required=True)
 

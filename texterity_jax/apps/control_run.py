@@ -1,8 +1,8 @@
 """``texterity control``: one closed-loop episode on the friction-model plant, with figures and a summary.
 
-The goal comes from ``goals.GOALS`` (by index, or the first configuration of a category, preferring one
+The goal comes from ``control.goals.GOALS`` (by index, or the first configuration of a category, preferring one
 made for the object); its start grasp and objective are applied to the given object. The plant's friction
-parameters are drawn around ``goals.PLANT_NOMINAL`` by up to ``spread``; the estimator starts from the
+parameters are drawn around ``control.goals.PLANT_NOMINAL`` by up to ``spread``; the estimator starts from the
 library's friction prior (``friction.PRIOR``) unless ``prior`` is given.
 """
 

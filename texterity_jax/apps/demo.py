@@ -2,13 +2,13 @@
 
 The paper's Fig. 1 task in the friction-model plant: the gripper holds the key near its bend with the tip
 on the floor and pushes against the floor so that the key turns in the grasp, until the relative pose
-reaches the goal (``goals.GOALS``' Allen key relative-orientation goal: turn the key 12 deg in the hand).
+reaches the goal (``control.goals.GOALS``' Allen key relative-orientation goal: turn the key 12 deg in the hand).
 Every step the pad's contact mask is rendered (with pixel noise), scored by the single-shot likelihood,
 fused by the discrete filter, registered below the cell size and fed with the measured gripper pose to
 the estimator-controller, which re-plans the gripper motion; the plant's friction parameters are up to 30 %
 off the estimator's prior. It prints a table (goal reached, final goal error, the error of each estimation
 stage, time) and writes ``silhouettes.png``, ``silhouettes.gif`` (gripper pad, truth, estimate, goal),
-``errors.png`` and ``summary.json`` (``control.run_control``).
+``errors.png`` and ``summary.json`` (``apps.control_run.run_control``).
 """
 
 from __future__ import annotations
@@ -24,7 +24,7 @@ __all__ = ["DEMO_GOAL", "run_demo"]
 DEMO_GOAL = next(
     i for i, gc in enumerate(GOALS) if gc.object == "allen_key" and gc.category == Category.RELATIVE_ORIENTATION
 )
-"""Index into ``goals.GOALS`` of the demo's goal."""
+"""Index into ``control.goals.GOALS`` of the demo's goal."""
 
 
 def run_demo(out: Path, seed: int = 0, steps: int = 80) -> dict:

@@ -80,7 +80,7 @@ def fit_files(paths, prior: FrictionParams | None = None, *, out: str | Path | N
     """Load logs, group them by (object, floor), fit ``V`` per group, print a table, optionally write JSON.
 
     Args:
-        paths: log files (``.npz``, ``logs.py`` format), each with ``object_poses`` and ``contacts``.
+        paths: log files (``.npz``, ``texterity_jax.logs`` format), each with ``object_poses`` and ``contacts``.
         prior: prior and start point of every group's fit (default ``friction.PRIOR``).
         out: JSON file to write the returned payload to (atomically); ``None`` writes nothing.
         **fit_options: keyword arguments of ``friction.fit_friction`` (``noise``, ``prior_log_std``,

@@ -1,7 +1,7 @@
 """Offline estimation on logs: masks -> evidence -> discrete MAP -> continuous smoothing, batched over logs.
 
 ``perception.prepare`` builds, once per (object, sensor, floor), what the stages share; its tactile
-front-end (``Prepared.frontend``) turns masks into evidence and tactile measurements. The stages run
+front-end (``perception.prepare.Prepared.frontend``) turns masks into evidence and tactile measurements. The stages run
 batched over logs (padded to a common length, split over devices).
 """
 
@@ -195,8 +195,8 @@ def estimate_continuous(
         logs: the logs.
         prior: prior on the friction parameters (default ``friction.PRIOR``).
         masks: optional precomputed ``log_masks`` per log.
-        config: optional ``EstimatorConfig`` (default: the defaults with the offline solver settings
-            ``estimator.OFFLINE_LM``).
+        config: optional ``estimation.estimator.EstimatorConfig`` (default: the defaults with the offline
+            solver settings ``estimation.estimator.OFFLINE_LM``).
         devices: the batch of logs is split over these (``sharding.Devices``; default every local device),
             padded to a multiple of their number.
         smoothed: the tactile factors take the whole log's Viterbi path (``discrete.decode_batch`` on the

@@ -7,8 +7,8 @@ Three parts, each usable alone:
 * :func:`estimation_report`: the full offline pipeline on logs (masks reconstructed from the RGB frames ->
   single shot -> discrete MAP -> continuous estimator) and its errors per stage against the truth;
 * :func:`closed_loop_report`: closed-loop regrasp episodes with the estimator-controller in the loop and
-  MJX as the plant (``sim.episode``), with domain randomisation, scored by goal success and by a simulated
-  insertion at several clearances;
+  MJX as the plant (``control.loop.run_episodes`` on ``sim.plant.MjxPlant``), with domain randomisation,
+  scored by goal success and by a simulated insertion at several clearances;
 * :func:`friction_report`: ``friction.fit_friction`` on some MJX logs, judged by its one-step predictions
   on held-out logs against the prior's.
 
@@ -131,7 +131,7 @@ def estimation_report(
     Args:
         prep: the shared models (``perception.prepare.prepare``) of the logs' object, sensor and floor.
         logs: logs with ``object_poses``.
-        masks: optional precomputed ``pipeline.log_masks`` per log (else reconstructed from the RGB frames).
+        masks: optional precomputed ``apps.pipeline.log_masks`` per log (else reconstructed from the RGB frames).
         devices: the batch of logs is split over these (``sharding.Devices``; default every local device).
 
     Returns:
@@ -140,7 +140,7 @@ def estimation_report(
         the per-step mean normalized error ``series`` ``{stage: [T]}`` (logs of equal length), the number
         of ``logs`` and of ``steps`` in all, the estimators' wall ``seconds`` per log, the continuous solver's
         ``converged_share``, the share of logs whose continuous estimate took the other half-turn
-        (``half_turn_share``, ``pipeline.estimate_continuous``) and ``per_log`` start poses, errors and
+        (``half_turn_share``, ``apps.pipeline.estimate_continuous``) and ``per_log`` start poses, errors and
         ``half_turn``; ``per_log`` holds, per log, the
         estimates ``{stage: (T, 3)}``, the truth ``(T, 3)`` (relative poses, gripper frame) and the errors.
     """

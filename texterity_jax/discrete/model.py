@@ -17,7 +17,7 @@ floor of the object's lowest point when the object sits at ``o = g_t X``. The mo
 Everything is in the log domain and normalised (every Gaussian keeps its ``-log(sigma sqrt(2 pi))``), so
 a path's score is its joint log-probability with the evidence taken as given log-likelihoods.
 
-References: TEXterity, Sec. "Discrete Pose Estimator" (``../shared/seeds/000_69660ec438ee7c2e.txt``).
+References: TEXterity, Sec. "Discrete Pose Estimator".
 """
 
 from __future__ import annotations

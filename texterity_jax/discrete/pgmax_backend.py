@@ -1,7 +1,7 @@
 """The discrete model as a PGMax factor graph, solved by max-product belief propagation.
 
 The paper's implementation (PGMax); kept as a reference and for comparison with the native Viterbi in
-``viterbi.py``, which finds the same MAP much faster. The graph is a chain: one variable per step with ``S``
+``discrete.viterbi``, which finds the same MAP much faster. The graph is a chain: one variable per step with ``S``
 states, the evidence (plus the environment prior at the first step) as unaries, and one pairwise
 ``EnumFactor`` per consecutive pair of steps that lists only the allowed neighbour moves (``E`` ~ 27 S
 configurations, never a dense ``S x S`` table) with the height-consistency log-weights of that step.
@@ -154,7 +154,7 @@ def decode_pgmax(
     gripper_poses: jax.Array,
     chain: PGMaxChain | None = None,
 ) -> DecodeResult:
-    """MAP cell sequence of one log by PGMax max-product (same model and outputs as ``viterbi.decode``).
+    """MAP cell sequence of one log by PGMax max-product (same model and outputs as ``discrete.viterbi.decode``).
 
     Args:
         model: the discrete model.

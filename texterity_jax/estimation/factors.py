@@ -73,7 +73,7 @@ def tactile(g: jax.Array, o: jax.Array, X_map: jax.Array) -> jax.Array:
 
 def tactile_registered(g: jax.Array, o: jax.Array, X_reg: jax.Array, sqrt_info: jax.Array) -> jax.Array:
     """F_tac of a registered mask (3,): ``g^-1 o`` against the sub-cell measurement ``X_reg``
-    (``tactile.registration``), ``L^T log(X_reg^-1 g^-1 o)`` whitened by ``sqrt_info = L^T`` ``(3, 3)``,
+    (``perception.registration``), ``L^T log(X_reg^-1 g^-1 o)`` whitened by ``sqrt_info = L^T`` ``(3, 3)``,
     the upper Cholesky factor of the registration's information ``L L^T``."""
     return jnp.sum(sqrt_info * between(X_reg, relative(g, o)), axis=-1)  # L^T e (no tiny dot op)
 

@@ -24,9 +24,8 @@ and raise. Errors and Jacobians are returned to GTSAM as float64 NumPy arrays: e
 (``jax.enable_x64``) around graph construction *and* optimisation, or GTSAM optimises float32 residuals.
 
 Each GTSAM linearisation of a factor calls back into Python and into one jitted JAX function per factor
-group (compiled once per group structure and dtype): measured on a 2-core CPU, 155-221 us for a slot of the
-estimator's window (``factors.measured_slot``: F_gp, F_oc) and 335-472 us for a step (``factors.measured_step``:
-F_fric, F_cc) (``benchmarks/estimator.py``), so GTSAM's time on these graphs is the callbacks, not its solver.
+group (compiled once per group structure and dtype), so GTSAM's time on these graphs is mostly the
+callbacks, not its solver (``benchmarks/README.md``).
 """
 
 from __future__ import annotations

@@ -6,7 +6,7 @@ lower at the cell nearest the true pose than at a look-alike half a turn away: t
 happens to line up, the true one is half a cell off. Every frame repeats the error, so the discrete
 filter, which takes frames as independent, grows ever surer of the look-alike.
 
-Registration (``tactile.registration``) settles it: started near the true pose it fits the mask's rim to
+Registration (``perception.registration``) settles it: started near the true pose it fits the mask's rim to
 a fraction of a pixel, while no pose near a look-alike does. :func:`check_modes` takes the ``modes``
 strongest distinct hypotheses of one frame (of the evidence with the floor-contact term of the measured
 gripper pose, ``discrete.model.with_contact``, which rules out poses far off the floor), registers the
@@ -30,15 +30,17 @@ from texterity_jax.perception.registration import Imprint, register
 __all__ = ["MODES", "BONUS", "MAX_RMS", "ModeCheck", "check_modes", "distinct_modes"]
 
 MODES = 10
-"""Default number of hypotheses registered per frame. At the Allen key's look-alike start grasp the
-hypothesis that registers to the true pose was the 8th strongest (the nearer cells' starts missed the
-basin); 10 registrations cost about a quarter of the frame's single-shot likelihood on a CPU."""
+"""Default number of hypotheses registered per frame: enough to reach the true pose's basin when it is
+not among the few strongest (the Allen key's look-alike grasp), at about a quarter of the cost of the
+frame's single-shot likelihood."""
 BONUS = 10.0
-"""Default log-likelihood bonus of a fitting hypothesis: above the 7.7 by which the look-alike outscored
-the true cell per frame, far below the evidence's spread over the grid."""
+"""Default log-likelihood bonus of a fitting hypothesis: above the margin (7.7 at the Allen key's
+look-alike grasp) by which a look-alike outscores the true cell per frame, far below the evidence's spread
+over the grid."""
 
 MAX_RMS = 3e-4
-"""Default rim residual (m) under which a hypothesis fits (``EstimatorConfig.registration_max_rms``'s)."""
+"""Default rim residual (m) under which a hypothesis fits
+(``perception.frontend.FrontendConfig.registration_max_rms``'s)."""
 
 _CELL = (5e-3, 5e-3, float(np.deg2rad(10.0)))
 """The scale (m, m, rad) of one grid cell: hypotheses closer than 1.5 cells on every axis are one mode,
@@ -62,8 +64,8 @@ class ModeCheck(NamedTuple):
 
 def distinct_modes(model: DiscreteModel, score: jax.Array, modes: int) -> jax.Array:
     """``(modes,)`` cells of the ``modes`` best ``score`` values, each at least 1.5 cells from the others on
-    some axis (greedy). Not only local maxima: at the Allen key's look-alike grasp the cell whose start
-    registered to the true pose was the shoulder of a peak whose own start missed the basin."""
+    some axis (greedy). Not only local maxima: a cell on the shoulder of a peak can register to the true
+    pose where the peak's own start misses the basin (the Allen key's look-alike grasp)."""
     poses = model.poses
     cell = jnp.asarray(_CELL, poses.dtype)
 

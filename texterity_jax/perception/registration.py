@@ -43,7 +43,7 @@ class Imprint:
         sdf: ``(H, W)`` signed distance (m, negative inside) to the imprint region, at object-frame point
             ``origin + (col, row) * res``.
         origin: ``(2,)``. res: grid pixel size (m).
-        pixels: ``(rows, cols, 2)`` gripper-frame pixel centres of the mask (``tactile.pixel_points``).
+        pixels: ``(rows, cols, 2)`` gripper-frame pixel centres of the mask (``sensing.sensor.pixel_points``).
         half_pixel: half the mask pixel pitch (m).
     """
 

@@ -1,8 +1,8 @@
 """Tactile sensor model: contact depth, contact mask and a synthetic RGB image for one relative pose.
 
-Frames (DESIGN.md): the gripper frame's origin is the centre of the sensor pad, x along the pad's width,
-y up. ``X = [x, y, theta]`` is the object pose in the gripper frame. The contact mask is a
-``rows x cols`` image of the pad; pixel ``(r, c)`` has its centre at gripper point
+Frames (as in ``texterity_jax.geometry``, ``docs/architecture.md``): the gripper frame's origin is the
+centre of the sensor pad, x along the pad's width, y up. ``X = [x, y, theta]`` is the object pose in the
+gripper frame. The contact mask is a ``rows x cols`` image of the pad; pixel ``(r, c)`` has its centre at gripper point
 
     x = -pad_width / 2 + (c + 0.5) * pad_width / cols,    y = +pad_height / 2 - (r + 0.5) * pad_height / rows
 

@@ -52,18 +52,24 @@ class MjxPlant:
         return randomized_model(self.model, self.floor_geom, self.floor_height, p)
 
     def start(self, conditions: EpisodeParams, g0: jax.Array, X0: jax.Array) -> mjx.Data:
+        """The MJX state with the object at relative pose ``X0`` resting on the episode's true floor below
+        gripper pose ``g0`` (``(3,)`` in W; its height is solved), settled for one control step."""
         model = self._model(conditions)
         g, _, _ = resting_start(self.obj, true_floor(self.floor_height, conditions), g0, X0)
         d = mjx.make_data(model).replace(qpos=qpos_from_poses(g, X0))
         return self.advance(conditions, d, d.qpos[GRIPPER_DOFS])
 
     def truth(self, conditions: EpisodeParams, state: mjx.Data) -> Truth:
+        """The true gripper, object and contact of ``state`` against the episode's true floor."""
         g, o, X, contact, touching, _ = floor_record(state, self.obj.hull, true_floor(self.floor_height, conditions))
         return Truth(g, o, contact, X, touching)
 
     def observe(self, conditions: EpisodeParams, state: mjx.Data, key: jax.Array) -> Observation:
+        """The rendered contact mask and measured gripper pose, with the episode's sensor noise."""
         truth = self.truth(conditions, state)
         return noisy_observation(self.sensor, self.obj, truth, key, conditions.gripper_noise, conditions.flip)
 
     def advance(self, conditions: EpisodeParams, state: mjx.Data, g_cmd: jax.Array) -> mjx.Data:
+        """One control step of MJX physics (``substeps`` steps) moving the gripper to ``g_cmd``
+        (``(3,)`` in W)."""
         return control_step(self._model(conditions), state, state.qpos[GRIPPER_DOFS], g_cmd, self.substeps)

@@ -16,7 +16,8 @@ Frame mapping (our planar world W -> MuJoCo's world, z up):
   centre. Its motion is prescribed: :mod:`texterity_jax.sim.rollout` overwrites its ``qpos`` and ``qvel``
   each substep, and a large armature makes the contact loads' effect on it negligible within a substep
   (an infinitely stiff robot), while its velocity still reaches the contacts (a mocap body would not).
-* ``object`` is the gripper's child, in the mesh convention of DESIGN.md (grasp plane = its x-y plane), with
+* ``object`` is the gripper's child, in the mesh convention of ``texterity_jax.objects`` (grasp plane = its
+  x-y plane, +z toward the tactile finger), with
   ``grasp_theta`` (hinge about z at the pad centre), then ``grasp_a`` and ``grasp_b`` (slides along the
   object's own x and y axes). ``qpos[3:6] = [theta, a, b]`` gives the relative pose
   ``X = g^-1 o = [R(theta) [a, b], theta]`` (see :func:`relative_from_qpos`). The object is planar by
@@ -27,20 +28,17 @@ each slide, a box limit surface ``|M| <= M_max, |F . a| <= F_max, |F . b| <= F_m
 (the estimator assumes an ellipsoid centred at the pad centre). Pressing the gripper into the floor makes
 the floor force exceed the grasp's limits, so the object slides in the grasp.
 
-Solver settings (chosen for MJX stability and speed; the defaults of :class:`SceneParams`): Euler
-integrator, ``timestep`` 1 ms, 20 substeps per control step (50 Hz control), Newton solver with
-``iterations`` 6 (it converges in 1-3 on this 6-DOF scene) and ``ls_iterations`` 20 (fewer line-search
-iterations let the solver stop short on stiff friction and the object blows up), elliptic friction cones
-with ``impratio`` 10 (stiffer floor friction: a sticking contact creeps by ~0.4 mm over a 15 mm push
-instead of ~3 mm at 1), floor contacts ``condim`` 3 with ``solref`` (``contact_timeconst`` = 10 ms, 1)
-and ``solimp`` (0.99, 0.999, 0.1 mm): they penetrate ~0.07 mm at ``F_max`` = 5 N; stiffer ones (2-4 ms)
-chattered (the contact opened and closed every substep while the grasp hinge slipped). Joint friction uses
-``solreffriction`` (``friction_timeconst`` = 2 ms, 1) and ``solimpfriction`` (0.999, 0.9999, 1 mm): a
-grasp loaded below its limits creeps by ~0.03 mm/s (MuJoCo's default impedance creeps ~2.5 mm/s under
-the object's weight alone). Time constants must be at least twice the timestep (MuJoCo's safety clamp).
-Measured with classic MuJoCo over random validation trajectories of the five built-in objects: no
-blow-up, no lost contact, object speeds in the grasp below 0.7 m/s or rad/s; MJX agrees with classic
-MuJoCo to ~0.06 mm and ~0.4 deg over a 1.2 s pivot.
+Solver settings (the defaults of :class:`SceneParams`, chosen for MJX stability and speed; the
+validation behind them is in ``benchmarks/README.md``, Design history): Euler integrator, ``timestep``
+1 ms, 20 substeps per control step (50 Hz control); Newton solver with ``iterations`` 6 (it converges in
+1-3 on this 6-DOF scene) and ``ls_iterations`` 20 (fewer let it stop short on stiff friction, and the
+object blows up); elliptic friction cones with ``impratio`` 10, so that a sticking floor contact barely
+creeps; floor contacts ``condim`` 3 with ``solref`` (``contact_timeconst`` = 10 ms, 1) and ``solimp``
+(0.99, 0.999, 0.1 mm), stiff enough to penetrate ~0.07 mm at ``F_max`` = 5 N, soft enough not to chatter
+while the grasp slips; joint friction with ``solreffriction`` (``friction_timeconst`` = 2 ms, 1) and
+``solimpfriction`` (0.999, 0.9999, 1 mm), so that a grasp loaded below its limits holds (MuJoCo's default
+impedance lets it creep under the object's weight alone). Time constants must be at least twice the
+timestep (MuJoCo's safety clamp).
 
 Floor contact geometry: a tiny sphere (radius ``CONTACT_RADIUS``) at every vertex of the object's
 silhouette hull (``ObjectModel.hull``). In this planar world the floor is a line in the grasp plane, so
