@@ -129,20 +129,24 @@ class FrictionPlant:
     scan: jdc.Static[bool] = True
 
     def start(self, conditions: FrictionParams, g0: jax.Array, X0: jax.Array) -> FrictionState:
+        """The object at ``X0`` resting on the floor below ``g0`` (``resting_start``), no step taken yet."""
         g, o, c = resting_start(self.obj, self.floor, g0, X0)
         return FrictionState(g, o, c, jnp.int32(Mode.NONE))
 
     def truth(self, conditions: FrictionParams, state: FrictionState) -> Truth:
+        """The plant's state; in contact while the last step loaded the floor (stick or slide, or none yet)."""
         loaded = (state.mode == Mode.NONE) | (state.mode == Mode.STICK)
         loaded = loaded | (state.mode == Mode.SLIDE_POS) | (state.mode == Mode.SLIDE_NEG)
         X = relative(state.gripper, state.object)
         return Truth(state.gripper, state.object, state.contact, X, loaded)
 
     def observe(self, conditions: FrictionParams, state: FrictionState, key: jax.Array) -> Observation:
+        """The rendered mask and measured gripper pose with the plant's noise (``noisy_observation``)."""
         truth = self.truth(conditions, state)
         return noisy_observation(self.sensor, self.obj, truth, key, self.noise.gripper, self.noise.flip)
 
     def advance(self, conditions: FrictionParams, state: FrictionState, g_cmd: jax.Array) -> FrictionState:
+        """One quasi-static step of ``friction.step`` with the episode's true parameters to ``g_cmd``."""
         res = friction_step(state.gripper, state.object, state.contact, g_cmd, conditions, self.obj.hull, self.floor)
         return FrictionState(g_cmd, res.o_next, res.c_next, res.mode)
 

@@ -15,7 +15,7 @@ discrete MAP and the mask registered from it): the estimator runs no tactile sta
 :meth:`EstimatorController.predict` gives the front-end the predicted relative pose that picks a symmetric
 twin.
 
-Factors (``factors.py``): past slots carry F_gp (proprioception), F_tac (the discrete MAP, Cauchy-robust,
+Factors (``estimation.factors``): past slots carry F_gp (proprioception), F_tac (the discrete MAP, Cauchy-robust,
 its sigma scaled by ``1/sqrt(confidence)``) and the registered tactile factor, F_cp (floor prior on the
 episode's first contact), F_vp (prior on ``V``; it touches no dropped state, so it is never marginalised);
 every consecutive pair carries F_fric, F_cc and every slot F_oc; the current slot carries the F_floor hinge.
