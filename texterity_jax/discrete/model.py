@@ -48,7 +48,7 @@ __all__ = [
     "path_log_prob",
 ]
 
-_LOG_SQRT_2PI = 0.5 * math.log(2.0 * math.pi)
+LOG_SQRT_2PI = 0.5 * math.log(2.0 * math.pi)
 
 
 class GridLike(Protocol):
@@ -229,7 +229,7 @@ class DiscreteModel:
             raise ValueError(f"hull: expected shape (K, 2) with K > 0, got {hull.shape}")
 
         successors = _pad_rows(neighbors.astype(np.int64), "neighbors", "has no neighbour")
-        edges = _edges(successors)
+        edges = edges_of(successors)
         predecessors = _pad_rows(_rows(edges[:, ::-1], num_cells), "neighbors", "is no cell's neighbour")
 
         found = _find_lattice(poses, edges) if dense_stencil else None
@@ -280,7 +280,7 @@ def _pad_rows(table: np.ndarray, name: str, what: str) -> np.ndarray:
     return np.where(valid, table, first[:, None])
 
 
-def _edges(table: np.ndarray) -> np.ndarray:
+def edges_of(table: np.ndarray) -> np.ndarray:
     """``(E, 2)`` distinct ``(row, entry)`` pairs of a neighbour table, ``-1`` entries dropped, sorted."""
     rows = np.repeat(np.arange(len(table)), table.shape[1])
     pairs = np.stack([rows, table.reshape(-1)], axis=1)
@@ -344,7 +344,7 @@ def _find_lattice(poses: np.ndarray, edges: np.ndarray) -> tuple[np.ndarray, np.
         na, nx, ny = (coords[:, 0] + da) % num_angles, coords[:, 1] + dx, coords[:, 2] + dy
         inside = (nx >= 0) & (nx < shape[1]) & (ny >= 0) & (ny < shape[2])
         expected.append(np.where(inside, box[na, nx.clip(0, shape[1] - 1), ny.clip(0, shape[2] - 1)], -1))
-    lattice_edges = _edges(np.stack(expected, axis=1))
+    lattice_edges = edges_of(np.stack(expected, axis=1))
     if lattice_edges.shape != edges.shape or np.any(lattice_edges != edges):
         return None
     angles = distinct[0] + step * np.arange(num_angles)
@@ -445,7 +445,7 @@ def log_transition(model: DiscreteModel, heights_prev: jax.Array, heights: jax.A
 
 
 def _log_normal(x: jax.Array, sigma: jax.Array | float) -> jax.Array:
-    return -0.5 * jnp.square(x / sigma) - jnp.log(sigma) - _LOG_SQRT_2PI
+    return -0.5 * jnp.square(x / sigma) - jnp.log(sigma) - LOG_SQRT_2PI
 
 
 @jax.jit

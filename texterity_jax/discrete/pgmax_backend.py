@@ -45,8 +45,8 @@ from pgmax import fgraph, fgroup, infer, vgroup  # noqa: E402
 
 from texterity_jax.discrete.model import (  # noqa: E402
     DiscreteModel,
-    _edges,
     cell_heights,
+    edges_of,
     log_contact,
     log_prior,
     log_transition,
@@ -90,7 +90,7 @@ def build_chain(model: DiscreteModel, num_steps: int) -> PGMaxChain:
     if num_steps < 2:
         raise ValueError(f"num_steps: the PGMax chain needs at least 2 steps, got {num_steps}")
     num_cells = model.num_cells
-    edges = _edges(np.asarray(model.successors))
+    edges = edges_of(np.asarray(model.successors))
     variables = vgroup.NDVarArray(num_states=num_cells, shape=(num_steps,))
     factors = fgroup.EnumFactorGroup(
         variables_for_factors=[[variables[t], variables[t + 1]] for t in range(num_steps - 1)],

@@ -27,7 +27,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from texterity_jax.discrete.model import (
-    _LOG_SQRT_2PI,
+    LOG_SQRT_2PI,
     OFFSETS,
     DiscreteModel,
     cell_heights,
@@ -111,7 +111,7 @@ def _neighbour_max(
     ``skip`` holds, the work is skipped and the output is 0 (for the caller to replace).
     """
     sigma = model.config.height_sigma
-    log_const = -jnp.log(sigma) - _LOG_SQRT_2PI
+    log_const = -jnp.log(sigma) - LOG_SQRT_2PI
     if model.lattice is None:
 
         def gathered():

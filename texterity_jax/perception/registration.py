@@ -27,7 +27,7 @@ import jax_dataclasses as jdc
 import numpy as np
 
 from texterity_jax.objects import ObjectModel
-from texterity_jax.sensing.sensor import SensorModel, _Face, _sample_face, pixel_points
+from texterity_jax.sensing.sensor import Face, SensorModel, pixel_points, sample_face
 
 __all__ = ["Imprint", "Registration", "register"]
 
@@ -83,7 +83,7 @@ class Imprint:
 
     def distance(self, q: jax.Array) -> jax.Array:
         """Signed distance (m) of ``(..., 2)`` object-frame points to the imprint region."""
-        return _sample_face(_Face(self.sdf, self.origin, self.res), q)
+        return sample_face(Face(self.sdf, self.origin, self.res), q)
 
 
 class Registration(NamedTuple):

@@ -223,7 +223,7 @@ def _check_pose(X: jax.Array) -> jax.Array:
     return X
 
 
-class _Face(NamedTuple):
+class Face(NamedTuple):
     """The part of an ObjectModel the renderers read. Jitting on it rather than on the whole model means
     objects whose heightmaps have the same shape share compiled code (silhouettes, names don't count)."""
 
@@ -232,11 +232,11 @@ class _Face(NamedTuple):
     res: jax.Array  # face_res
 
 
-def _face(obj: ObjectModel) -> _Face:
-    return _Face(obj.face_depth, obj.face_origin, obj.face_res)
+def _face(obj: ObjectModel) -> Face:
+    return Face(obj.face_depth, obj.face_origin, obj.face_res)
 
 
-def _sample_face(face: _Face, q: jax.Array) -> jax.Array:
+def sample_face(face: Face, q: jax.Array) -> jax.Array:
     """Bilinear sample of the heightmap at ``(..., 2)`` object-frame points -> ``(...)`` depth (m).
 
     Taps outside the heightmap read ``FAR_DEPTH``, so the surface fades out over one heightmap pixel at
@@ -261,10 +261,10 @@ def _sample_face(face: _Face, q: jax.Array) -> jax.Array:
     return (1 - fr) * top + fr * bottom
 
 
-def _face_depth_seen(sensor: SensorModel, face: _Face, X: jax.Array, fine: bool = False) -> jax.Array:
+def _face_depth_seen(sensor: SensorModel, face: Face, X: jax.Array, fine: bool = False) -> jax.Array:
     """Object surface depth below its contact plane seen by each pixel (m), ``(rows, cols)``."""
     q = to_se2(_check_pose(X)).inverse().apply(pixel_points(sensor, fine=fine))
-    return _sample_face(face, q)
+    return sample_face(face, q)
 
 
 def render_depth(sensor: SensorModel, obj: ObjectModel, X: jax.Array, *, fine: bool = False) -> jax.Array:
@@ -284,7 +284,7 @@ def render_depth(sensor: SensorModel, obj: ObjectModel, X: jax.Array, *, fine: b
 
 
 @functools.partial(jax.jit, static_argnums=3)
-def _render_depth(sensor: SensorModel, face: _Face, X: jax.Array, fine: bool) -> jax.Array:
+def _render_depth(sensor: SensorModel, face: Face, X: jax.Array, fine: bool) -> jax.Array:
     return jnp.maximum(sensor.penetration_depth - _face_depth_seen(sensor, face, X, fine), 0.0)
 
 
@@ -297,7 +297,7 @@ def render_mask(sensor: SensorModel, obj: ObjectModel, X: jax.Array) -> jax.Arra
 
 
 @jax.jit
-def _render_mask(sensor: SensorModel, face: _Face, X: jax.Array) -> jax.Array:
+def _render_mask(sensor: SensorModel, face: Face, X: jax.Array) -> jax.Array:
     return _face_depth_seen(sensor, face, X) < sensor.penetration_depth
 
 
@@ -314,7 +314,7 @@ def render_soft_mask(sensor: SensorModel, obj: ObjectModel, X: jax.Array) -> jax
 
 
 @jax.jit
-def _render_soft_mask(sensor: SensorModel, face: _Face, X: jax.Array) -> jax.Array:
+def _render_soft_mask(sensor: SensorModel, face: Face, X: jax.Array) -> jax.Array:
     return jax.nn.sigmoid((sensor.penetration_depth - _face_depth_seen(sensor, face, X)) / sensor.soft_width)
 
 
@@ -333,7 +333,7 @@ def render_masks(sensor: SensorModel, obj: ObjectModel, poses: jax.Array, batch_
 
 
 @functools.partial(jax.jit, static_argnums=3)
-def _render_masks(sensor: SensorModel, face: _Face, poses: jax.Array, batch_size: int) -> jax.Array:
+def _render_masks(sensor: SensorModel, face: Face, poses: jax.Array, batch_size: int) -> jax.Array:
     return jax.lax.map(lambda X: _render_mask(sensor, face, X), poses, batch_size=batch_size)
 
 
