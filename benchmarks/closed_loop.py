@@ -1,8 +1,9 @@
 """Closed loop on the friction-model plant: the 18 goal configurations of ``texterity_jax.control.goals`` x seeds.
 
-Per seed the plant's friction parameters are off the estimator's prior by up to 30 % (each of
-``F_max/M_max`` and ``mu`` times a factor drawn in [0.7, 1.3]) and the measurement noise differs. The
-episodes of one object run as one vmapped, jitted batch (one compilation per object). Success: the final
+Per seed the plant's friction parameters (``control.plants.FrictionPlant``) are off ``goals.PLANT_NOMINAL``,
+which the estimator takes as its prior here, by up to 30 % (each of ``F_max/M_max`` and ``mu`` times a factor
+drawn in [0.7, 1.3]) and the measurement noise differs. The episodes of one object run as one vmapped, jitted
+batch (``control.loop.run_episodes``: one compilation per object). Success: the final
 true relative pose within 2 mm / 3 deg of the goal (and world angle within 3 deg, contact within 2 mm
 where the goal has them). Estimation: mean normalized error of the continuous, discrete and single-shot
 estimates over each episode (paper: 0.10 / 0.20 / 1.52).

@@ -10,10 +10,11 @@ trimesh, saved as a millimetre STL in a temporary folder and loaded with ``scale
 * friction: ``friction.fit_friction`` on the ground truth of half of a separate set of open-loop episodes
   (``--friction-episodes``, the even ones), one-step prediction error of the fitted and of the prior
   parameters on the other half (the odd ones);
-* Table II: closed-loop regrasp episodes (the paper's first goal category, ``sim.episode``) with the
-  estimator-controller in the loop, MJX as the plant and domain randomisation (floor friction, grasp
-  limits, floor height error, sensor noise), then an insertion planned from the final estimate into a
-  hole 10 mm deep with 1 mm and 0.5 mm total clearance (the same episodes scored at both clearances).
+* Table II: closed-loop regrasp episodes (the paper's first goal category, ``sim.tasks.regrasp_tasks``) with
+  the estimator-controller in the loop (``control.loop.run_episodes``), MJX as the plant
+  (``sim.plant.MjxPlant``) and domain randomisation (floor friction, grasp limits, floor height error,
+  sensor noise), then an insertion planned from the final estimate into a hole 10 mm deep with 1 mm and
+  0.5 mm total clearance (the same episodes scored at both clearances).
 
 Overall = mean over objects (as the paper's), also over the paper's four objects alone.
 

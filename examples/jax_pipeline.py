@@ -14,7 +14,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from texterity_jax.friction.model import FrictionParams, rollout, synthetic_data
+from texterity_jax.friction import FrictionParams, rollout, synthetic_data
 from texterity_jax.geometry import Floor, wrap_angle
 from texterity_jax.objects import ObjectModel
 

@@ -1,8 +1,10 @@
 import json
 
+import numpy as np
 import pytest
 
 from texterity_jax.apps.cli import main
+from texterity_jax.estimation.estimator import OFFLINE_LM
 
 
 def test_tactile_command_writes_images_and_summary(tmp_path):
@@ -41,10 +43,14 @@ def test_simulate_then_estimate_with_both_backends(tmp_path):
         # The two backends decode the same MAP path (same model, exact max-product on a chain).
         assert a["discrete"] == b["discrete"]
         assert set(a["errors"]) == {"single_shot", "discrete"}
-    # The simulated logs carry ground truth: per-log errors and their mean are reported and finite.
+    # The simulated logs carry ground truth: per-log errors and their mean are reported, and fusing the
+    # stream with the floor beats the single frame (measured 0.14 vs 0.98).
     summary = native["summary"]
-    assert 0.0 <= summary["discrete"]["normalized_error"] < 5.0
-    assert summary["discrete"]["translation_error_mm"] >= 0.0
+    for stage in ("single_shot", "discrete"):
+        for key, value in summary[stage].items():
+            assert value == pytest.approx(np.mean([e["errors"][stage][key] for e in native["logs"]])), (stage, key)
+    assert summary["discrete"]["normalized_error"] < 0.4
+    assert summary["discrete"]["normalized_error"] < 0.5 * summary["single_shot"]["normalized_error"]
 
 
 def test_estimate_continuous_stage(tmp_path):
@@ -59,7 +65,9 @@ def test_estimate_continuous_stage(tmp_path):
         assert len(entry["continuous"]) == 30
         assert set(entry["errors"]) == {"single_shot", "discrete", "continuous"}
         assert entry["friction"]["ratio"] > 0 and entry["friction"]["mu"] > 0
-        assert 1.0 <= entry["solver"]["mean_iterations"] <= 15.0
+        # some solves stop before the offline cap (measured 9.1 and 10.8 iterations of 12)
+        assert 1.0 <= entry["solver"]["mean_iterations"] < OFFLINE_LM.max_iterations
+        assert entry["solver"]["converged_share"] > 0
     summary = payload["summary"]
     # Kinematic logs slide at random, against the friction model the estimator's F_fric assumes, so no
     # refinement over the grid is claimed here (that is measured on physics logs): the estimate must stay

@@ -12,11 +12,12 @@ import numpy as np
 import pytest
 
 from texterity_jax.apps.cli import main
-from texterity_jax.control.goals import GOALS, PRIOR, Category, GoalConfig, run_goals, select
-from texterity_jax.control.loop import Episode, PlantNoise, estimate_at_goal, goal_reached, next_command
+from texterity_jax.control.goals import GOALS, PLANT_NOMINAL, Category, GoalConfig, run_goals, select
+from texterity_jax.control.loop import Episode, estimate_at_goal, goal_reached, next_command
+from texterity_jax.control.plants import PlantNoise
 from texterity_jax.estimation.estimator import Estimate, Goal, goal_twin
 from texterity_jax.estimation.solver import SolveStatus, Status
-from texterity_jax.friction.model import FrictionParams
+from texterity_jax.friction.model import PRIOR, FrictionParams
 from texterity_jax.geometry import Floor, compose, relative
 from texterity_jax.objects import ObjectModel
 from texterity_jax.perception.prepare import prepare
@@ -28,12 +29,12 @@ SIMPLE = GoalConfig("aux", Category.RELATIVE_ORIENTATION, (0.0, -0.006, np.pi / 
 
 def _episode(g_last, o_last, c_last) -> Episode:
     """A two-step episode whose last true state is given (the estimates do not matter here)."""
-    z3, z2 = jnp.zeros((2, 3)), jnp.zeros((2, 2))
+    z3, z2, z1 = jnp.zeros((2, 3)), jnp.zeros((2, 2)), jnp.ones(2, bool)
     zs = SolveStatus(*(jnp.zeros(2, t) for t in (jnp.int32, jnp.int32, jnp.int32, float, float, float, float)))
     g = z3.at[1].set(jnp.asarray(g_last, jnp.float32))
     o = z3.at[1].set(jnp.asarray(o_last, jnp.float32))
     c = z2.at[1].set(jnp.asarray(c_last, jnp.float32))
-    return Episode(g, o, c, z3, z3, z3, z3, z2, zs, zs)
+    return Episode(g, o, c, z1, z3, z3, z3, z3, z2, zs, zs)
 
 
 def test_goal_reached_matches_a_hand_computation():
@@ -99,7 +100,7 @@ def test_the_controller_holds_once_the_estimate_is_at_the_goal():
     def estimate(X):
         o = compose(g, jnp.asarray(X, jnp.float32))
         zs = SolveStatus(*(jnp.zeros((), t) for t in (jnp.int32, jnp.int32, jnp.int32, float, float, float, float)))
-        return Estimate(g, o, jnp.asarray(X), jnp.zeros(2), FrictionParams(1.0, 1.0), plan, jnp.asarray(X), zs, zs)
+        return Estimate(g, o, jnp.asarray(X), jnp.zeros(2), FrictionParams(1.0, 1.0), plan, zs, zs)
 
     near, far = estimate(X_goal + [0.0, 0.0009, 0.01]), estimate(X_goal + [0.0, 0.0012, 0.0])
     assert bool(estimate_at_goal(near, goal, floor, None)) and not bool(estimate_at_goal(far, goal, floor, None))
@@ -143,18 +144,20 @@ def test_goal_set_covers_the_four_categories_and_every_object():
 
 @pytest.fixture(scope="module")
 def exact_run():
-    """Noise-free measurements and the plant's parameters equal to the estimator's prior."""
+    """Noise-free measurements and the plant's parameters equal to the estimator's prior (both the plants'
+    centre, ``PLANT_NOMINAL``)."""
     obj, sensor, floor = ObjectModel.builtin("aux"), SensorModel.create(), Floor()
     prep = prepare(obj, sensor, floor, key=jax.random.PRNGKey(0))
     noise = PlantNoise(gripper=jnp.zeros(3), flip=0.0)
-    run = run_goals(prep, PRIOR, [SIMPLE], 1, STEPS, jax.random.PRNGKey(1), noise=noise, spread=0.0)
+    run = run_goals(prep, PLANT_NOMINAL, [SIMPLE], 1, STEPS, jax.random.PRNGKey(1), noise=noise, spread=0.0)
     return obj, floor, run, jax.tree.map(lambda a: a[0], run.episodes)
 
 
 @pytest.mark.slow
 def test_exact_episode_reaches_its_goal_and_tracks_the_truth_below_the_cell_size(exact_run):
     obj, floor, run, ep = exact_run
-    assert float(run.plants.ratio[0]) == pytest.approx(float(PRIOR.ratio))
+    assert float(run.plants.ratio[0]) == pytest.approx(float(PLANT_NOMINAL.ratio))
+    assert float(run.plants.mu[0]) == pytest.approx(float(PLANT_NOMINAL.mu))
     assert bool(goal_reached(ep, run.goals[0], floor)["success"])
     truth = np.asarray(relative(ep.gripper, ep.object))
     est = np.asarray(ep.estimate)
@@ -174,7 +177,7 @@ def test_exact_episode_is_finite_and_reports_its_solves(exact_run):
         assert codes.shape == (STEPS,) and set(codes.tolist()) <= {int(s) for s in Status}
         assert not np.any(codes == Status.FAILED)
         iterations = np.asarray(status.iterations)
-        assert np.all(iterations >= 0) and np.all(np.asarray(status.accepted) <= iterations)
+        assert iterations.max() >= 1 and np.all(np.asarray(status.accepted) <= iterations)
         assert np.all(codes[iterations == 0] == Status.CONVERGED)  # a solve started at its optimum stops there
         assert np.all(np.asarray(status.final_cost) <= np.asarray(status.initial_cost) * (1 + 1e-4))
 
@@ -188,10 +191,12 @@ def test_control_command_writes_figures_and_summary(tmp_path, exact_run):
     summary = json.loads((out / "summary.json").read_text())
     assert summary["object"] == "aux" and summary["category"] == "relative_orientation"
     assert summary["steps"] == STEPS and summary["finite"]
-    for key in ("ratio", "mu"):  # the plant within 30 % of the prior
-        assert 0.7 - 1e-6 <= summary["plant"][key] / summary["prior"][key] <= 1.3 + 1e-6
+    # the estimator starts from the library's prior; the plant is drawn within 30 % of the plants' centre
+    assert summary["prior"] == {"ratio": pytest.approx(float(PRIOR.ratio)), "mu": pytest.approx(float(PRIOR.mu))}
+    for key in ("ratio", "mu"):
+        assert 0.7 - 1e-6 <= summary["plant"][key] / float(getattr(PLANT_NOMINAL, key)) <= 1.3 + 1e-6
     cont = summary["errors"]["continuous"]["normalized_error"]
     assert 0.0 < cont < summary["errors"]["single_shot"]["normalized_error"]
-    assert 0.0 <= summary["final_relative_rot_deg"] < 30.0
+    assert summary["final_relative_rot_deg"] < 30.0
     with pytest.raises(SystemExit, match="--goal"):
         main(["control", "--object", "aux", "--goal", "juggling", "--out", str(out)])

@@ -7,12 +7,12 @@ from __future__ import annotations
 
 import jax.numpy as jnp
 import numpy as np
-from test_friction import HULL
-from test_registration import box
+from sensing_helpers import HULL, flat_box
 
 from texterity_jax.apps.pipeline import _EXCLUDED, _both_register, _evidence_along, _half_turn_wins, _other_half_turn
 from texterity_jax.discrete import DiscreteModel
 from texterity_jax.geometry import Floor
+from texterity_jax.perception.frontend import FrontendConfig, TactileFrontend
 from texterity_jax.perception.registration import Imprint
 from texterity_jax.sensing import SensorModel, render_mask
 
@@ -48,7 +48,7 @@ def test_the_half_turn_wins_where_its_score_less_its_costs_per_window_is_higher(
 
 def test_both_paths_register_where_the_mask_fits_at_both_cells_and_only_there():
     # a 12 x 8 mm rectangle looks the same turned by half a turn, not by a quarter turn
-    sensor, obj = SensorModel.create(), box()
+    sensor, obj = SensorModel.create(), flat_box()
     truth = np.array([0.5e-3, -0.3e-3, 0.2])
     mask = np.asarray(render_mask(sensor, obj, jnp.asarray(truth, jnp.float32)))
     near = truth + np.array([1e-3, -1e-3, np.deg2rad(3.0)])  # within a grid cell of the pose
@@ -59,7 +59,9 @@ def test_both_paths_register_where_the_mask_fits_at_both_cells_and_only_there():
     masks = jnp.asarray(np.broadcast_to(mask, (1, 4, *mask.shape)))
     cells = jnp.array([[0, 0, 1, 2]], jnp.int32)
     other = jnp.array([[1, 2, 0, 2]], jnp.int32)
-    out = np.asarray(_both_register(model, Imprint.create(obj, sensor), masks, cells, other, 3e-4))
+    config = FrontendConfig(registration_max_rms=3e-4)
+    frontend = TactileFrontend.create(model, imprint=Imprint.create(obj, sensor), config=config)
+    out = np.asarray(_both_register(frontend, masks, cells, other))
     np.testing.assert_array_equal(out, [[True, False, True, False]])
 
 

@@ -1,4 +1,4 @@
-"""Registration check of the evidence's strongest hypotheses (``tactile.mode_check``)."""
+"""Registration check of the evidence's strongest hypotheses (``perception.mode_check``)."""
 
 import jax
 import jax.numpy as jnp
@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from texterity_jax.control.goals import GOALS
-from texterity_jax.control.loop import resting_start
+from texterity_jax.control.plants import resting_start
 from texterity_jax.discrete import DiscreteModel
 from texterity_jax.geometry import Floor, wrap_angle
 from texterity_jax.objects import ObjectModel

@@ -1,3 +1,5 @@
+from pathlib import Path
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -7,6 +9,9 @@ import trimesh
 from texterity_jax.geometry import Floor
 from texterity_jax.objects import BUILTIN_OBJECTS, FAR_DEPTH, MeshError, ObjectModel
 
+ASSETS = Path(__file__).resolve().parents[1] / "assets"
+"""The checkout's meshes (found from this file, not the working directory)."""
+
 
 def _box(ext=(0.03, 0.01, 0.004)):
     return trimesh.creation.box(extents=ext)
@@ -15,7 +20,7 @@ def _box(ext=(0.03, 0.01, 0.004)):
 @pytest.mark.parametrize("name", BUILTIN_OBJECTS)
 def test_builtin_geometry_matches_mesh(name):
     model = ObjectModel.builtin(name)
-    mesh = trimesh.load(f"assets/{name}.stl")
+    mesh = trimesh.load(ASSETS / f"{name}.stl")
     xy = np.asarray(mesh.vertices)[:, :2] * 1e-3
     # l_obj: brute-force diameter over all mesh vertices.
     diam = np.max(np.linalg.norm(xy[:, None] - xy[None], axis=-1))

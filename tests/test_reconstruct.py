@@ -2,7 +2,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from test_sensor import box_object, cylinder_object, iou
+from sensing_helpers import box_object, cylinder_object, iou
 
 from texterity_jax.sensing import (
     SensorModel,

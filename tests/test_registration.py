@@ -1,14 +1,15 @@
-"""Sub-cell tactile registration (``tactile.registration``) against known poses of rendered masks."""
+"""Sub-cell tactile registration (``perception.registration``) against known poses of rendered masks."""
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from sensing_helpers import flat_box
 
 from texterity_jax.estimation.estimator import registered_sqrt_info
 from texterity_jax.estimation.factors import tactile_registered
 from texterity_jax.geometry import wrap_angle
-from texterity_jax.objects import FAR_DEPTH, ObjectModel
+from texterity_jax.objects import ObjectModel
 from texterity_jax.perception.registration import Imprint, register
 from texterity_jax.sensing import SensorModel, render_mask
 
@@ -21,36 +22,13 @@ def sensor():
     return SensorModel.create()
 
 
-def box(a=6e-3, b=4e-3, res=1e-4) -> ObjectModel:
-    """A flat a x b (half extents, m) rectangular face at depth 0, nothing around it."""
-    xs = np.arange(-a - 2e-3, a + 2e-3 + res / 2, res)
-    ys = np.arange(-b - 2e-3, b + 2e-3 + res / 2, res)
-    xx, yy = np.meshgrid(xs, ys)
-    depth = np.where((np.abs(xx) <= a + 1e-9) & (np.abs(yy) <= b + 1e-9), 0.0, FAR_DEPTH)
-    corners = np.array([[-a, -b], [a, -b], [a, b], [-a, b]])
-    f = lambda v: jnp.asarray(v, jnp.float32)  # noqa: E731
-    return ObjectModel(
-        name="box",
-        silhouette=f(corners),
-        hull=f(corners),
-        face_depth=f(depth),
-        face_origin=f([xs[0], ys[0]]),
-        face_res=f(res),
-        l_obj=f(2 * np.hypot(a, b)),
-        z_extent=f([-3e-3, 0.0]),
-        source="box",
-        scale=1.0,
-        symmetries=f(np.zeros((1, 3))),
-    )
-
-
 def pose_error(X, truth):
     X, truth = np.asarray(X), np.asarray(truth)
     return np.linalg.norm(X[:2] - truth[:2]), abs(float(wrap_angle(jnp.asarray(X[2] - truth[2]))))
 
 
 def test_signed_distance_of_a_box(sensor):
-    imprint = Imprint.create(box(), sensor)
+    imprint = Imprint.create(flat_box(), sensor)
     q = jnp.array([[0.0, 0.0], [6e-3, 0.0], [8e-3, 0.0], [0.0, -5e-3], [3e-3, 1e-3], [7e-3, 5e-3]])
     truth = [-4e-3, 0.0, 2e-3, 1e-3, -3e-3, np.hypot(1e-3, 1e-3)]
     np.testing.assert_allclose(np.asarray(imprint.distance(q)), truth, atol=1.5e-4)
@@ -58,7 +36,7 @@ def test_signed_distance_of_a_box(sensor):
 
 @pytest.mark.parametrize("name", ["box", "stud"])
 def test_registration_recovers_sub_cell_poses(sensor, name):
-    obj = box() if name == "box" else ObjectModel.builtin(name)
+    obj = flat_box() if name == "box" else ObjectModel.builtin(name)
     imprint = Imprint.create(obj, sensor)
     rng = np.random.default_rng(0)
     reg = jax.jit(lambda m, X: register(imprint, m, X))
@@ -85,7 +63,7 @@ def test_registration_recovers_sub_cell_poses(sensor, name):
 
 def test_a_strip_cut_by_the_pad_keeps_the_start_along_it(sensor):
     """A bar longer than the pad: the rim fixes across-bar position and angle, not the position along it."""
-    bar = box(a=30e-3, b=2e-3)
+    bar = flat_box(a=30e-3, b=2e-3)
     imprint = Imprint.create(bar, sensor)
     truth = np.array([0.0, 1e-3, 0.0])
     mask = render_mask(sensor, bar, jnp.asarray(truth, jnp.float32))
@@ -98,7 +76,7 @@ def test_a_strip_cut_by_the_pad_keeps_the_start_along_it(sensor):
 
 
 def test_no_contact_returns_the_start(sensor):
-    imprint = Imprint.create(box(), sensor)
+    imprint = Imprint.create(flat_box(), sensor)
     start = jnp.array([1e-3, 2e-3, 0.3])
     out = register(imprint, jnp.zeros(sensor.shape, bool), start)
     np.testing.assert_array_equal(np.asarray(out.X), np.asarray(start))
@@ -107,7 +85,7 @@ def test_no_contact_returns_the_start(sensor):
 
 
 def test_a_face_the_sensor_cannot_reach_is_refused(sensor):
-    deep = box()
+    deep = flat_box()
     deep = ObjectModel(**{**deep.__dict__, "face_depth": jnp.full_like(deep.face_depth, 5e-3)})
     with pytest.raises(ValueError, match="penetration_depth"):
         Imprint.create(deep, sensor)

@@ -5,6 +5,7 @@ import numpy as np
 import pytest
 from hypothesis import assume, example, given, settings
 from hypothesis import strategies as st
+from sensing_helpers import BOX_A, BOX_B, CYL_L, CYL_R, MAP_SHAPE, box_object, cylinder_depth, cylinder_object
 
 from texterity_jax.objects import BUILTIN_OBJECTS, FAR_DEPTH, ObjectModel
 from texterity_jax.sensing import (
@@ -19,53 +20,7 @@ from texterity_jax.sensing import (
 )
 from texterity_jax.sensing import sensor as sensor_module
 
-# --- synthetic objects: analytic contact faces sampled on a heightmap ---------------------------------
-
-BOX_A, BOX_B = 6e-3, 4e-3  # half extents of the flat face (m)
-CYL_R, CYL_L = 1.75e-3, 0.03  # cylinder lying along x: radius, length (m)
-MAP_SHAPE = (281, 729)  # every test object's heightmap is padded to this, so the renderers compile once
-MAP_RES = 5e-5
-
-
-def heightmap_object(depth_fn, name="synthetic") -> ObjectModel:
-    """ObjectModel whose face_depth samples ``depth_fn(x, y)`` (object frame, m) on a centred grid."""
-    rows, cols = MAP_SHAPE
-    xs = (np.arange(cols) - (cols - 1) / 2) * MAP_RES
-    ys = (np.arange(rows) - (rows - 1) / 2) * MAP_RES
-    depth = depth_fn(*np.meshgrid(xs, ys))
-    covered = np.argwhere(depth < FAR_DEPTH)
-    lo, hi = covered.min(axis=0), covered.max(axis=0)
-    corners = np.array([[xs[lo[1]], ys[lo[0]]], [xs[hi[1]], ys[lo[0]]], [xs[hi[1]], ys[hi[0]]], [xs[lo[1]], ys[hi[0]]]])
-    f = lambda a: jnp.asarray(a, dtype=jnp.result_type(float))  # noqa: E731
-    return ObjectModel(
-        name=name,
-        silhouette=f(corners),
-        hull=f(corners),
-        face_depth=f(depth),
-        face_origin=f([xs[0], ys[0]]),
-        face_res=f(MAP_RES),
-        l_obj=f(np.hypot(*(corners[2] - corners[0]))),
-        z_extent=f([-2 * CYL_R, 0.0]),
-        source=name,
-        scale=1.0,
-        symmetries=f(np.zeros((1, 3))),
-    )
-
-
-def box_object() -> ObjectModel:
-    """Flat rectangular face |x| <= BOX_A, |y| <= BOX_B at depth 0 (its edges on heightmap samples)."""
-    return heightmap_object(
-        lambda x, y: np.where((np.abs(x) <= BOX_A + 1e-9) & (np.abs(y) <= BOX_B + 1e-9), 0.0, FAR_DEPTH), "box"
-    )
-
-
-def cylinder_depth(y):
-    return np.where(np.abs(y) <= CYL_R, CYL_R - np.sqrt(np.maximum(CYL_R**2 - y**2, 0.0)), FAR_DEPTH)
-
-
-def cylinder_object() -> ObjectModel:
-    """Cylinder of radius CYL_R and length CYL_L lying along x: depth = r - sqrt(r^2 - y^2)."""
-    return heightmap_object(lambda x, y: np.where(np.abs(x) <= CYL_L / 2, cylinder_depth(y), FAR_DEPTH), "cylinder")
+# --- synthetic objects (``sensing_helpers``): analytic contact faces sampled on a heightmap ---------------
 
 
 def soft_sum_and_grad(sensor, obj, X):
@@ -98,11 +53,6 @@ def object_points(sensor, X):
     c, s = np.cos(X[2]), np.sin(X[2])
     dx, dy = px - X[0], py - X[1]
     return np.stack([c * dx + s * dy, -s * dx + c * dy], axis=-1)
-
-
-def iou(a, b):
-    union = np.sum(a | b)
-    return 1.0 if union == 0 else np.sum(a & b) / union
 
 
 # --- geometry ------------------------------------------------------------------------------------------

@@ -152,7 +152,7 @@ def case_discrete(counts: list[int]) -> dict:
     for n in counts:
         if n == 0:
             raw = [np.asarray(log_likelihood(prep.single_shot, jnp.asarray(m))) for m in masks]
-            ev, valid = pad_logs(checked_evidence(prep, logs, masks, raw))
+            ev, valid = pad_logs(checked_evidence(prep.frontend(), logs, masks, raw))
             gp, _ = pad_logs([np.asarray(log.gripper_poses, np.float32) for log in logs])
             res = decode_batch(prep.discrete, jnp.asarray(ev), jnp.asarray(gp), jnp.asarray(valid))
             steps = [len(m) for m in masks]
@@ -220,9 +220,9 @@ def case_rollout(counts: list[int]) -> dict:
 
 
 def case_closed_loop(counts: list[int]) -> dict:
-    """``sim.episode.run_episodes`` through ``validate.closed_loop_report``: 3 closed-loop MJX episodes of 3
-    steps in one chunk; count 0: one device, one episode a chunk (what each device runs when the 3 episodes
-    are split over 3 or 4 devices)."""
+    """``control.loop.run_episodes`` on ``sim.plant.MjxPlant`` through ``validate.closed_loop_report``: 3
+    closed-loop MJX episodes of 3 steps in one chunk; count 0: one device, one episode a chunk (what each
+    device runs when the 3 episodes are split over 3 or 4 devices)."""
     from texterity_jax.apps.validate import closed_loop_report
 
     scene, pin, _ = _mjx_problem()

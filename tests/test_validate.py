@@ -17,7 +17,20 @@ import trimesh
 
 pytest.importorskip("mujoco.mjx")
 
-from texterity_jax.sim.episode import (  # noqa: E402
+from texterity_jax import logs  # noqa: E402
+from texterity_jax.apps.cli import main  # noqa: E402
+from texterity_jax.control.loop import goal_reached, run_episodes  # noqa: E402
+from texterity_jax.control.plants import PlantNoise  # noqa: E402
+from texterity_jax.estimation.estimator import EstimatorController  # noqa: E402
+from texterity_jax.friction.model import PRIOR  # noqa: E402
+from texterity_jax.geometry import Floor, compose, relative  # noqa: E402
+from texterity_jax.objects import ObjectModel  # noqa: E402
+from texterity_jax.perception.frontend import TactileFrontend  # noqa: E402
+from texterity_jax.perception.prepare import prepare  # noqa: E402
+from texterity_jax.sensing.sensor import SensorModel  # noqa: E402
+from texterity_jax.sim.plant import MjxPlant  # noqa: E402
+from texterity_jax.sim.scene import SceneParams, build_scene  # noqa: E402
+from texterity_jax.sim.tasks import (  # noqa: E402
     EpisodeParams,
     InsertionTask,
     Randomization,
@@ -25,19 +38,7 @@ from texterity_jax.sim.episode import (  # noqa: E402
     insertion_success,
     randomized_model,
     regrasp_tasks,
-    run_episodes,
 )
-
-from texterity_jax import logs  # noqa: E402
-from texterity_jax.apps.cli import main  # noqa: E402
-from texterity_jax.control.loop import PlantNoise, goal_reached  # noqa: E402
-from texterity_jax.estimation.estimator import EstimatorController  # noqa: E402
-from texterity_jax.friction.model import PRIOR  # noqa: E402
-from texterity_jax.geometry import Floor, compose, relative  # noqa: E402
-from texterity_jax.objects import ObjectModel  # noqa: E402
-from texterity_jax.perception.prepare import prepare  # noqa: E402
-from texterity_jax.sensing.sensor import SensorModel  # noqa: E402
-from texterity_jax.sim.scene import SceneParams, build_scene  # noqa: E402
 
 DEG = np.pi / 180
 KEYS = ("normalized_error", "translation_error_mm", "rotation_error_deg")
@@ -134,14 +135,17 @@ def test_user_mesh_simulate_then_estimate(key_mesh, tmp_path):
     assert main(["estimate", *files, "--stage", "discrete", "--out", str(out)]) == 0
     payload = json.loads(out.read_text())
     assert [e["object"] for e in payload["logs"]] == ["key", "key"]
+    half_length_mm = 0.5e3 * float(ObjectModel.from_mesh(key_mesh, scale=1e-3).l_obj)  # 17.3 mm
     for entry in payload["logs"]:
         assert len(entry["discrete"]) == 12 and np.isfinite(entry["discrete"]).all()
         for stage in ("single_shot", "discrete"):
             err = entry["errors"][stage]
-            # sane: a rotation error is at most pi, a position error within the pad's reach (the key is
-            # nearly C2-symmetric along its shaft, so 12 steps may leave the filter on the flipped twin)
-            assert 0 <= err["rotation_error_deg"] <= 180 and 0 <= err["translation_error_mm"] < 40
-            assert 0 <= err["normalized_error"] < np.pi + 40 / 17  # l_obj / 2 = 17.3 mm
+            # sane: a position error within the pad's reach (the key is nearly C2-symmetric along its shaft,
+            # so 12 steps may leave the filter on the flipped twin), and the three errors of one estimate
+            # (normalized = rotation [rad] + translation / (l_obj / 2), each a mean over the steps)
+            assert np.isfinite(err["rotation_error_deg"]) and err["translation_error_mm"] < 40
+            want = np.deg2rad(err["rotation_error_deg"]) + err["translation_error_mm"] / half_length_mm
+            assert err["normalized_error"] == pytest.approx(want, rel=1e-4)
     assert payload["summary"]["discrete"]["normalized_error"] == pytest.approx(
         np.mean([e["errors"]["discrete"]["normalized_error"] for e in payload["logs"]])
     )
@@ -163,16 +167,20 @@ def test_validate_writes_summary_and_plots(validated):
     assert summary["object"] == "aux" and summary["episodes"] == 1
     for key in KEYS:
         assert set(summary[key]) == STAGES
-        assert all(np.isfinite(v) and v >= 0 for v in summary[key].values())
+        assert all(np.isfinite(v) and v > 0 for v in summary[key].values())
     l_obj_mm = 1e3 * float(ObjectModel.builtin("aux").l_obj)
-    for stage in STAGES:  # sane: rotation at most pi, position within the object's length
-        assert summary["rotation_error_deg"][stage] <= 180 and summary["translation_error_mm"][stage] < l_obj_mm
-        assert summary["normalized_error"][stage] < np.pi + 2
-    assert 0.0 <= summary["goal_success_rate"] <= 1.0
-    assert set(summary["insertion_success"]) == {"1mm", "0.5mm"}
-    assert summary["insertion_success"]["0.5mm"] <= summary["insertion_success"]["1mm"] <= 1.0
+    for stage in STAGES:  # sane: position within the object's length; the three errors of one estimate agree
+        assert summary["translation_error_mm"][stage] < l_obj_mm
+        want = np.deg2rad(summary["rotation_error_deg"][stage]) + summary["translation_error_mm"][stage] / (
+            0.5 * l_obj_mm
+        )
+        assert summary["normalized_error"][stage] == pytest.approx(want, rel=1e-4)
     rows = summary["closed_loop_rows"]
-    assert len(rows) == 1 and rows[0]["finite"] and 0 < rows[0]["in_contact_share"] <= 1
+    assert len(rows) == 1 and rows[0]["finite"] and rows[0]["in_contact_share"] > 0
+    # the rates are those of the one episode's flags; the tighter hole is never the easier
+    assert summary["goal_success_rate"] == float(rows[0]["goal_reached"])
+    assert summary["insertion_success"] == {k: float(v) for k, v in rows[0]["inserted"].items()}
+    assert set(summary["insertion_success"]) == {"1mm", "0.5mm"}
     assert rows[0]["inserted"]["0.5mm"] <= rows[0]["inserted"]["1mm"]
     assert 7 <= rows[0]["initial_relative_rot_deg"] <= 16  # the regrasp goal turns by 8-15 deg
     for name in ("silhouettes.png", "errors.png", "closed_loop_silhouettes.png", "closed_loop_errors.png"):
@@ -182,9 +190,10 @@ def test_validate_writes_summary_and_plots(validated):
 
 @pytest.mark.slow
 def test_closed_loop_mjx_episode_moves_toward_the_goal():
-    """A regrasp goal (turn in the grasp by 8-15 deg) on the nominal MJX plant: after 30 steps the true
-    relative angle has closed at least half the gap to the goal, the object stays pressed on the floor on
-    most steps (all of the first five), and every estimate is finite. Measured: 11.8 -> 0.4 deg, on the
+    """A regrasp goal (turn in the grasp by 8-15 deg) on the nominal MJX plant (``sim.plant.MjxPlant`` in
+    ``control.loop.run_episodes``): after 30 steps the true relative angle has closed at least half the gap
+    to the goal, the object stays pressed on the floor on most steps (all of the first five), and every
+    estimate is finite. Measured: 11.8 -> 0.4 deg, on the
     floor on 29 of 30 steps; with F_cm's sigma at 0.2 mm and the whole window estimated, as before, 11.8 ->
     11.6 deg and 3 of 30."""
     obj, sensor = ObjectModel.builtin("aux"), SensorModel.create()
@@ -192,9 +201,13 @@ def test_closed_loop_mjx_episode_moves_toward_the_goal():
     prep = prepare(obj, sensor, scene.params.floor, key=jax.random.PRNGKey(0))
     goals, g0s, X0s = regrasp_tasks(obj, sensor, jax.random.PRNGKey(5), 1, np.asarray(prep.grid.poses))
     params = jax.tree.map(lambda a: a[None], EpisodeParams.nominal(scene.params, PlantNoise()))
-    ctrl = EstimatorController.create(prep.discrete, obj.hull, prep.floor, PRIOR, symmetries=obj.symmetries)
-    sim = run_episodes(scene, ctrl, prep.single_shot, sensor, obj, goals, g0s, X0s, params, 30, jax.random.split(
-        jax.random.PRNGKey(6), 1), batch_size=1)  # fmt: skip
+    ctrl = EstimatorController.create(obj.hull, prep.floor, PRIOR, symmetries=obj.symmetries)
+    # the front-end without an imprint (no registration, no mode check), as measured; ``texterity validate``
+    # (``test_validate_writes_summary_and_plots``) runs the full one
+    frontend = TactileFrontend.create(prep.discrete, obj.symmetries, prep.single_shot)
+    plant = MjxPlant.create(scene, obj, sensor)
+    keys = jax.random.split(jax.random.PRNGKey(6), 1)
+    sim = run_episodes(plant, frontend, ctrl, goals, params, g0s, X0s, 30, keys, batch_size=1)
     ep, goal = jax.tree.map(lambda a: a[0], (sim, goals))
     X = np.asarray(relative(ep.gripper, ep.object))
     start = abs(float(X[0, 2] - goal.relative[2]))
