@@ -6,18 +6,22 @@ proprioception noise (0.1 mm, 1 mrad) and a discrete filter over a full 5 mm / 1
 cells whose evidence is a synthetic single-shot likelihood (Gaussian, 5 mm / 10 deg, around the true
 relative pose plus noise):
 
-- ``EstimatorController.online_step`` (the step with the controller compiled in; 20 past + 10 future slots, a
-  relative-orientation goal, the estimator's default LM settings): median time per update once the window is
-  full (the lowest of 3 replays' medians), LM iterations per solve; the same updates through
-  ``jax.jit(EstimatorController.step)``, replays alternating, for the ratio;
-- the same step with no future slots and no planning phase (``plan=False``): the estimation graph alone
+- the online update ``control.loop.online_update(frontend, ctrl)``: the tactile front-end (the discrete
+  filter over the lattice, the MAP's refinement, the twin choice) and the estimator-controller (20 past + 10
+  future slots, a relative-orientation goal, the estimator's default LM settings), compiled with both bound
+  in: median time per update once the window is full (the lowest of 3 replays' medians), LM iterations per
+  solve; the same updates through ``jax.jit(control.loop.update)``, replays alternating, for the ratio; and
+  the estimator's part alone, ``EstimatorController.online_step()`` on the front-end's measurements of the
+  same log;
+- the same update with no future slots and no planning phase (``plan=False``): the estimation graph alone
   (F_gp, F_tac, F_cp, F_vp, F_fric, F_oc, F_cc over 20 steps, marginalising the dropped step), the
-  counterpart of a fixed-lag smoother;
-- ``jax.vmap`` of the step over independent windows (one batched update of every window): windows/s;
+  counterpart of a fixed-lag smoother, with and without the front-end;
+- ``jax.vmap`` of ``update`` (front-end and estimator) over independent windows (one batched update of every
+  window): windows/s;
 - GTSAM 4.3 on the same estimation graph (every factor a ``gtsam.CustomFactor`` evaluated by our JAX
   residual, via ``texterity_jax.estimation.gtsam_bridge``, in float64): ``gtsam.BatchFixedLagSmoother`` with a
   20-step lag (it relinearises every factor of the window and marginalises the dropped step at each
-  update) against our estimation-only step, and a batch ``LevenbergMarquardtOptimizer`` on a 20-step
+  update) against our estimation-only update, and a batch ``LevenbergMarquardtOptimizer`` on a 20-step
   window against our ``solve`` on the same window from the same initial values. Both optimisers stop
   after 6 iterations or a relative cost decrease below 1e-3 (the estimation solve's settings), with
   Marquardt's diagonal damping.
@@ -25,14 +29,17 @@ relative pose plus noise):
     python benchmarks/estimator.py            # full: batches of 100 and 1,000 windows (and 10,000 on a GPU)
     python benchmarks/estimator.py --quick    # batch of 64 (1,000 on a GPU), shorter logs
     python benchmarks/estimator.py --batches 1000 10000    # other batch sizes
+    python benchmarks/estimator.py --quick --out /tmp/estimator.json    # write the record elsewhere
 
 The script sizes XLA's CPU intra-op pool to one worker before JAX starts
 (``texterity_jax.cpu_threads.limit_intra_op_threads``; ``--default-pool`` leaves XLA's one per CPU). On a CPU
 the online update is timed in fresh processes, 5 with a pool of one and 5 with XLA's default pool, alternating
 (``online_step_processes``; with the default pool of two, a 2-core host runs the update at one of two speeds,
-decided per process); ``online_step`` is the median one of the pool of one.
+decided per process); ``online_step`` is the median one of the pool of one. (The record keeps the key names
+``online_step`` / ``online_step_processes`` / ``batched_step`` that ``benchmarks/tables.py`` reads; they hold
+the online update of front-end and estimator.)
 
-Writes ``benchmarks/results/estimator.json`` (``estimator_gpu.json`` on a GPU).
+Writes ``benchmarks/results/estimator.json`` (``estimator_gpu.json`` on a GPU), or ``--out``.
 """
 
 from __future__ import annotations
@@ -56,19 +63,21 @@ import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from common import sample_times, write_result  # noqa: E402
+from common import machine_info, sample_times, write_result  # noqa: E402
 from discrete import synthetic_grid  # noqa: E402
 
 from texterity_jax import friction as fr  # noqa: E402
+from texterity_jax.control.loop import online_update, update  # noqa: E402
 from texterity_jax.discrete import DiscreteModel  # noqa: E402
 from texterity_jax.estimation.estimator import EstimatorConfig, EstimatorController, Goal  # noqa: E402
 from texterity_jax.estimation.factors import ESTIMATION_FACTORS, measured_step  # noqa: E402
 from texterity_jax.estimation.solver import DensePrior, Problem, solve  # noqa: E402
 from texterity_jax.geometry import Floor, compose, lowest_point, relative  # noqa: E402
-from texterity_jax.perception.frontend import TactileFrontend  # noqa: E402
+from texterity_jax.outputs import write_json  # noqa: E402
+from texterity_jax.perception.frontend import FrontendState, TactileFrontend  # noqa: E402
 
 HULL = np.array([[-0.025, -0.005], [0.0, -0.008], [0.025, -0.004], [0.027, 0.005], [0.0, 0.008], [-0.024, 0.006]])
-"""The object: a convex hexagon, 5.2 x 1.6 cm, in the object frame (m) (``tests/test_friction.py``'s)."""
+"""The object: a convex hexagon, 5.2 x 1.6 cm, in the object frame (m) (``tests/estimation_helpers.py``'s)."""
 TRUTH = fr.FrictionParams(150.0, 0.5)
 PRIOR = fr.FrictionParams(100.0, 0.35)
 GRIPPER_NOISE = np.array([1e-4, 1e-4, 1e-3])
@@ -126,54 +135,87 @@ def goal_for(logs: dict, b: int = 0) -> Goal:
     return Goal.create(relative=X0 + np.array([0.0, 0.0, 0.2]), relative_mask=(0.0, 0.0, 1.0))
 
 
-_step = jax.jit(EstimatorController.step)
-_estimation_step = jax.jit(functools.partial(EstimatorController.step, plan=False))
-_batched_step = jax.jit(jax.vmap(EstimatorController.step, in_axes=(None, 0, 0, 0, None)))
+_update = jax.jit(update)
+_estimation_update = jax.jit(functools.partial(update, plan=False))
+_batched_update = jax.jit(jax.vmap(update, in_axes=(None, None, 0, 0, 0, 0, None)))
 
 
-def _replay(step, ctrl, goal, g, evidence, warm: int) -> tuple[list[float], list[int], list[int]]:
-    """One replay of a log: wall times of the updates after ``warm`` steps (3 more as warm-up), LM iterations
-    and statuses of the timed updates."""
-    s = ctrl.empty_state()
+def _replay(step, start, g, inputs, warm: int) -> tuple[list[float], list[int], list[int]]:
+    """One replay of a log through ``step(carry, gripper_pose, input) -> (carry, estimate)`` from ``start``:
+    wall times of the updates after ``warm`` steps (3 more as warm-up), LM iterations and statuses of the
+    timed updates."""
+    carry = start
     for t in range(warm):
-        s, _ = step(ctrl, s, g[t], evidence[t], goal)
-    jax.block_until_ready(s)
+        carry, _ = step(carry, g[t], inputs[t])
+    jax.block_until_ready(carry)
     steps = iter(range(warm, len(g)))
     iterations, statuses = [], []
 
-    def update():
-        nonlocal s
+    def one_update():
+        nonlocal carry
         t = next(steps)
-        s, est = step(ctrl, s, g[t], evidence[t], goal)
+        carry, est = step(carry, g[t], inputs[t])
         iterations.append(est.status.iterations)
         statuses.append(est.status.status)
-        return s
+        return carry
 
-    times = sample_times(update, repeats=len(g) - warm - 3, warmup=3)
+    times = sample_times(one_update, repeats=len(g) - warm - 3, warmup=3)
     return times, [int(i) for i in iterations[3:]], [int(st) for st in statuses[3:]]
 
 
-def time_online(ctrl, goal, g, evidence, warm: int, plan: bool = True, rounds: int = ROUNDS) -> dict:
-    """Time per update of ``ctrl.online_step(plan)`` (the step with the controller compiled in) over the updates
-    after ``warm`` steps (the window full); ``plan=False``: the estimation phase alone. The log is replayed
-    ``rounds`` times; ``median_ms`` is the lowest of the rounds' medians (a shared host's stolen time inflates
-    whole rounds), ``round_medians_ms`` all of them. ``jitted_*``: the same replays through
-    ``jax.jit(EstimatorController.step)``, which passes the controller's arrays on every call, each round right
-    after the bound step's. Iterations are those of the last round (every round solves the same problems)."""
-    bound = ctrl.online_step(plan)
-    steps = {"bound": lambda c, s, gp, e, go: bound(s, gp, e, go), "jitted": _step if plan else _estimation_step}
-    replays = {name: [] for name in steps}
+def _updates(fn, frontend: TactileFrontend, ctrl: EstimatorController, goal: Goal):
+    """``fn`` (``update``'s signature) as a ``_replay`` step over ``(front-end state, estimator state)``."""
+
+    def step(carry, gripper_pose, evidence):
+        fs, s, _, est = fn(frontend, ctrl, *carry, gripper_pose, evidence, goal)
+        return (fs, s), est
+
+    return step
+
+
+def measurements_for(frontend: TactileFrontend, ctrl: EstimatorController, goal: Goal, g, evidence, plan: bool):
+    """The front-end's measurement of every step of a log, as the online update makes them (each with the
+    estimator's twin prediction)."""
+    step = _update if plan else _estimation_update
+    fs, s, out = frontend.empty_state(), ctrl.empty_state(), []
+    for t in range(len(g)):
+        fs, s, m, _ = step(frontend, ctrl, fs, s, g[t], evidence[t], goal)
+        out.append(m)
+    return out
+
+
+def time_online(frontend, ctrl, goal, g, evidence, warm: int, plan: bool = True, rounds: int = ROUNDS) -> dict:
+    """Time per update of ``online_update(frontend, ctrl, plan)`` (front-end and estimator compiled in) over
+    the updates after ``warm`` steps (the window full); ``plan=False``: the estimation phase alone. The log is
+    replayed ``rounds`` times; ``median_ms`` is the lowest of the rounds' medians (a shared host's stolen time
+    inflates whole rounds), ``round_medians_ms`` all of them. ``jitted_*``: the same replays through
+    ``jax.jit(update)``, which passes the models' arrays on every call, each round right after the bound
+    update's. ``estimator_*``: the estimator's part alone, ``ctrl.online_step(plan)`` on the front-end's
+    measurements of the same log. Iterations are those of the bound update's last round (every round solves
+    the same problems)."""
+    bound, estimator = online_update(frontend, ctrl, plan), ctrl.online_step(plan)
+    measurements = measurements_for(frontend, ctrl, goal, g, evidence, plan)
+    start = (frontend.empty_state(), ctrl.empty_state())
+    runs = {
+        "bound": (_updates(lambda fe, c, *a: bound(*a), frontend, ctrl, goal), start, evidence),
+        "jitted": (_updates(_update if plan else _estimation_update, frontend, ctrl, goal), start, evidence),
+        "estimator": (lambda s, gp, m: estimator(s, gp, m, goal), ctrl.empty_state(), measurements),
+    }
+    replays = {name: [] for name in runs}
     for _ in range(rounds):
-        for name, step in steps.items():
-            replays[name].append(_replay(step, ctrl, goal, g, evidence, warm))
+        for name, (step, first, inputs) in runs.items():
+            replays[name].append(_replay(step, first, g, inputs, warm))
     medians = {name: [1e3 * statistics.median(times) for times, _, _ in r] for name, r in replays.items()}
     _, iterations, statuses = replays["bound"][-1]
     return {
+        "timed": "control.loop.online_update(frontend, ctrl): tactile front-end + estimator-controller",
         "median_ms": min(medians["bound"]),
         "round_medians_ms": medians["bound"],
         "min_ms": 1e3 * min(min(times) for times, _, _ in replays["bound"]),
         "jitted_median_ms": min(medians["jitted"]),
         "jitted_round_medians_ms": medians["jitted"],
+        "estimator_median_ms": min(medians["estimator"]),
+        "estimator_round_medians_ms": medians["estimator"],
         "updates": len(iterations),
         "iterations_median": statistics.median(iterations),
         "iterations_max": max(iterations),
@@ -207,22 +249,32 @@ def measured_state(ctrl: EstimatorController, g, X):
 _batched_measured_state = jax.jit(jax.vmap(measured_state, in_axes=(None, 0, 0)))
 
 
-def time_batched(ctrl, goal, logs, model, batch: int) -> dict:
-    """One vmapped ``step`` of ``batch`` independent full windows (each absorbs its next measurement)."""
+def _running_frontend_state(frontend: TactileFrontend, batch: int) -> FrontendState:
+    """``batch`` front-end states past the first step (the filter steps, it does not start over), with the
+    empty state's uniform message."""
+    fs = frontend.empty_state()._replace(count=jnp.int32(PAST))
+    return jax.tree.map(lambda a: jnp.broadcast_to(a, (batch, *a.shape)), fs)
+
+
+def time_batched(frontend, ctrl, goal, logs, model, batch: int) -> dict:
+    """One vmapped ``update`` (front-end and estimator) of ``batch`` independent full windows (each absorbs
+    its next frame)."""
     g, X = jnp.asarray(logs["g"][:batch, :PAST]), jnp.asarray(logs["X_noisy"][:batch, :PAST])
-    s = _batched_measured_state(ctrl, g, X)
+    state = (_running_frontend_state(frontend, batch), _batched_measured_state(ctrl, g, X))
     evidence = [evidence_for(model, logs["X_noisy"][:batch, t]) for t in range(PAST, PAST + 5)]
     out = iter(range(5))
     iterations = []
 
-    def update():
-        nonlocal s
+    def one_update():
+        nonlocal state
         k = next(out)
-        s, est = _batched_step(ctrl, s, jnp.asarray(logs["g"][:batch, PAST + k]), jnp.asarray(evidence[k]), goal)
+        g_k, e_k = jnp.asarray(logs["g"][:batch, PAST + k]), jnp.asarray(evidence[k])
+        fs, s, _, est = _batched_update(frontend, ctrl, *state, g_k, e_k, goal)
+        state = (fs, s)
         iterations.append(np.asarray(est.status.iterations))
-        return s
+        return state
 
-    times = sample_times(update, repeats=3, warmup=2)
+    times = sample_times(one_update, repeats=3, warmup=2)
     t = statistics.median(times)
     return {
         "batch": batch,
@@ -262,7 +314,8 @@ def time_gtsam(model, logs, n_windows: int) -> dict:
 
     steps = logs["g"].shape[1]
     ours_online = time_online(
-        controller(model, future=0),
+        frontend(model),
+        controller(future=0),
         Goal.create(),
         logs["g"][0],
         evidence_for(model, logs["X_noisy"][0]),
@@ -271,7 +324,7 @@ def time_gtsam(model, logs, n_windows: int) -> dict:
     )
 
     # batch LM on 20-step windows, same initial values
-    ctrl0 = controller(model, future=0)
+    ctrl0 = controller(future=0)
     windows = [estimation_problem(ctrl0, logs["g"][b, :PAST], logs["X_noisy"][b, :PAST]) for b in range(n_windows)]
     order = iter(list(range(n_windows)) * 4)
     ours_iterations = []
@@ -285,7 +338,7 @@ def time_gtsam(model, logs, n_windows: int) -> dict:
     ours_batch_times = sample_times(ours_batch, repeats=2 * n_windows, warmup=n_windows)
 
     with jax.enable_x64(True):
-        ctrl0_64 = controller(model, future=0)
+        ctrl0_64 = controller(future=0)
         graphs = []
         for b in range(n_windows):
             problem, init = estimation_problem(ctrl0_64, logs["g"][b, :PAST], logs["X_noisy"][b, :PAST])
@@ -304,7 +357,7 @@ def time_gtsam(model, logs, n_windows: int) -> dict:
         gtsam_batch_times = sample_times(lambda: gtsam_batch(next(order_g)), repeats=n_windows, warmup=n_windows)
 
         # fixed-lag smoother over log 0: the factors of the whole log, fed step by step
-        ctrl_log = controller(model, past=steps, future=0)
+        ctrl_log = controller(past=steps, future=0)
         problem, init = estimation_problem(ctrl_log, logs["g"][0], logs["X_noisy"][0])
         keys = keys_for(init)
         by_step: dict[int, list] = {}
@@ -386,6 +439,7 @@ def main() -> None:
     parser.add_argument(
         "--online-only", action="store_true", help="print the online update's record as JSON and stop (no file)"
     )
+    parser.add_argument("--out", type=Path, help="write the record here instead of benchmarks/results/")
     args = parser.parse_args()
     gpu = jax.default_backend() == "gpu"
     batches = ([1000] if gpu else [64]) if args.quick else [100, 1000] + ([10000] if gpu else [])
@@ -398,7 +452,7 @@ def main() -> None:
     processes = None
     if gpu or args.online_only:
         evidence0 = evidence_for(model, logs["X_noisy"][0])
-        online = time_online(controller(model), goal, logs["g"][0], evidence0, PAST + 2)
+        online = time_online(frontend(model), controller(), goal, logs["g"][0], evidence0, PAST + 2)
         online["intra_op_threads"] = intra_op_threads()
         if args.online_only:
             print(json.dumps(online))
@@ -407,17 +461,18 @@ def main() -> None:
         processes = online_in_processes(args.quick)
         for name, runs in processes.items():
             medians = ", ".join(f"{r['median_ms']:.2f}" for r in runs)
-            print(f"step in {len(runs)} fresh processes, {name} ({runs[0]['intra_op_threads']} workers): {medians} ms")
+            workers = runs[0]["intra_op_threads"]
+            print(f"update in {len(runs)} fresh processes, {name} ({workers} workers): {medians} ms")
         pool_of_one = sorted(processes["pool_of_one"], key=lambda r: r["median_ms"])
         online = pool_of_one[len(pool_of_one) // 2]
     print(
-        f"online_step (20 past + 10 future): {online['median_ms']:.2f} ms median (jitted step "
-        f"{online['jitted_median_ms']:.2f} ms), {online['iterations_median']} iterations (intra-op pool of "
-        f"{online['intra_op_threads']})"
+        f"online_update (front-end + estimator, 20 past + 10 future): {online['median_ms']:.2f} ms median "
+        f"(jitted update {online['jitted_median_ms']:.2f} ms; the estimator alone {online['estimator_median_ms']:.2f}"
+        f" ms), {online['iterations_median']} iterations (intra-op pool of {online['intra_op_threads']})"
     )
-    batched = [time_batched(controller(model), goal, logs, model, b) for b in batches]
+    batched = [time_batched(frontend(model), controller(), goal, logs, model, b) for b in batches]
     for r in batched:
-        print(f"vmapped step, {r['batch']} windows: {r['median_s']:.3f} s, {r['windows_per_s']:.0f} windows/s")
+        print(f"vmapped update, {r['batch']} windows: {r['median_s']:.3f} s, {r['windows_per_s']:.0f} windows/s")
     try:
         import gtsam  # noqa: F401
 
@@ -428,39 +483,54 @@ def main() -> None:
 
     rows = [
         (
-            "EstimatorController.online_step, 20 past + 10 future",
+            "online_update (front-end + estimator), 20 + 10",
             f"{online['median_ms']:.2f} ms",
             online["iterations_median"],
             "",
         ),
         (
-            "jax.jit(EstimatorController.step), same updates",
+            "jax.jit(update), same updates",
             f"{online['jitted_median_ms']:.2f} ms",
             online["iterations_median"],
             f"{online['jitted_median_ms'] / online['median_ms']:.2f}x",
         ),
+        (
+            "ctrl.online_step() alone, same measurements",
+            f"{online['estimator_median_ms']:.2f} ms",
+            online["iterations_median"],
+            f"{online['estimator_median_ms'] / online['median_ms']:.2f}x",
+        ),
     ]
     for r in batched:
         rows.append(
-            (f"vmapped step, {r['batch']} windows", f"{r['windows_per_s']:.0f} windows/s", r["iterations_median"], "")
+            (f"vmapped update, {r['batch']} windows", f"{r['windows_per_s']:.0f} windows/s", r["iterations_median"], "")
         )
     if comparison:
         c = comparison
-        ratio_lag = c["gtsam_fixed_lag"]["median_ms"] / c["ours_estimation_step"]["median_ms"]
+        ours = c["ours_estimation_step"]
+        ratio_lag = c["gtsam_fixed_lag"]["median_ms"] / ours["median_ms"]
+        ratio_lag_estimator = c["gtsam_fixed_lag"]["median_ms"] / ours["estimator_median_ms"]
         ratio_lm = c["gtsam_batch_lm"]["median_ms"] / c["ours_batch_lm"]["median_ms"]
         c["ratio_fixed_lag"], c["ratio_batch_lm"] = ratio_lag, ratio_lm
+        c["ratio_fixed_lag_estimator"] = ratio_lag_estimator
         rows += [
             (
-                "ours: estimation-only step (20 past)",
-                f"{c['ours_estimation_step']['median_ms']:.2f} ms",
-                c["ours_estimation_step"]["iterations_median"],
+                "ours: estimation-only update (20 past)",
+                f"{ours['median_ms']:.2f} ms",
+                ours["iterations_median"],
+                "",
+            ),
+            (
+                "ours: the estimator alone, same",
+                f"{ours['estimator_median_ms']:.2f} ms",
+                ours["iterations_median"],
                 "",
             ),
             (
                 "GTSAM BatchFixedLagSmoother, lag 20",
                 f"{c['gtsam_fixed_lag']['median_ms']:.2f} ms",
                 c["gtsam_fixed_lag"]["iterations_median"],
-                f"{ratio_lag:.1f}x ours",
+                f"{ratio_lag:.1f}x / {ratio_lag_estimator:.1f}x ours",
             ),
             (
                 "ours: solve, 20-step window",
@@ -485,18 +555,19 @@ def main() -> None:
             f"callback) {us['measured_step']:.0f} us (a step: F_fric, F_cc), {us['measured_slot']:.0f} us (a slot: "
             "F_gp, F_oc)"
         )
-    path = write_result(
-        "estimator",
-        {
-            "quick": args.quick,
-            "log": {"steps": steps, "modes": np.bincount(logs["modes"].ravel(), minlength=5).tolist()},
-            "discrete_cells": model.num_cells,
-            "online_step": online,
-            "online_step_processes": processes,
-            "batched_step": batched,
-            "gtsam": comparison,
-        },
-    )
+    record = {
+        "quick": args.quick,
+        "log": {"steps": steps, "modes": np.bincount(logs["modes"].ravel(), minlength=5).tolist()},
+        "discrete_cells": model.num_cells,
+        "online_step": online,
+        "online_step_processes": processes,
+        "batched_step": batched,
+        "gtsam": comparison,
+    }
+    if args.out is None:
+        path = write_result("estimator", record)
+    else:
+        path = write_json(args.out, {"machine": machine_info(), **record})
     print(f"wrote {path}")
 
 

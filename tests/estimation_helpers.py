@@ -1,5 +1,7 @@
-"""Helpers shared by the solver and estimator tests: float64 pose comparisons, GTSAM LM settings, and
-estimator windows built from friction-model trajectories with measurement noise."""
+"""Helpers shared by the friction, solver and estimator tests: the test object's hull, float64 pose
+comparisons, GTSAM LM settings, estimator windows built from friction-model trajectories with measurement
+noise, and tactile measurements that carry given MAPs (directly, or through a discrete model whose filter
+hands them out)."""
 
 from __future__ import annotations
 
@@ -12,7 +14,10 @@ from texterity_jax.estimation.estimator import _PRIOR_SLOTS, EstimatorController
 from texterity_jax.estimation.solver import DensePrior
 from texterity_jax.friction.model import FrictionParams
 from texterity_jax.geometry import Floor, compose, lowest_point, relative
+from texterity_jax.perception.frontend import TactileMeasurement
 
+HULL = np.array([[-0.025, -0.005], [0.0, -0.008], [0.025, -0.004], [0.027, 0.005], [0.0, 0.008], [-0.024, 0.006]])
+"""The test object: a convex hexagon, 5.2 x 1.6 cm, counter-clockwise, in the object frame (m)."""
 TRUTH = FrictionParams(150.0, 0.5)
 """The plant's friction parameters ``(F_max/M_max [1/m], mu)``."""
 PRIOR = FrictionParams(100.0, 0.35)
@@ -110,6 +115,25 @@ def measured_state(
     )
 
 
+def tactile_measurement(X_map, confidence=None) -> TactileMeasurement:
+    """The front-end's measurement of ``(..., 3)`` MAP relative poses at ``(...,)`` confidences (default 1)
+    without a mask: what ``TactileFrontend.step`` hands the estimator when the filter's MAP is ``X_map``
+    (not registered, one hypothesis). Batched over the leading axes, e.g. ``(T, ...)`` for ``lax.scan``."""
+    X_map = jnp.asarray(X_map, jnp.float32)
+    batch = X_map.shape[:-1]
+    confidence = jnp.ones(batch, jnp.float32) if confidence is None else jnp.asarray(confidence, jnp.float32)
+    return TactileMeasurement(
+        X_map=X_map,
+        confidence=jnp.broadcast_to(confidence, batch),
+        X_reg=X_map,
+        information=jnp.zeros((*batch, 3, 3), jnp.float32),
+        registered=jnp.zeros(batch, bool),
+        discrete=X_map,
+        hypotheses=X_map[..., None, :],
+        hypothesis_scores=jnp.zeros((*batch, 1), jnp.float32),
+    )
+
+
 def map_model(X_map, hull, floor: Floor, confidence=None) -> tuple[DiscreteModel, np.ndarray]:
     """A discrete model that hands the estimator given MAP relative poses at given confidences, and its
     evidence.
@@ -118,8 +142,9 @@ def map_model(X_map, hull, floor: Floor, confidence=None) -> tuple[DiscreteModel
     every other. Row ``t`` of the returned ``(T, K T)`` evidence is 0 on ``n_t = round(1 / confidence[t])``
     copies of pose ``t`` and -1e4 elsewhere, far below the model's height terms: the copies tie exactly
     (same pose, same heights), so the filter's MAP at step ``t`` is ``X_map[t]`` and its confidence (the
-    MAP's share of the max-marginals) ``1 / n_t``. With it ``EstimatorController.step`` runs unchanged on
-    tactile MAPs that come from outside the grid. ``confidence``: ``(T,)`` in (0, 1], default 1.
+    MAP's share of the max-marginals) ``1 / n_t``. With it the front-end's filter
+    (``TactileFrontend.step``) runs unchanged on tactile MAPs that come from outside the grid.
+    ``confidence``: ``(T,)`` in (0, 1], default 1.
     """
     X_map = np.asarray(X_map, np.float32)
     n = len(X_map)

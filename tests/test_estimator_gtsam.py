@@ -24,8 +24,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from estimation_helpers import PRIOR, TRUTH, gtsam_lm_params, map_model, measured_state, noisy_measurements, pose_gaps
-from test_friction import HULL
+from estimation_helpers import HULL, PRIOR, TRUTH, gtsam_lm_params, measured_state, noisy_measurements, pose_gaps
 
 from texterity_jax import friction as fr
 from texterity_jax.estimation import factors
@@ -44,9 +43,8 @@ FLOAT32 = LMConfig(max_iterations=300, cost_rtol=1e-9)
 
 
 def _controller(steps: int) -> EstimatorController:
-    """The estimator over ``steps`` past slots and no future ones (its discrete model is not used here)."""
-    model, _ = map_model(np.zeros((1, 3)), HULL, Floor())
-    return EstimatorController.create(model, HULL, Floor(), PRIOR, EstimatorConfig(past=steps, future=0))
+    """The estimator over ``steps`` past slots and no future ones."""
+    return EstimatorController.create(HULL, Floor(), PRIOR, EstimatorConfig(past=steps, future=0))
 
 
 def _windows(seed: int, count: int = WINDOWS) -> list[dict]:

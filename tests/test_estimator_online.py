@@ -1,17 +1,22 @@
-"""``EstimatorController.online_step``: the step with the controller compiled in, against the jitted step."""
+"""The online update with the front-end and the controller compiled in (``control.loop.online_update``) and
+``EstimatorController.online_step``, each against its jitted counterpart; ``plan`` must be static."""
 
 import re
 
 import jax
+import jax.numpy as jnp
 import numpy as np
-from estimation_helpers import PRIOR, TRUTH, map_model, noisy_measurements
+import pytest
+from estimation_helpers import HULL, PRIOR, TRUTH, map_model, noisy_measurements
 
-from texterity_jax import friction as friction
+from texterity_jax import friction as fr
+from texterity_jax.control.loop import online_update, update
 from texterity_jax.estimation.estimator import EstimatorConfig, EstimatorController, Goal
 from texterity_jax.geometry import Floor, relative
+from texterity_jax.perception.frontend import TactileFrontend
 
-HULL = np.array([[-0.025, -0.005], [0.0, -0.008], [0.025, -0.004], [0.027, 0.005], [0.0, 0.008], [-0.024, 0.006]])
 STEPS = 10
+"""Past the sixth step the window (6 past slots) is full and slides (marginalisation)."""
 
 
 def _main_parameters(lowered) -> int:
@@ -20,27 +25,88 @@ def _main_parameters(lowered) -> int:
     return len(re.findall(r"%arg\d+:", signature))
 
 
-def test_online_step_is_the_jitted_step_bit_for_bit_and_takes_no_controller_arrays():
-    data, truth = friction.synthetic_data(0, TRUTH, HULL, 1, STEPS)
+def _assert_identical(a, b, err_msg: str) -> None:
+    leaves_a, leaves_b = jax.tree.leaves(a), jax.tree.leaves(b)
+    assert len(leaves_a) == len(leaves_b), err_msg
+    for x, y in zip(leaves_a, leaves_b, strict=True):
+        np.testing.assert_array_equal(np.asarray(x), np.asarray(y), err_msg=err_msg)
+
+
+@pytest.fixture(scope="module")
+def problem():
+    """A friction-model log of ``STEPS`` steps, a front-end whose filter hands out its noisy MAPs
+    (``map_model``), the controller (6 past + 3 future slots) and a relative-angle goal."""
+    data, truth = fr.synthetic_data(0, TRUTH, HULL, 1, STEPS)
     g_measured, X_map = noisy_measurements(np.random.default_rng(0), data.gripper[0], truth.object[0])
     model, evidence = map_model(X_map, HULL, Floor())
-    ctrl = EstimatorController.create(model, HULL, Floor(), PRIOR, EstimatorConfig(past=6, future=3))
+    frontend = TactileFrontend.create(model)
+    ctrl = EstimatorController.create(HULL, Floor(), PRIOR, EstimatorConfig(past=6, future=3))
     X0 = np.asarray(relative(data.gripper[0, 0], truth.object[0, 0]))
     goal = Goal.create(relative=X0 + np.array([0.0, 0.0, 0.2]), relative_mask=(0.0, 0.0, 1.0))
-    g_measured = g_measured.astype(np.float32)
+    return frontend, ctrl, g_measured.astype(np.float32), X_map, evidence, goal
 
-    online, reference = ctrl.online_step(), jax.jit(EstimatorController.step)
-    s_online = s_reference = ctrl.empty_state()
-    for t in range(STEPS):  # past the sixth step the window is full and slides (marginalisation)
-        s_reference, est_reference = reference(ctrl, s_reference, g_measured[t], evidence[t], goal)
-        s_online, est_online = online(s_online, g_measured[t], evidence[t], goal)
-        pairs = zip(jax.tree.leaves((s_reference, est_reference)), jax.tree.leaves((s_online, est_online)), strict=True)
-        for a, b in pairs:
-            np.testing.assert_array_equal(np.asarray(a), np.asarray(b), err_msg=f"step {t}")
+
+def test_map_model_hands_the_frontend_the_given_maps_and_confidences():
+    """``estimation_helpers.map_model``'s contract: the filter's MAP at step ``t`` is ``X_map[t]`` and its
+    confidence the one asked for, whatever the gripper does."""
+    data, truth = fr.synthetic_data(1, TRUTH, HULL, 1, STEPS)
+    g_measured, X_map = noisy_measurements(np.random.default_rng(1), data.gripper[0], truth.object[0])
+    confidence = np.where(np.arange(STEPS) % 3 == 2, 0.25, 1.0)
+    model, evidence = map_model(X_map, HULL, Floor(), confidence)
+    frontend = TactileFrontend.create(model)
+    step = jax.jit(TactileFrontend.step)
+    fs = frontend.empty_state()
+    for t in range(STEPS):
+        fs, m = step(frontend, fs, jnp.asarray(g_measured[t], jnp.float32), evidence[t])
+        np.testing.assert_allclose(np.asarray(m.X_map), X_map[t], atol=1e-6, err_msg=f"step {t}")
+        np.testing.assert_allclose(float(m.confidence), confidence[t], rtol=1e-5, err_msg=f"step {t}")
+        assert not bool(m.registered)
+
+
+def test_online_update_is_the_jitted_update_bit_for_bit_and_takes_no_frontend_or_controller_arrays(problem):
+    frontend, ctrl, g_measured, _, evidence, goal = problem
+    online, reference = online_update(frontend, ctrl), jax.jit(update)
+    ref = got = (frontend.empty_state(), ctrl.empty_state())
+    for t in range(STEPS):
+        fs, s, m_ref, est_ref = reference(frontend, ctrl, *ref, g_measured[t], evidence[t], goal)
+        ref = (fs, s)
+        fs, s, m_got, est_got = online(*got, g_measured[t], evidence[t], goal)
+        got = (fs, s)
+        _assert_identical((ref, m_ref, est_ref), (got, m_got, est_got), f"step {t}")
+    assert int(est_got.plan_status.iterations) > 0  # the plan was solved
+    assert int(got[1].first_slot) == -1  # the window slid past the episode's first step
+
+    # jit drops unused arguments, so the counts are bounds: the jitted update takes the models' arrays.
+    args = (*got, g_measured[0], evidence[0], goal)
+    n_call = len(jax.tree.leaves(args))
+    assert _main_parameters(online.lower(*args)) <= n_call
+    n_models = len(jax.tree.leaves((frontend, ctrl)))
+    assert _main_parameters(reference.lower(frontend, ctrl, *args)) > n_call + n_models // 2
+
+
+def test_online_step_is_the_jitted_step_bit_for_bit_and_takes_no_controller_arrays(problem):
+    frontend, ctrl, g_measured, _, evidence, goal = problem
+    # the front-end's measurements of the log, each with the twin prediction of the reference run
+    fe_step = jax.jit(TactileFrontend.step)
+    online = ctrl.online_step()
+    reference = jax.jit(EstimatorController.step, static_argnames="plan")
+    fs, s_reference, s_online = frontend.empty_state(), ctrl.empty_state(), ctrl.empty_state()
+    for t in range(STEPS):
+        fs, m = fe_step(frontend, fs, g_measured[t], evidence[t], None, ctrl.predict(s_reference, g_measured[t]))
+        s_reference, est_reference = reference(ctrl, s_reference, g_measured[t], m, goal, plan=True)
+        s_online, est_online = online(s_online, g_measured[t], m, goal)
+        _assert_identical((s_reference, est_reference), (s_online, est_online), f"step {t}")
     assert int(est_online.plan_status.iterations) > 0  # the plan was solved
+    assert int(s_online.first_slot) == -1  # the window slid past the episode's first step
 
-    # jit drops unused arguments, so the counts are bounds: the jitted step takes the controller's arrays.
-    args = (s_online, g_measured[0], evidence[0], goal)
+    args = (s_online, g_measured[0], m, goal)
     n_call = len(jax.tree.leaves(args))
     assert _main_parameters(online.lower(*args)) <= n_call
     assert _main_parameters(reference.lower(ctrl, *args)) > n_call + len(jax.tree.leaves(ctrl)) // 2
+
+
+def test_a_traced_plan_is_refused_with_a_clear_type_error(problem):
+    frontend, ctrl, g_measured, _, evidence, goal = problem
+    _, m = frontend.step(frontend.empty_state(), g_measured[0], evidence[0])
+    with pytest.raises(TypeError, match="plan must be a Python bool.*static_argnames='plan'"):
+        jax.jit(EstimatorController.step)(ctrl, ctrl.empty_state(), g_measured[0], m, goal, plan=False)

@@ -3,12 +3,12 @@
 The window side is ``EstimatorController.step`` itself, unchanged, run online over a 200-step log (20 past
 + 10 future slots, the estimator's default sigmas and LM settings, no goal): each slide marginalises the
 dropped state into a prior on the next one and ``V`` (``solver.marginalize``), exactly what users run.
-Its tactile input is the MAP of the discrete filter; to feed it the log's MAPs (truth + noise) instead of
-grid cells, the discrete model's cells are copies of those MAPs (``estimation_helpers.map_model``: the
-filter's MAP at step ``t`` is ``X_map[t]``, its confidence the one asked for; checked below).
+Its tactile input is one ``TactileMeasurement`` per step, as the front-end hands it over; here it carries
+the log's MAPs (truth + noise) and their confidences directly (``estimation_helpers.tactile_measurement``:
+no registration), so no discrete filter runs.
 
 The full batch is the estimator's own estimation problem over all 200 past slots
-(``EstimatorController.window_problem`` with ``past=200``, the online run's MAPs and confidences), so both sides
+(``EstimatorController.window_problem`` with ``past=200``, the same MAPs and confidences), so both sides
 have the same factors. Without marginalisation (the dropped states simply forgotten) the last window
 would solve the factors of its own 20 steps and nothing else: the same problem with only the last 20
 slots measured (the estimator's right-aligned start-up layout: unmeasured slots are tied to their
@@ -20,11 +20,11 @@ in contact (stick and slide, no separation, no contact switch). Its last 30 MAPs
 confidence everywhere 20 steps of MAPs pin the relative pose about as well as 200 (the friction factor's
 per-step noise gives the poses a memory of ~10 steps) and forgetting costs only 0.1-0.7 mm / 0.1-0.7 deg.
 
-Measured (this log, noise seed 0): marginalised 0.03 mm / 0.05 deg from the full batch, forgotten
-0.65 mm / 1.3 deg. Over noise seeds 0-3 the marginalised gap is 0.25 / 1.21 / 0.38 / 0.32 times the
-tolerance and the forgotten one 6.4 / 4.8 / 1.3 / 1.5 times: the marginal prior is a linearisation, and
+Measured (this log, noise seed 0): marginalised 0.02 mm / 0.07 deg from the full batch, forgotten
+0.67 mm / 1.3 deg. Over noise seeds 0-3 the marginalised gap is 0.33 / 0.95 / 0.14 / 0.17 times the
+tolerance and the forgotten one 6.7 / 4.8 / 1.3 / 1.4 times: the marginal prior is a linearisation, and
 where a step of F_fric sits on its stick / slide boundary when it is dropped, the information it passes
-on about ``V`` (mu matters only when sliding) depends on the side; seed 1 ends with mu 0.39 against the
+on about ``V`` (mu matters only when sliding) depends on the side; seed 1 ends with mu 0.38 against the
 full batch's 0.47.
 """
 
@@ -36,15 +36,14 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from estimation_helpers import PRIOR, TRUTH, map_model, measured_state, noisy_measurements, pose_gaps
-from test_friction import HULL
+from estimation_helpers import HULL, PRIOR, TRUTH, measured_state, noisy_measurements, pose_gaps, tactile_measurement
 
 from texterity_jax import friction as fr
 from texterity_jax.estimation.estimator import OFFLINE_LM, EstimatorConfig, EstimatorController, Goal
 from texterity_jax.estimation.solver import LMConfig, Status, solve
 from texterity_jax.geometry import Floor, compose, lowest_point, relative
 
-pytestmark = pytest.mark.slow  # ~2-3 min: two big compilations (the online step, the 210-slot batch)
+pytestmark = pytest.mark.slow  # ~1.5 min: two big compilations (the online step, the 210-slot batch)
 
 T = 200
 TOL_TRN, TOL_ROT = 2e-4, float(np.deg2rad(0.2))
@@ -78,14 +77,15 @@ def pivot_log(steps: int = T):
 
 
 @jax.jit
-def run_online(ctrl: EstimatorController, g_measured: jax.Array, evidence: jax.Array):
-    """``ctrl.step`` over the log (one ``lax.scan``) -> final state and the per-step MAP and confidence."""
+def run_online(ctrl: EstimatorController, g_measured: jax.Array, measurements):
+    """``ctrl.step`` over the log (one ``lax.scan`` over the ``(T, ...)`` measurements) -> final state and the
+    per-step status of the estimation solve."""
 
     def body(s, xs):
         s, est = ctrl.step(s, xs[0], xs[1], GOAL)
-        return s, (s.X_map[-1], s.map_weight[-1], est.status.status)
+        return s, est.status.status
 
-    return jax.lax.scan(body, ctrl.empty_state(), (g_measured, evidence))
+    return jax.lax.scan(body, ctrl.empty_state(), (g_measured, measurements))
 
 
 def _gaps(values, start: int, ref, ref_start: int, count: int) -> dict:
@@ -106,17 +106,15 @@ def test_sliding_window_with_marginalisation_matches_the_full_batch():
     assert 0.2 < np.mean(modes == fr.Mode.STICK) < 0.8  # and both sticks and slides: V is observable
     g_meas, X_map = noisy_measurements(np.random.default_rng(0), gripper, objects)
     g_meas, X_map = g_meas.astype(np.float32), X_map.astype(np.float32)
-    confidence = np.where(np.arange(T) >= T - 30, 0.1, 1.0)
-    model, evidence = map_model(X_map, HULL, Floor(), confidence)
+    weights = np.where(np.arange(T) >= T - 30, 0.1, 1.0).astype(np.float32)
     # the offline solver settings: the window converged at each step, so what is left is the marginalisation's
-    ctrl = EstimatorController.create(model, HULL, Floor(), PRIOR, EstimatorConfig(lm=OFFLINE_LM))
+    ctrl = EstimatorController.create(HULL, Floor(), PRIOR, EstimatorConfig(lm=OFFLINE_LM))
     P = ctrl.config.past
 
-    final, (maps, weights, statuses) = run_online(ctrl, g_meas, evidence)
-    np.testing.assert_allclose(np.asarray(maps), X_map, atol=1e-6)  # the estimator saw the log's MAPs
-    np.testing.assert_allclose(np.asarray(weights), confidence, rtol=1e-5)
-    weights = np.asarray(weights)
+    final, statuses = run_online(ctrl, g_meas, tactile_measurement(X_map, weights))
     assert np.all(np.asarray(statuses) != Status.FAILED)
+    assert int(final.count) == T and int(final.first_slot) == -1  # every step absorbed, the first marginalised
+    np.testing.assert_array_equal(np.asarray(final.map_weight), weights[-P:])  # the window holds the last P
 
     full_ctrl = dataclasses.replace(ctrl, config=dataclasses.replace(ctrl.config, past=T))
     batch = measured_state(full_ctrl, g_meas, X_map, weights)

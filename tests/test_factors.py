@@ -47,13 +47,14 @@ def test_contact_maintenance_carries_the_contact_with_a_gripper_rotation():
     point's height, computed here by hand."""
     g_prev = np.array([0.0, 0.03, 0.0])
     c = np.array([0.01, 0.0])
-    dtheta = 0.05
     arm = c - g_prev[:2]
-    rot = np.array([[np.cos(dtheta), -np.sin(dtheta)], [np.sin(dtheta), np.cos(dtheta)]])
-    carried = g_prev[:2] + rot @ arm
-    expected = max(0.0, carried[1] + 3e-5)
-    assert expected > 0  # this turn lifts the contact
-    assert _cm(g_prev, c, g_prev + [0.0, 0.0, dtheta]) == pytest.approx(expected, abs=2e-7)
+    for dtheta, lifts in ((0.05, True), (-0.05, False)):  # this turn lifts the contact, the other presses it
+        rot = np.array([[np.cos(dtheta), -np.sin(dtheta)], [np.sin(dtheta), np.cos(dtheta)]])
+        carried = g_prev[:2] + rot @ arm
+        expected = max(0.0, carried[1] + 3e-5)
+        got = _cm(g_prev, c, g_prev + [0.0, 0.0, dtheta])
+        assert got == pytest.approx(expected, abs=2e-7)
+        assert (got > 1e-5) == lifts, (dtheta, got)
 
 
 @pytest.mark.parametrize(
@@ -130,8 +131,7 @@ def _paper_plan_groups(ctrl, goal):
 def test_the_stacked_plan_factors_have_the_normal_equations_of_the_papers_factors(goal_kind):
     """``plan_window``'s two stacked groups (one per planned step, one for the goals) against the eight
     factors one group each: the same cost, gradient and ``J^T W J`` on a plan off its optimum."""
-    from estimation_helpers import PRIOR, TRUTH, map_model, measured_state
-    from test_friction import HULL
+    from estimation_helpers import HULL, PRIOR, TRUTH, measured_state
 
     from texterity_jax import friction as fr
     from texterity_jax.estimation.estimator import EstimatorConfig, EstimatorController, Goal
@@ -140,8 +140,7 @@ def test_the_stacked_plan_factors_have_the_normal_equations_of_the_papers_factor
     cfg = EstimatorConfig(past=6, future=5)
     data, truth = fr.synthetic_data(0, TRUTH, HULL, 1, cfg.past + cfg.future)
     X = np.asarray(jax.vmap(relative)(data.gripper[0], truth.object[0]))
-    model, _ = map_model(X[: cfg.past], HULL, Floor())
-    ctrl = EstimatorController.create(model, HULL, Floor(), PRIOR, cfg)
+    ctrl = EstimatorController.create(HULL, Floor(), PRIOR, cfg)
     s = measured_state(ctrl, data.gripper[0, : cfg.past], X[: cfg.past])
     plan = slice(cfg.past, None)  # the planned slots: the log's own future, jittered off the friction model
     values = s.values.set(
@@ -167,8 +166,7 @@ def test_the_stacked_estimation_factors_have_the_normal_equations_of_the_papers_
     """``window_problem``'s stacked groups (one per measured step, one per measured slot) against F_gp, F_fric,
     F_oc, F_cc and the tie one group each, on a window whose first two slots are unfilled (the ties on there,
     the paper's factors off) with values off their optimum: the same cost, gradient and ``J^T W J``."""
-    from estimation_helpers import PRIOR, TRUTH, map_model, measured_state
-    from test_friction import HULL
+    from estimation_helpers import HULL, PRIOR, TRUTH, measured_state
 
     from texterity_jax import friction as fr
     from texterity_jax.estimation.estimator import EstimatorConfig, EstimatorController
@@ -178,8 +176,7 @@ def test_the_stacked_estimation_factors_have_the_normal_equations_of_the_papers_
     P = cfg.past
     data, truth = fr.synthetic_data(1, TRUTH, HULL, 1, P)
     X = np.asarray(jax.vmap(relative)(data.gripper[0], truth.object[0]))
-    model, _ = map_model(X, HULL, Floor())
-    ctrl = EstimatorController.create(model, HULL, Floor(), PRIOR, cfg)
+    ctrl = EstimatorController.create(HULL, Floor(), PRIOR, cfg)
     filled = np.arange(P) >= 2
     s = measured_state(ctrl, data.gripper[0], X, filled=filled)
     s = s._replace(

@@ -7,15 +7,13 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from estimation_helpers import HULL
 from hypothesis import example, given, settings
 from hypothesis import strategies as st
 
 from texterity_jax import friction as fr
 from texterity_jax.estimation import factors
 from texterity_jax.geometry import Floor, lowest_point, relative, to_se2, transform_points
-
-HULL = np.array([[-0.025, -0.005], [0.0, -0.008], [0.025, -0.004], [0.027, 0.005], [0.0, 0.008], [-0.024, 0.006]])
-"""A convex hexagon, 5.2 x 1.6 cm, counter-clockwise, in the object frame (m)."""
 
 LOADED = (fr.Mode.STICK, fr.Mode.SLIDE_POS, fr.Mode.SLIDE_NEG)
 

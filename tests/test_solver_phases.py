@@ -80,4 +80,7 @@ def test_a_solve_with_frozen_entries_is_conditioned_on_them():
     g0 = np.abs(np.asarray(linearize(second, v1)[1])[free]).max()
     assert np.abs(np.asarray(g)[free]).max() < 1e-2 * g0
     assert np.abs(np.asarray(g)[~free]).max() > 1e-2 * g0
-    assert int(status.iterations) >= 1 and float(status.final_cost) <= float(status.initial_cost)
+    # the status reports the costs of the start and of the conditioned optimum (0.71 of it here)
+    initial, final = float(linearize(second, v1)[0]), float(linearize(second, values)[0])
+    np.testing.assert_allclose([float(status.initial_cost), float(status.final_cost)], [initial, final], rtol=1e-5)
+    assert final < 0.9 * initial
