@@ -273,10 +273,14 @@ def estimator_rows(res: Results) -> list[tuple[str, Callable[[dict], str | None]
         factors = est.get("gtsam", {}).get("factors_per_window")
         graph = f"estimation graph ({factors} factors)" if factors else "estimation graph"
         rows += [
-            ("continuous update (`EstimatorController.online_step`, receding horizon)", step, "estimator"),
+            (
+                "continuous update (`control.loop.online_update`: front-end + estimator, receding horizon)",
+                step,
+                "estimator",
+            ),
             (f"continuous update, {graph}: ours vs GTSAM `BatchFixedLagSmoother`", fixed_lag, "estimator"),
             (f"full batch, {graph}: our LM `solve` vs GTSAM LM", batch_lm, "estimator"),
-            ("vmapped `EstimatorController.step`, one update of a batch of windows", vmapped, "estimator"),
+            ("vmapped `control.loop.update`, one update of a batch of windows", vmapped, "estimator"),
         ]
     micro = res.get("solver_micro") or res.get("solver_micro", gpu=True)
     if micro is not None:
