@@ -14,7 +14,7 @@ from texterity_jax.estimation.estimator import _PRIOR_SLOTS, EstimatorController
 from texterity_jax.estimation.solver import DensePrior
 from texterity_jax.friction.model import FrictionParams
 from texterity_jax.geometry import Floor, compose, lowest_point, relative
-from texterity_jax.perception.frontend import TactileMeasurement
+from texterity_jax.perception.measurement import TactileMeasurement
 
 HULL = np.array([[-0.025, -0.005], [0.0, -0.008], [0.025, -0.004], [0.027, 0.005], [0.0, 0.008], [-0.024, 0.006]])
 """The test object: a convex hexagon, 5.2 x 1.6 cm, counter-clockwise, in the object frame (m)."""
@@ -154,3 +154,11 @@ def map_model(X_map, hull, floor: Floor, confidence=None) -> tuple[DiscreteModel
     model = DiscreteModel.create(cells, np.tile(np.arange(k * n), (k * n, 1)), hull, floor, dense_stencil=False)
     on = (np.arange(k * n)[None] % n == np.arange(n)[:, None]) & (np.arange(k * n)[None] // n < copies[:, None])
     return model, np.where(on, 0.0, -1e4).astype(np.float32)
+
+
+def assert_identical(a, b, err_msg: str) -> None:
+    """Two pytrees with the same structure and bit-identical leaves."""
+    leaves_a, leaves_b = jax.tree.leaves(a), jax.tree.leaves(b)
+    assert len(leaves_a) == len(leaves_b), err_msg
+    for x, y in zip(leaves_a, leaves_b, strict=True):
+        np.testing.assert_array_equal(np.asarray(x), np.asarray(y), err_msg=err_msg)

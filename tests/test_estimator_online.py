@@ -7,7 +7,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from estimation_helpers import HULL, PRIOR, TRUTH, map_model, noisy_measurements
+from estimation_helpers import HULL, PRIOR, TRUTH, assert_identical, map_model, noisy_measurements
 
 from texterity_jax import friction as fr
 from texterity_jax.control.loop import online_update, update
@@ -23,13 +23,6 @@ def _main_parameters(lowered) -> int:
     """Number of parameters of a lowered function's StableHLO ``main``."""
     signature = re.search(r"func\.func public @main\((.*?)\) ->", lowered.as_text(), re.S).group(1)
     return len(re.findall(r"%arg\d+:", signature))
-
-
-def _assert_identical(a, b, err_msg: str) -> None:
-    leaves_a, leaves_b = jax.tree.leaves(a), jax.tree.leaves(b)
-    assert len(leaves_a) == len(leaves_b), err_msg
-    for x, y in zip(leaves_a, leaves_b, strict=True):
-        np.testing.assert_array_equal(np.asarray(x), np.asarray(y), err_msg=err_msg)
 
 
 @pytest.fixture(scope="module")
@@ -72,7 +65,7 @@ def test_online_update_is_the_jitted_update_bit_for_bit_and_takes_no_frontend_or
         ref = (fs, s)
         fs, s, m_got, est_got = online(*got, g_measured[t], evidence[t], goal)
         got = (fs, s)
-        _assert_identical((ref, m_ref, est_ref), (got, m_got, est_got), f"step {t}")
+        assert_identical((ref, m_ref, est_ref), (got, m_got, est_got), f"step {t}")
     assert int(est_got.plan_status.iterations) > 0  # the plan was solved
     assert int(got[1].first_slot) == -1  # the window slid past the episode's first step
 
@@ -95,7 +88,7 @@ def test_online_step_is_the_jitted_step_bit_for_bit_and_takes_no_controller_arra
         fs, m = fe_step(frontend, fs, g_measured[t], evidence[t], None, ctrl.predict(s_reference, g_measured[t]))
         s_reference, est_reference = reference(ctrl, s_reference, g_measured[t], m, goal, plan=True)
         s_online, est_online = online(s_online, g_measured[t], m, goal)
-        _assert_identical((s_reference, est_reference), (s_online, est_online), f"step {t}")
+        assert_identical((s_reference, est_reference), (s_online, est_online), f"step {t}")
     assert int(est_online.plan_status.iterations) > 0  # the plan was solved
     assert int(s_online.first_slot) == -1  # the window slid past the episode's first step
 

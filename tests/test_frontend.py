@@ -15,6 +15,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from estimation_helpers import assert_identical
 
 from texterity_jax import friction as fr
 from texterity_jax.apps.pipeline import estimate_discrete
@@ -49,13 +50,6 @@ def by_hand(fe, ctrl, fstate, state, gripper_pose, evidence, goal, mask):
     fstate, measurement = fe.step(fstate, gripper_pose, evidence, mask, ctrl.predict(state, gripper_pose))
     state, estimate = ctrl.step(state, gripper_pose, measurement, goal, True)
     return fstate, state, measurement, estimate
-
-
-def _assert_identical(a, b, err_msg: str) -> None:
-    leaves_a, leaves_b = jax.tree.leaves(a), jax.tree.leaves(b)
-    assert len(leaves_a) == len(leaves_b), err_msg
-    for x, y in zip(leaves_a, leaves_b, strict=True):
-        np.testing.assert_array_equal(np.asarray(x), np.asarray(y), err_msg=err_msg)
 
 
 @pytest.fixture(scope="module")
@@ -143,7 +137,7 @@ def test_frontend_step_then_estimator_step_is_the_loops_update(problem, controll
         got = (fs, s)
         fs_ref, s_ref, meas_ref, est_ref = loop_update(fe, ctrl, *ref, g[t], ev, goal, mask)
         ref = (fs_ref, s_ref)
-        _assert_identical((got, meas, est), (ref, meas_ref, est_ref), f"step {t}")
+        assert_identical((got, meas, est), (ref, meas_ref, est_ref), f"step {t}")
         registered.append(bool(meas.registered))
     assert int(got[0].count) == len(masks[0]) and int(got[1].first_slot) == -1  # the window slid
     assert any(registered), registered
