@@ -307,9 +307,13 @@ def test_architecture_names_every_subpackage():
     assert not missing, f"docs/architecture.md has no row for {missing}"
 
 
+_NOT_SOURCE = {".git", ".venv", "build", "__pycache__", ".pytest_cache", ".ruff_cache", ".hypothesis"}
+
+
 def _repository_files() -> list[Path]:
+    """The repository's files: git's list where this is a checkout, else every file outside build folders."""
     if shutil.which("git") is None or not (ROOT / ".git").exists():
-        pytest.skip("not a git checkout")
+        return [p for p in ROOT.rglob("*") if p.is_file() and not _NOT_SOURCE & set(p.relative_to(ROOT).parts)]
     listed = subprocess.run(
         ["git", "ls-files", "--cached", "--others", "--exclude-standard"],
         cwd=ROOT,

@@ -44,8 +44,7 @@ def test_every_number_comes_from_the_results(tmp_path):
         (tmp_path / f.name).write_text(f.read_text())
     solver = tmp_path / "solver_micro.json"
     estimator = tmp_path / "estimator.json"
-    if not solver.exists() or not estimator.exists():
-        pytest.skip("no solver_micro.json / estimator.json")
+    assert solver.exists() and estimator.exists(), "benchmarks/results lacks solver_micro.json / estimator.json"
     data = json.loads(solver.read_text())
     data["solve"]["median_ms"] = 123456.0
     solver.write_text(json.dumps(data))
