@@ -135,10 +135,8 @@ class FrictionPlant:
 
     def truth(self, conditions: FrictionParams, state: FrictionState) -> Truth:
         """The plant's state; in contact while the last step loaded the floor (stick or slide, or none yet)."""
-        loaded = (state.mode == Mode.NONE) | (state.mode == Mode.STICK)
-        loaded = loaded | (state.mode == Mode.SLIDE_POS) | (state.mode == Mode.SLIDE_NEG)
-        X = relative(state.gripper, state.object)
-        return Truth(state.gripper, state.object, state.contact, X, loaded)
+        loaded = jnp.isin(state.mode, jnp.array([Mode.NONE, Mode.STICK, Mode.SLIDE_POS, Mode.SLIDE_NEG]))
+        return Truth(state.gripper, state.object, state.contact, relative(state.gripper, state.object), loaded)
 
     def observe(self, conditions: FrictionParams, state: FrictionState, key: jax.Array) -> Observation:
         """The rendered mask and measured gripper pose with the plant's noise (``noisy_observation``)."""

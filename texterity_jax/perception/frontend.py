@@ -154,10 +154,13 @@ class TactileFrontend:
             lambda: discrete_init(self.discrete, evidence, gripper_pose),
             lambda: discrete_step(self.discrete, state.filter, evidence, gripper_pose),
         )
-        best = jnp.argmax(filt.log_msg)
-        confidence = 1.0 / jnp.sum(jnp.exp(filt.log_msg - filt.log_msg[best]))
-        X_ref = self._refined_map(filt.log_msg)
-        measurement = self._measure(X_ref, confidence, filt.log_msg, mask, predicted, state.count)
+        log_msg = filt.log_msg
+        cells = mode_check.distinct_modes(self.discrete, log_msg, self.config.hypotheses)  # the MAP first
+        best = cells[0]
+        confidence = 1.0 / jnp.sum(jnp.exp(log_msg - log_msg[best]))
+        hypotheses = (self.discrete.poses[cells], log_msg[cells] - log_msg[best])
+        X_ref = self._refined_map(log_msg, best)
+        measurement = self._measure(X_ref, confidence, hypotheses, mask, predicted, state.count)
         return FrontendState(filter=filt, count=state.count + 1), measurement
 
     def smoothed(
@@ -174,14 +177,13 @@ class TactileFrontend:
         X = self.discrete.poses[cell]
         scores = jnp.zeros(self.config.hypotheses).at[1:].set(-jnp.inf)
         hyps = jnp.broadcast_to(X, (self.config.hypotheses, 3))
-        measurement = self._measure(X, confidence, None, mask, predicted, state.count, (hyps, scores))
+        measurement = self._measure(X, confidence, (hyps, scores), mask, predicted, state.count)
         return state._replace(count=state.count + 1), measurement
 
-    def _refined_map(self, log_msg: jax.Array) -> jax.Array:
+    def _refined_map(self, log_msg: jax.Array, best: jax.Array) -> jax.Array:
         """``(3,)`` the MAP cell moved to the mean of its one-step neighbourhood (``DiscreteModel.successors``,
         duplicates of the padding counted once) weighted by ``softmax(log_msg)``; angles averaged as offsets
-        from the MAP's. With ``refine_map`` off: the MAP cell."""
-        best = jnp.argmax(log_msg)
+        from the MAP's. With ``refine_map`` off: the MAP cell ``best``."""
         X_best = self.discrete.poses[best]
         if not self.config.refine_map:
             return X_best
@@ -190,13 +192,10 @@ class TactileFrontend:
         w = jax.nn.softmax(jnp.where(first, log_msg[nbrs], -jnp.inf))
         return X_best + w @ pose_offset(self.discrete.poses[nbrs], X_best)
 
-    def _measure(self, X_ref, confidence, log_msg, mask, predicted, count, hypotheses=None) -> TactileMeasurement:
-        """The measurement of a step whose MAP is ``X_ref`` with ``confidence``."""
+    def _measure(self, X_ref, confidence, hypotheses, mask, predicted, count) -> TactileMeasurement:
+        """The measurement of a step whose MAP is ``X_ref`` with ``confidence``; ``hypotheses``: ``(K, 3)``
+        cell poses (the MAP cell first) and their ``(K,)`` scores."""
         cfg = self.config
-        if hypotheses is None:
-            cells = mode_check.distinct_modes(self.discrete, log_msg, cfg.hypotheses)
-            hypotheses = (self.discrete.poses[cells], log_msg[cells] - log_msg[cells[0]])
-        discrete = hypotheses[0][0] if log_msg is None else self.discrete.poses[jnp.argmax(log_msg)]
         fresh = count == 0
         if predicted is not None:
             X_map = jnp.where(fresh, X_ref, nearest_twin(predicted, X_ref, TWIN_LENGTH, self.symmetries))
@@ -214,7 +213,7 @@ class TactileFrontend:
             X_reg=X_reg,
             information=information,
             registered=registered,
-            discrete=discrete,
+            discrete=hypotheses[0][0],
             hypotheses=hypotheses[0],
             hypothesis_scores=hypotheses[1],
         )
