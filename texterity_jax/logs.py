@@ -37,13 +37,15 @@ from typing import Any
 
 import numpy as np
 
+from texterity_jax.errors import InputError
+
 __all__ = ["Log", "LogError", "FORMAT", "VERSION", "load", "save", "sensor_to_dict"]
 
 FORMAT = "texterity-log"
 VERSION = 1
 
 
-class LogError(ValueError):
+class LogError(InputError):
     """A log file or Log object is malformed; the message names the file and field."""
 
 

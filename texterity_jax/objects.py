@@ -20,6 +20,7 @@ import numpy as np
 import trimesh
 from scipy.spatial import ConvexHull
 
+from texterity_jax.errors import InputError
 from texterity_jax.geometry import Floor, lowest_point
 
 __all__ = ["ObjectModel", "MeshError", "BUILTIN_OBJECTS", "FAR_DEPTH", "builtin_asset"]
@@ -45,7 +46,7 @@ MIN_SIZE, MAX_SIZE = 1e-3, 0.5
 """Plausible object length range (m) for a hand-held part; outside it the scale is probably wrong."""
 
 
-class MeshError(ValueError):
+class MeshError(InputError):
     """A mesh cannot be turned into an object model; the message says why and what to do."""
 
 
