@@ -22,6 +22,7 @@ import jax.numpy as jnp
 import jax_dataclasses as jdc
 import numpy as np
 
+from texterity_jax.errors import InputError
 from texterity_jax.estimation.solver import (
     FactorGroup,
     LMConfig,
@@ -75,22 +76,22 @@ class FrictionData:
             valid: ``(B, T)`` bool mask (default: all valid).
 
         Raises:
-            ValueError: a shape, dtype or value problem; the message names the field.
+            InputError: a shape, dtype or value problem; the message names the field.
         """
         floor = Floor() if floor is None else floor
         if not isinstance(floor, Floor):
-            raise ValueError(f"FrictionData.floor: expected a geometry.Floor, got {type(floor).__name__}")
+            raise InputError(f"FrictionData.floor: expected a geometry.Floor, got {type(floor).__name__}")
         g = _as_float("gripper", gripper)
         if g.ndim != 3 or g.shape[-1] != 3:
-            raise ValueError(f"FrictionData.gripper: expected shape (B, T, 3), got {g.shape}")
+            raise InputError(f"FrictionData.gripper: expected shape (B, T, 3), got {g.shape}")
         b, t = g.shape[:2]
         if t < 2:
-            raise ValueError(f"FrictionData.gripper: need T >= 2 steps per log, got shape {g.shape}")
+            raise InputError(f"FrictionData.gripper: need T >= 2 steps per log, got shape {g.shape}")
         o = _as_float("object", object)
         c = _as_float("contact", contact)
         for name, arr, width in (("object", o, 3), ("contact", c, 2)):
             if arr.shape != (b, t, width):
-                raise ValueError(
+                raise InputError(
                     f"FrictionData.{name}: expected shape (B, T, {width}) = {(b, t, width)} to match "
                     f"gripper, got {arr.shape}"
                 )
@@ -99,24 +100,24 @@ class FrictionData:
         else:
             mask = np.asarray(valid)
             if mask.dtype != np.bool_:
-                raise ValueError(f"FrictionData.valid: expected a bool array, got dtype {mask.dtype}")
+                raise InputError(f"FrictionData.valid: expected a bool array, got dtype {mask.dtype}")
             if mask.shape != (b, t):
-                raise ValueError(f"FrictionData.valid: expected shape (B, T) = {(b, t)}, got {mask.shape}")
+                raise InputError(f"FrictionData.valid: expected shape (B, T) = {(b, t)}, got {mask.shape}")
         if not np.any(mask[:, :-1] & mask[:, 1:]):
-            raise ValueError("FrictionData.valid: no two consecutive valid entries, so no step to fit")
+            raise InputError("FrictionData.valid: no two consecutive valid entries, so no step to fit")
         for name, arr in (("gripper", g), ("object", o), ("contact", c)):
             bad = ~np.isfinite(arr).all(axis=-1) & mask
             if bad.any():
                 i, j = np.argwhere(bad)[0]
-                raise ValueError(
+                raise InputError(
                     f"FrictionData.{name}: non-finite value at log {i}, step {j} (marked valid); "
                     "mark it invalid or fix the log"
                 )
         h = _as_float("hull", hull)
         if h.ndim != 2 or h.shape[1] != 2 or h.shape[0] < 3:
-            raise ValueError(f"FrictionData.hull: expected shape (K, 2) with K >= 3, got {h.shape}")
+            raise InputError(f"FrictionData.hull: expected shape (K, 2) with K >= 3, got {h.shape}")
         if not np.isfinite(h).all():
-            raise ValueError("FrictionData.hull: non-finite vertex")
+            raise InputError("FrictionData.hull: non-finite vertex")
 
         def pack(arr):
             return jnp.asarray(np.where(mask[..., None], arr, 0.0))
@@ -135,7 +136,7 @@ def _as_float(name: str, value) -> np.ndarray:
     try:
         arr = np.asarray(value, dtype=np.float64)
     except (TypeError, ValueError) as exc:
-        raise ValueError(f"FrictionData.{name}: expected a numeric array ({exc})") from exc
+        raise InputError(f"FrictionData.{name}: expected a numeric array ({exc})") from exc
     return arr
 
 
@@ -191,16 +192,28 @@ def _on_face(obj: jax.Array, hull: jax.Array, floor: Floor, face_tol, face_len) 
     return jnp.any(far & near, axis=-1)
 
 
+def _params(theta: jax.Array) -> FrictionParams:
+    """``(2,)`` ``[log ratio, log mu]`` (the ellipsoid) or ``(3,)`` with ``log(p - 1)`` (the p-norm surface)."""
+    if theta.shape[-1] == 2:
+        return FrictionParams.from_log(theta)
+    return FrictionParams(ratio=jnp.exp(theta[0]), mu=jnp.exp(theta[1]), exponent=1.0 + jnp.exp(theta[2]))
+
+
 def _prediction(theta, g_prev, o_prev, c_prev, g_next, o_next, hull, floor) -> jax.Array:
     """One-step-prediction residual ``(3,)``: ``log(o_pred^-1 o_next)`` (jaxlie order ``[vx, vy, omega]``),
-    ``o_pred = step(g_prev, o_prev, c_prev, g_next, V(theta)).o_next``; ``floor`` is ``[height, normal_angle]``."""
-    params = FrictionParams.from_log(theta)
-    pred = step(g_prev, o_prev, c_prev, g_next, params, hull, Floor(height=floor[0], normal_angle=floor[1]))
+    ``o_pred = step(g_prev, o_prev, c_prev, g_next, V(theta)).o_next``; ``floor`` is ``[height, normal_angle]``.
+
+    A logged contact below the floor (a compliant floor, as in MuJoCo, where a loaded contact sinks by a
+    fraction of a millimetre) is lifted onto it first: the penetration is the floor's, not a gap the step
+    should close, and closing it each step was a larger error than the friction parameters' effect."""
+    floor = Floor(height=floor[0], normal_angle=floor[1])
+    c_prev = c_prev - jnp.minimum(floor.signed_distance(c_prev), 0.0) * floor.normal()
+    pred = step(g_prev, o_prev, c_prev, g_next, _params(theta), hull, floor)
     return between(pred.o_next, o_next)
 
 
 def _prior(theta, mean) -> jax.Array:
-    """Prior residual ``(2,)``: ``theta - mean`` (log parameters)."""
+    """Prior residual ``(D,)``: ``theta - mean`` (log parameters)."""
     return theta - mean
 
 
@@ -232,19 +245,22 @@ def _problem(theta_prior, data: FrictionData, counted, noise, prior_log_std, len
         active=counted.reshape(m),
     )
     prior = FactorGroup.create(
-        _prior, [("theta", jnp.zeros(1, jnp.int32))], data=(theta_prior[None],), sigma=jnp.full(2, prior_log_std)
+        _prior,
+        [("theta", jnp.zeros(1, jnp.int32))],
+        data=(theta_prior[None],),
+        sigma=jnp.full(theta_prior.shape[-1], prior_log_std),
     )
     return Problem((prediction, prior))
 
 
 def _probe_offsets(hess: jax.Array) -> jax.Array:
-    """``(4, 2)``: ``+2 std_j e_j`` then ``-2 std_j e_j`` with the Gauss-Newton std of ``hess``."""
+    """``(2 D, D)``: ``+2 std_j e_j`` then ``-2 std_j e_j`` with the Gauss-Newton std of ``hess``."""
     steps = 2.0 * jnp.sqrt(jnp.diag(jnp.linalg.inv(hess)))
     return jnp.concatenate([jnp.diag(steps), -jnp.diag(steps)])
 
 
 def _one_sided_std(hess: jax.Array, rise: jax.Array) -> jax.Array:
-    """``(2,)`` std of the log-parameters: Gauss-Newton, widened where the objective is flatter on one side.
+    """``(D,)`` std of the log-parameters: Gauss-Newton, widened where the objective is flatter on one side.
 
     A parameter the data bound from one side only (``mu`` on logs that only stick, fitted from a prior
     below the truth, ends on the edge ``mu = max |beta|``) has a steep Gauss-Newton curvature from the
@@ -253,7 +269,8 @@ def _one_sided_std(hess: jax.Array, rise: jax.Array) -> jax.Array:
     ``sqrt(H_jj / secant)``; for a quadratic objective nothing changes.
     """
     std_gn = jnp.sqrt(jnp.diag(jnp.linalg.inv(hess)))
-    secant = 2.0 * jnp.minimum(rise[:2], rise[2:]) / (2.0 * std_gn) ** 2
+    d = hess.shape[0]
+    secant = 2.0 * jnp.minimum(rise[:d], rise[d:]) / (2.0 * std_gn) ** 2
     flatter = jnp.diag(hess) / jnp.maximum(secant, jnp.finfo(secant.dtype).tiny)
     return std_gn * jnp.sqrt(jnp.maximum(flatter, 1.0))
 
@@ -273,18 +290,23 @@ def _fit(theta_prior, data, counted, noise, prior_log_std, length_scale, xtol, r
     select = (jnp.ones(problem.factors[0].num_factors, dtype), jnp.zeros(1, dtype))
     solved, status, lin = solve_and_linearize(problem, values, config, select)
     theta = solved["theta"][0]
-    hess = lin.h + jnp.eye(2, dtype=dtype) / prior_log_std**2  # the prior's (linear) factor added back
+    hess = lin.h + jnp.eye(theta.shape[0], dtype=dtype) / prior_log_std**2  # the prior's (linear) factor added back
 
     def cost(probe):
         return linearize(problem, solved.set(theta=probe[None]))[0]
 
     rise = jax.vmap(cost)(theta + _probe_offsets(hess)) - status.final_cost
     std_log = _one_sided_std(hess, rise)
+    params = _params(theta)
     value = jnp.exp(theta)
+    std = FrictionParams(ratio=value[0] * std_log[0], mu=value[1] * std_log[1])
+    if params.exponent is not None:  # p - 1 = exp(theta_2)
+        std = FrictionParams(ratio=std.ratio, mu=std.mu, exponent=value[2] * std_log[2])
+    identified = jax.tree.map(lambda sd, v: sd / v < rel_std, std, params)
     return FitResult(
-        params=FrictionParams.from_log(theta),
-        std=FrictionParams(ratio=value[0] * std_log[0], mu=value[1] * std_log[1]),
-        identified=FrictionParams(ratio=std_log[0] < rel_std, mu=std_log[1] < rel_std),
+        params=params,
+        std=std,
+        identified=identified,
         loss_history=jnp.stack([status.initial_cost, status.final_cost]),
         status=status.status.astype(jnp.int32),  # FitStatus has the solver's Status codes
         iterations=status.iterations.astype(jnp.int32),
@@ -293,24 +315,39 @@ def _fit(theta_prior, data, counted, noise, prior_log_std, length_scale, xtol, r
     )
 
 
+@jax.jit
+def _fit_per_log(theta_prior, data, counted, *settings) -> FitResult:
+    """:func:`_fit` of each log on its own, vmapped over the logs: every leaf gets a leading ``(B,)``."""
+
+    def one(gripper, obj, contact, valid, counted_one):
+        single = FrictionData(gripper[None], obj[None], contact[None], valid[None], data.hull, data.floor)
+        return _fit(theta_prior, single, counted_one[None], *settings)
+
+    return jax.vmap(one)(data.gripper, data.object, data.contact, data.valid, counted)
+
+
 def fit_friction(
     data: FrictionData,
     prior: FrictionParams,
     *,
+    per_log: bool = False,
+    pooled_log_std: float | None = None,
     prior_log_std: float = 1.0,
     noise: float = 0.02,
     length_scale: float | None = None,
     max_iters: int = 100,
     xtol: float = 1e-5,
-    identified_rel_std: float = 0.2,
+    identified_rel_std: float = 0.1,
     face_tol: float | None = 2e-3,
     face_len: float = 3e-3,
 ) -> FitResult:
-    """Fit ``V = (F_max/M_max, mu)`` to logged trajectories by one-step prediction.
+    """Fit ``V = (F_max/M_max, mu)`` (and the limit surface's exponent) to logged trajectories by one-step
+    prediction, pooled over the logs or per log.
 
-    Objective (a negative log-posterior in ``theta = [log ratio, log mu]``, so both stay positive)::
+    Objective (a negative log-posterior in ``theta = [log ratio, log mu]``, so both stay positive; with
+    ``prior.exponent`` set, the p-norm surface and ``theta = [log ratio, log mu, log(p - 1)]``)::
 
-        0.5 * sum_counted |r_bt / noise|^2 + 0.5 * |(theta - log prior) / prior_log_std|^2,
+        0.5 * sum_counted |r_bt / noise|^2 + 0.5 * |(theta - theta_prior) / prior_log_std|^2,
         r_bt = log(step(g_bt, o_bt, c_bt, g_b,t+1).o_next^-1 o_b,t+1)  with [vx, vy] / length_scale.
 
     Dividing translation by ``length_scale`` (default ``l_obj / 2`` from the hull, as in the paper's
@@ -319,16 +356,23 @@ def fit_friction(
     solver (``estimation.solver``, forward-mode Jacobians, Nielsen damping) started at the prior; the
     residuals are only piecewise smooth in ``theta`` where modes switch, and the damping's accept/reject
     rule copes with that (the same optimum from priors 20x off the truth, without a gradient warm-up).
-    Then four probes of the objective give the std (see ``FitResult.std``); all in one jitted program.
-    This function validates its arguments on the host and is not itself jittable; vmap over logs by
-    stacking them into ``data``.
+    Then ``2 D`` probes of the objective give the std (see ``FitResult.std``); all in one jitted program.
+    This function validates its arguments on the host and is not itself jittable.
 
-    ``identified`` uses ``std / value < identified_rel_std`` (default 0.2: the data pin the value to 20 %
+    ``per_log=True`` fits each log's own parameters in one vmapped solve (the grasp and the floor may
+    differ from log to log); every ``FitResult`` leaf then has a leading ``(B,)``. With ``pooled_log_std``
+    the per-log fits are pooled under a shared prior: first one fit of all logs together, then each log
+    from that fit with prior std ``pooled_log_std`` (an empirical-Bayes prior; a log that does not inform
+    a parameter keeps the pooled value instead of the library's prior).
+
+    ``identified`` uses ``std / value < identified_rel_std`` (default 0.1: the data pin the value to 10 %
     at one std); with the default weak prior a parameter the data do not inform reports about 100 %.
 
     Args:
         data: the logs (``FrictionData.from_arrays``).
-        prior: prior parameters (also the start point).
+        prior: prior parameters (also the start point); ``prior.exponent`` chooses the surface.
+        per_log: fit each log on its own (vmapped) instead of one set for all.
+        pooled_log_std: with ``per_log``, centre the per-log priors on the pooled fit with this std.
         prior_log_std: prior std of each log-parameter (1.0: weak, a factor e).
         noise: std of one scaled residual component (radians, or length_scale units), e.g. 0.02 for about
             1 deg / 0.4 mm on a 4 cm object; it weighs the data against the prior and scales ``std``.
@@ -344,7 +388,7 @@ def fit_friction(
             biased the fitted ratio by 9-31 % on the built-in objects when such steps counted.
 
     Raises:
-        ValueError: a non-positive or non-finite prior, or no step left to count.
+        InputError: a non-positive or non-finite prior, an exponent not above 1, or no step left to count.
 
     Returns:
         ``FitResult``.
@@ -352,7 +396,11 @@ def fit_friction(
     for name in ("ratio", "mu"):
         value = np.asarray(getattr(prior, name))
         if not (np.all(np.isfinite(value)) and np.all(value > 0)):
-            raise ValueError(f"fit_friction: prior.{name} must be positive and finite, got {value}")
+            raise InputError(f"fit_friction: prior.{name} must be positive and finite, got {value}")
+    if prior.exponent is not None and not (np.isfinite(prior.exponent) and prior.exponent > 1):
+        raise InputError(f"fit_friction: prior.exponent must be a finite number above 1, got {prior.exponent}")
+    if pooled_log_std is not None and not (per_log and np.isfinite(pooled_log_std) and pooled_log_std > 0):
+        raise InputError("fit_friction: pooled_log_std needs per_log=True and a positive finite value")
     if length_scale is None:
         hull = data.hull
         length_scale = 0.5 * jnp.max(jnp.linalg.norm(hull[:, None] - hull[None], axis=-1))
@@ -361,14 +409,14 @@ def fit_friction(
         face = _on_face(data.object, data.hull, data.floor, face_tol, face_len)
         counted = counted & ~face[:, :-1] & ~face[:, 1:]
     if not bool(jnp.any(counted)):
-        raise ValueError(
+        raise InputError(
             "fit_friction: no valid step off a face is left to fit; check data.valid or pass face_tol=None"
         )
     dtype = data.object.dtype
-    return _fit(
-        prior.to_log().astype(dtype),
-        data,
-        counted,
+    theta_prior = prior.to_log()
+    if prior.exponent is not None:
+        theta_prior = jnp.concatenate([theta_prior, jnp.log(jnp.asarray(prior.exponent) - 1.0)[None]])
+    settings = (
         jnp.asarray(noise, dtype),
         jnp.asarray(prior_log_std, dtype),
         jnp.asarray(length_scale, dtype),
@@ -376,3 +424,13 @@ def fit_friction(
         jnp.asarray(identified_rel_std, dtype),
         jnp.asarray(max_iters, jnp.int32),
     )
+    theta_prior = theta_prior.astype(dtype)
+    if not per_log:
+        return _fit(theta_prior, data, counted, *settings)
+    if pooled_log_std is not None:
+        pooled = _fit(theta_prior, data, counted, *settings)
+        theta_prior = jnp.log(jnp.stack(jax.tree.leaves(pooled.params)))
+        if prior.exponent is not None:
+            theta_prior = theta_prior.at[2].set(jnp.log(pooled.params.exponent - 1.0))
+        settings = (settings[0], jnp.asarray(pooled_log_std, dtype), *settings[2:])
+    return _fit_per_log(theta_prior, data, counted, *settings)

@@ -1,4 +1,4 @@
-"""Quasi-static planar friction: ellipsoidal limit surface at the grasp, point contact at the floor.
+"""Quasi-static planar friction: a limit surface at the grasp (ellipsoid or p-norm), point contact at the floor.
 
 The forward model behind the paper's friction factor ``F_fric``: from the previous gripper, object and
 contact state and the next gripper pose it predicts the next object pose and contact point,
@@ -64,6 +64,16 @@ Kinematics are exact, the limit surface first order: the object turns by ``omega
 ``c`` moves by the solved contact displacement, so a sticking contact stays put and a loaded contact ends
 on the floor exactly; ``slip_twist`` is the solved slip at the start configuration and matches the
 actual change of the relative pose up to second order in the step.
+
+Limit surfaces: the ellipsoid above is the default (``FrictionParams.exponent = None``) and the
+estimator's. A real grasp need not be one: MuJoCo's joint friction, for one, limits the moment and each
+force component independently, a box. ``FrictionParams.exponent = p`` selects the p-norm surface
+``|[ratio M, F_a, F_b]|_p = F_max`` with the force in the object's axes ``a, b`` (at ``p = 2`` the same
+ellipsoid; as ``p`` grows, the box). Its slip is the surface's normal ``sign(w) |w|^(p-1)`` at the load
+``w``, no longer linear in the load, so the stick force is found by bisection on its direction inside
+the friction cone and polished by one Newton step (whose derivative is the implicit function theorem's);
+the sliding edges stay a division each and the mode order and tests are the ellipsoid's. The p-norm path
+is exact to float rounding and differentiable in ``ratio``, ``mu`` and ``p``.
 
 References:
     TEXterity (Continuous Estimator, Eq. limit surface to friction cone, F_fric); Goyal et al. 1989,
@@ -139,6 +149,10 @@ class FrictionParams:
     resists before sliding; about 50-300 for objects of a few centimetres."""
     mu: jax.Array | float
     """``mu_max``: friction coefficient between the object and the floor."""
+    exponent: jax.Array | float | None = None
+    """The limit surface's shape: ``None`` the ellipsoid (closed form, the estimator's default), a number
+    ``p > 1`` the p-norm surface ``|[ratio M, F_a, F_b]|_p = F_max`` in the object's axes: 2 is the same
+    ellipsoid, a large ``p`` tends to the box of independent joint limits (module doc, "Limit surfaces")."""
 
     @staticmethod
     def from_log(log_params: jax.Array) -> FrictionParams:
@@ -241,46 +255,25 @@ def _switch_contact(o_prev, c_prev, o_next, moved, loaded, hull, floor: Floor):
     return o_out, c_out, switched
 
 
-@jax.jit
-def step(
-    g_prev: jax.Array,
-    o_prev: jax.Array,
-    c_prev: jax.Array,
-    g_next: jax.Array,
-    params: FrictionParams,
-    hull: jax.Array,
-    floor: Floor = Floor(),  # noqa: B008 - an immutable pytree
-) -> StepResult:
-    """Predict the object pose and contact point after one gripper step (the model of the module doc).
+class _Load(NamedTuple):
+    """The limit surface's answer for one step, in floor coordinates ``(along t, along n)``."""
 
-    Args:
-        g_prev: ``(3,)`` gripper pose ``[x, y, theta]`` in W at the start of the step.
-        o_prev: ``(3,)`` object pose in W at the start.
-        c_prev: ``(2,)`` contact point in W at the start (the material point of the object that touches
-            the floor; normally on the floor).
-        g_next: ``(3,)`` gripper pose in W at the end of the step.
-        params: the friction parameters.
-        hull: ``(K, 2)`` convex hull of the object's silhouette in the object frame (for contact switching).
-        floor: the floor line.
+    mode: jax.Array
+    """``()`` int32 ``Mode``."""
+    slip: jax.Array
+    """``(2,)`` the slip's translation at the pad centre (m per step)."""
+    slip_omega: jax.Array
+    """``()`` the slip's rotation (rad per step)."""
+    s: jax.Array
+    """``()`` the contact's tangential displacement (m; 0 unless sliding)."""
+    force_dir: jax.Array
+    """``(2,)`` unit floor-force direction (zeros without force)."""
 
-    Returns:
-        ``StepResult``; finite for finite inputs, with finite gradients at mode boundaries and at zero
-        gripper motion (jit, vmap and differentiate freely).
-    """
-    dtype = jnp.result_type(g_prev, o_prev, c_prev, g_next, float)
-    n, t = floor.normal().astype(dtype), floor.tangent().astype(dtype)
+
+def _ellipsoid_load(ut, un, mt, mn, params: FrictionParams, tol, dtype) -> _Load:
+    """The ellipsoid's modes in closed form (module doc): Sherman-Morrison for stick, a division per edge."""
     ratio_sq = jnp.asarray(params.ratio, dtype) ** 2
     mu = jnp.asarray(params.mu, dtype)
-
-    # 2-vectors below are in floor coordinates (along t, along n), where the friction cone is upright.
-    omega_grip = wrap_angle(g_next[2] - g_prev[2])  # the gripper's motion g_next g_prev^-1, in W
-    lever = c_prev - g_prev[:2]  # l_gc (W)
-    v_rigid = g_next[:2] + rotate(omega_grip, lever) - c_prev  # displacement of c carried rigidly (W)
-    vt, vn = planar_dot(t, v_rigid), planar_dot(n, v_rigid)
-    gap = planar_dot(n, c_prev) - floor.height
-    ut, un = -vt, -(vn + gap)  # displacement of c the slip must supply
-    mt, mn = -planar_dot(n, lever), planar_dot(t, lever)  # m = z x l_gc, so that (l_gc x F)_z = m . F
-    tol = lax.stop_gradient(CONSISTENCY_RTOL * (jnp.abs(ut) + jnp.abs(un)))
 
     # Stick: A p = u by Sherman-Morrison, accepted inside the cone |F_T| <= mu F_N.
     k = ratio_sq * (mt * ut + mn * un) / (1.0 + ratio_sq * (mt**2 + mn**2))
@@ -311,7 +304,6 @@ def step(
     # outside its cone, whose solution differs in proportion), the slack for rounding on the boundaries.
     mode = jnp.where(un < 0, Mode.SEPARATE, loaded_mode(0.0, loaded_mode(tol, Mode.INCONSISTENT))).astype(jnp.int32)
     stick, neg, pos = mode == Mode.STICK, mode == Mode.SLIDE_NEG, mode == Mode.SLIDE_POS
-    loaded = stick | neg | pos
 
     def pick(on_stick, on_neg, on_pos, otherwise):
         return jnp.where(stick, on_stick, jnp.where(neg, on_neg, jnp.where(pos, on_pos, otherwise)))
@@ -319,14 +311,7 @@ def step(
     pt = pick(pt_stick, kappa_neg * mu, -kappa_pos * mu, 0.0)  # scaled floor force p = kappa F
     pn = pick(pn_stick, kappa_neg, kappa_pos, 0.0)
     s = pick(0.0, s_neg, s_pos, 0.0)
-    v_contact = jnp.where(loaded, s, vt) * t + jnp.where(loaded, -gap, vn) * n  # exact kinematics
     slip_omega = ratio_sq * (mt * pt + mn * pn)
-    omega = omega_grip + slip_omega
-
-    # the object turns by omega about c, and c moves by v_contact
-    o_next = _turn_about(o_prev, omega, c_prev).at[:2].add(v_contact)
-
-    o_next, c_next, switched = _switch_contact(o_prev, c_prev, o_next, c_prev + v_contact, loaded, hull, floor)
 
     # force direction: the stick force normalised (double where: the normal at zero force), or an edge
     nonzero = pt_stick**2 + pn_stick**2 > jnp.finfo(dtype).eps ** 4
@@ -334,12 +319,177 @@ def step(
     norm_stick, norm_edge = jnp.sqrt(st**2 + sn**2), jnp.sqrt(1.0 + mu**2)
     ft = pick(st / norm_stick, mu / norm_edge, -mu / norm_edge, 0.0)
     fn = pick(sn / norm_stick, 1.0 / norm_edge, 1.0 / norm_edge, 0.0)
-    slip_twist = jnp.concatenate([slip_omega[None], rotate(-g_prev[2], pt * t + pn * n)])
+    return _Load(mode, jnp.stack([pt, pn]), slip_omega, s, jnp.stack([ft, fn]))
+
+
+_BISECTIONS = 32
+"""Bisection steps for the stick force of a p-norm surface on ``[-mu, mu]``: below float32 resolution."""
+
+
+def _pnorm_flow(force, m, axes, ratio, exponent):
+    """The p-norm surface's slip for a floor force ``(2,)`` (floor coordinates), up to a positive scale.
+
+    The load on the grasp is ``w = [ratio M, F . a, F . b]`` (``M = m . F``, the moment about the pad
+    centre; ``a, b`` the object's axes, ``axes (2, 2)``); the surface is ``|w|_p = F_max``, and the slip is
+    its normal ``sign(w) |w|^(p-1)`` (w scaled by its largest entry first, so no power overflows).
+    Returns ``(displacement (2,), translation (2,), omega)``: the slip's displacement of the contact point,
+    its translation at the pad centre and its rotation.
+    """
+    w = jnp.stack([ratio * (m @ force), axes[0] @ force, axes[1] @ force])
+    scale = jnp.max(jnp.abs(w))
+    w = w / jnp.where(scale > 0, scale, 1.0)
+    nonzero = w != 0
+    magnitude = jnp.where(nonzero, jnp.exp((exponent - 1.0) * jnp.log(jnp.where(nonzero, jnp.abs(w), 1.0))), 0.0)
+    normal = jnp.sign(w) * magnitude
+    translation = normal[1] * axes[0] + normal[2] * axes[1]
+    omega = ratio * normal[0]
+    return translation + omega * m, translation, omega
+
+
+def _clockwise(a, b):
+    """Clockwise angle from ``a`` to ``b`` (2-vectors), in ``[0, 2 pi)``."""
+    return jnp.mod(jnp.arctan2(a[1] * b[0] - a[0] * b[1], a @ b), 2 * jnp.pi)
+
+
+def _pnorm_load(ut, un, mt, mn, params: FrictionParams, axes, tol, dtype) -> _Load:
+    """The p-norm surface's modes: a sliding edge in closed form as for the ellipsoid; stick by bisection
+    for the force direction ``(beta, 1)`` whose slip displaces the contact along ``u`` (the slip's
+    direction turns monotonically with the force's, since it is the gradient of a convex function of the
+    force), then one Newton step, which polishes it and makes gradients follow the implicit function theorem."""
+    ratio = jnp.asarray(params.ratio, dtype)
+    mu = jnp.asarray(params.mu, dtype)
+    p = jnp.asarray(params.exponent, dtype)
+    m = jnp.stack([mt, mn])
+    u = jnp.stack([ut, un])
+    moving = u @ u > jnp.finfo(dtype).tiny
+    u_dir = jnp.where(moving, u, jnp.stack([jnp.zeros((), dtype), jnp.ones((), dtype)]))
+
+    def flow(beta):
+        return _pnorm_flow(jnp.stack([beta, jnp.ones_like(beta)]), m, axes, ratio, p)
+
+    lo_flow, hi_flow = flow(-mu)[0], flow(mu)[0]
+    sweep, target = _clockwise(lo_flow, hi_flow), _clockwise(lo_flow, u_dir)
+
+    def bisect(_, bounds):
+        lo, hi = bounds
+        mid = 0.5 * (lo + hi)
+        short = _clockwise(lo_flow, flow(mid)[0]) < target
+        return jnp.where(short, mid, lo), jnp.where(short, hi, mid)
+
+    lo, hi = lax.fori_loop(0, _BISECTIONS, bisect, (-mu, mu))
+    beta0 = lax.stop_gradient(0.5 * (lo + hi))
+
+    def misfit(beta):
+        d = flow(beta)[0]
+        return (d[0] * u_dir[1] - d[1] * u_dir[0]) / jnp.sqrt(d @ d)
+
+    value, slope = jax.jvp(misfit, (beta0,), (jnp.ones_like(beta0),))
+    slope = lax.stop_gradient(jnp.where(jnp.abs(slope) > jnp.finfo(dtype).eps, slope, 1.0))
+    beta = beta0 - value / slope  # a Newton step: the bisection polished, and the implicit gradient backward
+    d_stick, v_stick, w_stick = flow(beta)
+    kappa_stick = (u @ d_stick) / (d_stick @ d_stick)
+
+    def edge(sigma: float):
+        d, v, w = flow(sigma * mu)
+        solvable = jnp.abs(d[1]) > jnp.finfo(dtype).eps
+        kappa = un / jnp.where(solvable, d[1], 1.0)
+        return kappa, kappa * d[0] - ut, solvable, kappa * v, kappa * w
+
+    kappa_neg, s_neg, neg_solvable, v_neg, w_neg = edge(1.0)
+    kappa_pos, s_pos, pos_solvable, v_pos, w_pos = edge(-1.0)
+    u_norm = jnp.sqrt(u @ u)
+
+    def loaded_mode(slack, otherwise):
+        angle_slack = slack / jnp.maximum(u_norm, jnp.finfo(dtype).tiny)
+        stick_ok = (target <= sweep + angle_slack) | (2 * jnp.pi - target <= angle_slack) | ~moving
+        neg_ok = neg_solvable & (kappa_neg >= -slack) & (s_neg <= slack)
+        pos_ok = pos_solvable & (kappa_pos >= -slack) & (-s_pos <= slack)
+        return jnp.where(
+            stick_ok, Mode.STICK, jnp.where(neg_ok, Mode.SLIDE_NEG, jnp.where(pos_ok, Mode.SLIDE_POS, otherwise))
+        )
+
+    mode = jnp.where(un < 0, Mode.SEPARATE, loaded_mode(0.0, loaded_mode(tol, Mode.INCONSISTENT))).astype(jnp.int32)
+    stick, neg, pos = mode == Mode.STICK, mode == Mode.SLIDE_NEG, mode == Mode.SLIDE_POS
+
+    def pick(on_stick, on_neg, on_pos, otherwise):
+        return jnp.where(stick, on_stick, jnp.where(neg, on_neg, jnp.where(pos, on_pos, otherwise)))
+
+    slip = pick(kappa_stick * v_stick, v_neg, v_pos, jnp.zeros(2, dtype))
+    slip_omega = pick(kappa_stick * w_stick, w_neg, w_pos, 0.0)
+    s = pick(0.0, s_neg, s_pos, 0.0)
+    f_stick = jnp.stack([beta, jnp.ones_like(beta)])
+    norm_edge = jnp.sqrt(1.0 + mu**2)
+    ft = pick(beta / jnp.sqrt(f_stick @ f_stick), mu / norm_edge, -mu / norm_edge, 0.0)
+    fn = pick(1.0 / jnp.sqrt(f_stick @ f_stick), 1.0 / norm_edge, 1.0 / norm_edge, 0.0)
+    return _Load(mode, slip, slip_omega, s, jnp.stack([ft, fn]))
+
+
+@jax.jit
+def step(
+    g_prev: jax.Array,
+    o_prev: jax.Array,
+    c_prev: jax.Array,
+    g_next: jax.Array,
+    params: FrictionParams,
+    hull: jax.Array,
+    floor: Floor = Floor(),  # noqa: B008 - an immutable pytree
+) -> StepResult:
+    """Predict the object pose and contact point after one gripper step (the model of the module doc).
+
+    Args:
+        g_prev: ``(3,)`` gripper pose ``[x, y, theta]`` in W at the start of the step.
+        o_prev: ``(3,)`` object pose in W at the start.
+        c_prev: ``(2,)`` contact point in W at the start (the material point of the object that touches
+            the floor; normally on the floor).
+        g_next: ``(3,)`` gripper pose in W at the end of the step.
+        params: the friction parameters; ``params.exponent`` ``None`` is the ellipsoid (closed form), a
+            number the p-norm surface (module doc, "Limit surfaces").
+        hull: ``(K, 2)`` convex hull of the object's silhouette in the object frame (for contact switching).
+        floor: the floor line.
+
+    Returns:
+        ``StepResult``; finite for finite inputs, with finite gradients at mode boundaries and at zero
+        gripper motion (jit, vmap and differentiate freely).
+    """
+    dtype = jnp.result_type(g_prev, o_prev, c_prev, g_next, float)
+    n, t = floor.normal().astype(dtype), floor.tangent().astype(dtype)
+
+    # 2-vectors below are in floor coordinates (along t, along n), where the friction cone is upright.
+    omega_grip = wrap_angle(g_next[2] - g_prev[2])  # the gripper's motion g_next g_prev^-1, in W
+    lever = c_prev - g_prev[:2]  # l_gc (W)
+    v_rigid = g_next[:2] + rotate(omega_grip, lever) - c_prev  # displacement of c carried rigidly (W)
+    vt, vn = planar_dot(t, v_rigid), planar_dot(n, v_rigid)
+    gap = planar_dot(n, c_prev) - floor.height
+    ut, un = -vt, -(vn + gap)  # displacement of c the slip must supply
+    mt, mn = -planar_dot(n, lever), planar_dot(t, lever)  # m = z x l_gc, so that (l_gc x F)_z = m . F
+    tol = lax.stop_gradient(CONSISTENCY_RTOL * (jnp.abs(ut) + jnp.abs(un)))
+
+    if params.exponent is None:
+        load = _ellipsoid_load(ut, un, mt, mn, params, tol, dtype)
+    else:
+        # the object's axes in floor coordinates: the p-norm surface is not isotropic in the force
+        a = jnp.stack([jnp.cos(o_prev[2]), jnp.sin(o_prev[2])])
+        b = jnp.stack([-a[1], a[0]])
+        axes = jnp.stack(
+            [jnp.stack([planar_dot(t, a), planar_dot(n, a)]), jnp.stack([planar_dot(t, b), planar_dot(n, b)])]
+        )
+        load = _pnorm_load(ut, un, mt, mn, params, axes, tol, dtype)
+    mode = load.mode
+    loaded = (mode == Mode.STICK) | (mode == Mode.SLIDE_NEG) | (mode == Mode.SLIDE_POS)
+    v_contact = jnp.where(loaded, load.s, vt) * t + jnp.where(loaded, -gap, vn) * n  # exact kinematics
+    omega = omega_grip + load.slip_omega
+
+    # the object turns by omega about c, and c moves by v_contact
+    o_next = _turn_about(o_prev, omega, c_prev).at[:2].add(v_contact)
+
+    o_next, c_next, switched = _switch_contact(o_prev, c_prev, o_next, c_prev + v_contact, loaded, hull, floor)
+
+    slip_twist = jnp.concatenate([load.slip_omega[None], rotate(-g_prev[2], load.slip[0] * t + load.slip[1] * n)])
     return StepResult(
         o_next=o_next,
         c_next=c_next,
         mode=mode,
-        force_dir=ft * t + fn * n,
+        force_dir=load.force_dir[0] * t + load.force_dir[1] * n,
         slip_twist=slip_twist,
         switched=switched,
     )

@@ -1,0 +1,189 @@
+"""Excitation: a short gripper motion that makes the next steps informative about the friction parameters.
+
+A log that only sticks says little about ``mu`` and a grasp that slips one way little about the grasp
+ratio, so a fit of such logs returns the prior. Because the step model is differentiable, a motion can be
+designed for the fit: the gripper's next ``steps`` increments ``(steps, 3)`` (W, metres and radians,
+each bounded by ``max_step``) maximise the expected D-optimality ``E_V log det I(V)`` of the one-step
+predictions' Fisher information ``I = J^T J / noise^2 + I_prior`` with ``J = d(rolled-out object poses) /
+d(log V)``, over a few parameter draws around the prior (the truth is what the motion is for, so no single
+value of it is assumed). Optimised by Adam (``optax``) through ``model.rollout``, from a press along the
+floor normal and a few random starts, all in one jitted program. The motion also keeps the contact
+loaded (it opens for no step, a step without floor force carries no information) and the object within
+``max_slip`` of its start in the grasp.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+
+from texterity_jax.errors import InputError
+from texterity_jax.friction.model import FrictionParams, Mode, rollout
+from texterity_jax.geometry import Floor, relative
+
+__all__ = ["Excitation", "excite", "fisher_information"]
+
+
+class Excitation(NamedTuple):
+    """A designed motion and what the model expects of it."""
+
+    gripper: jax.Array
+    """``(steps + 1, 3)`` gripper poses in W, from the start pose."""
+    information: jax.Array
+    """``(D, D)`` Fisher information of ``log V`` (``[log ratio, log mu]``, then ``log(p - 1)`` for a p-norm
+    surface) at the prior, prior included."""
+    std: jax.Array
+    """``(D,)`` the relative std of each parameter the information implies (``sqrt(diag(I^-1))``)."""
+    prior_std: jax.Array
+    """``(D,)`` the same for the start motion (a press): what the design gained."""
+
+
+def _theta(params: FrictionParams) -> jax.Array:
+    theta = jnp.log(jnp.stack([jnp.asarray(params.ratio), jnp.asarray(params.mu)]))
+    if params.exponent is not None:
+        theta = jnp.concatenate([theta, jnp.log(jnp.asarray(params.exponent) - 1.0)[None]])
+    return theta
+
+
+def _params(theta: jax.Array) -> FrictionParams:
+    exponent = None if theta.shape[0] == 2 else 1.0 + jnp.exp(theta[2])
+    return FrictionParams(ratio=jnp.exp(theta[0]), mu=jnp.exp(theta[1]), exponent=exponent)
+
+
+def fisher_information(gripper, o0, c0, theta, hull, floor: Floor, noise, length_scale) -> jax.Array:
+    """``(D, D)`` Fisher information of ``theta`` (log parameters) in the rolled-out relative poses.
+
+    Args:
+        gripper: ``(T, 3)`` gripper poses in W.
+        o0, c0: ``(3,)`` object pose and ``(2,)`` contact point in W at ``gripper[0]``.
+        theta: ``(D,)`` log parameters (see ``Excitation.information``).
+        hull, floor: the object's hull and the floor.
+        noise: std of one scaled residual component (as ``fit.fit_friction``'s).
+        length_scale: metres per radian of the residual.
+    """
+
+    def poses(th):
+        out = rollout(gripper, o0, c0, _params(th), hull, floor)
+        rel = jax.vmap(relative)(gripper[1:], out.object[1:])
+        return (rel * jnp.stack([1.0 / length_scale, 1.0 / length_scale, 1.0])).reshape(-1)
+
+    jac = jax.jacfwd(poses)(theta)
+    return jac.T @ jac / noise**2
+
+
+@jax.jit
+def _design(g0, o0, c0, draws, prior_info, hull, floor, bounds, noise, length_scale, max_slip, key, iterations):
+    steps = bounds.shape[0]
+    n = floor.normal()
+    press = jnp.concatenate([-n * bounds[0, :2].min() * 0.5, jnp.zeros(1)])
+    X0 = relative(g0, o0)
+
+    def trajectory(z):
+        return jnp.concatenate([g0[None], g0 + jnp.cumsum(jnp.tanh(z) * bounds, axis=0)])
+
+    def objective(z):
+        traj = trajectory(z)
+
+        def one(theta):
+            info = fisher_information(traj, o0, c0, theta, hull, floor, noise, length_scale) + prior_info
+            out = rollout(traj, o0, c0, _params(theta), hull, floor)
+            slip = jax.vmap(relative)(traj, out.object) - X0
+            over = jnp.maximum(jnp.abs(slip[:, :2]).max() - max_slip, 0.0) / max_slip
+            opened = jnp.mean(out.mode[1:] == Mode.SEPARATE)
+            return jnp.linalg.slogdet(info)[1] - 10.0 * over**2 - 10.0 * opened
+
+        return -jnp.mean(jax.vmap(one)(draws))
+
+    start = jnp.arctanh(jnp.clip(press / bounds[0], -0.99, 0.99))
+    starts = jnp.concatenate(
+        [jnp.broadcast_to(start, (1, steps, 3)), start + jax.random.normal(key, (3, steps, 3))], axis=0
+    )
+    opt = optax.adam(0.1)
+
+    def run(z):
+        def body(_, carry):
+            z, state = carry
+            grad = jax.grad(objective)(z)
+            grad = jnp.where(jnp.isfinite(grad), grad, 0.0)
+            update, state = opt.update(grad, state)
+            return optax.apply_updates(z, update), state
+
+        z, _ = jax.lax.fori_loop(0, iterations, body, (z, opt.init(z)))
+        return z, objective(z)
+
+    zs, values = jax.vmap(run)(starts)
+    best = jnp.argmin(jnp.where(jnp.isfinite(values), values, jnp.inf))
+    return trajectory(zs[best]), trajectory(starts[0])
+
+
+def excite(
+    g0,
+    o0,
+    c0,
+    prior: FrictionParams,
+    hull,
+    floor: Floor | None = None,
+    *,
+    steps: int = 10,
+    max_step: tuple[float, float] = (1e-3, float(np.deg2rad(3.0))),
+    max_slip: float = 3e-3,
+    noise: float = 3e-4,
+    prior_log_std: float = 1.0,
+    draws: int = 4,
+    iterations: int = 150,
+    seed: int = 0,
+) -> Excitation:
+    """Design an excitation motion from the current state (see the module doc).
+
+    Args:
+        g0: ``(3,)`` gripper pose in W now.
+        o0: ``(3,)`` object pose in W now (an estimate is enough).
+        c0: ``(2,)`` contact point in W now, on the floor.
+        prior: the parameters around which to design; ``prior.exponent`` set adds the p-norm exponent.
+        hull: ``(K, 2)`` object hull in the object frame.
+        floor: the floor line (default level at height 0).
+        steps: number of gripper steps to design.
+        max_step: per-step bound on each translation component (m) and on the rotation (rad).
+        max_slip: bound (m) on the predicted in-grasp displacement, so that the object stays held.
+        noise: std of one scaled one-step residual component (as ``fit.fit_friction``'s).
+        prior_log_std: std of the prior on each log parameter.
+        draws: parameter draws (log-normal around ``prior`` with ``prior_log_std / 2``) the design averages over.
+        iterations: Adam iterations per start (4 starts).
+        seed: PRNG seed of the draws and the starts.
+
+    Raises:
+        InputError: a non-finite pose, a non-positive bound or parameter, fewer than 2 steps.
+    """
+    g0, o0, c0 = (jnp.asarray(a, jnp.float32) for a in (g0, o0, c0))
+    for name, value, shape in (("g0", g0, (3,)), ("o0", o0, (3,)), ("c0", c0, (2,))):
+        if value.shape != shape or not bool(jnp.all(jnp.isfinite(value))):
+            raise InputError(f"excite: {name} must be a finite array of shape {shape}, got shape {value.shape}")
+    if steps < 2:
+        raise InputError(f"excite: steps must be >= 2, got {steps}")
+    if not (min(max_step) > 0 and max_slip > 0 and noise > 0 and prior_log_std > 0 and draws >= 1):
+        raise InputError("excite: max_step, max_slip, noise, prior_log_std must be positive and draws >= 1")
+    floor = Floor() if floor is None else floor
+    hull = jnp.asarray(hull, jnp.float32)
+    theta = _theta(prior).astype(jnp.float32)
+    if not bool(jnp.all(jnp.isfinite(theta))):
+        raise InputError(f"excite: prior must have positive finite ratio and mu and an exponent above 1, got {prior}")
+    key_draws, key_starts = jax.random.split(jax.random.PRNGKey(seed))
+    spread = 0.5 * prior_log_std * jax.random.normal(key_draws, (draws - 1, theta.shape[0]))
+    samples = jnp.concatenate([theta[None], theta + spread])
+    prior_info = jnp.eye(theta.shape[0]) / prior_log_std**2
+    length_scale = 0.5 * jnp.max(jnp.linalg.norm(hull[:, None] - hull[None], axis=-1))
+    bounds = jnp.broadcast_to(jnp.asarray([max_step[0], max_step[0], max_step[1]], jnp.float32), (steps, 3))
+    gripper, pressed = _design(
+        g0, o0, c0, samples, prior_info, hull, floor, bounds, noise, length_scale, max_slip, key_starts, iterations
+    )
+
+    def report(traj):
+        info = fisher_information(traj, o0, c0, theta, hull, floor, noise, length_scale) + prior_info
+        return info, jnp.sqrt(jnp.diag(jnp.linalg.inv(info)))
+
+    information, std = report(gripper)
+    return Excitation(gripper=gripper, information=information, std=std, prior_std=report(pressed)[1])
