@@ -31,6 +31,7 @@ from texterity_jax.apps.pipeline import estimate_continuous, estimate_discrete, 
 from texterity_jax.control.loop import Episode, goal_reached, run_episodes
 from texterity_jax.estimation.estimator import EstimatorController, Goal
 from texterity_jax.friction import PRIOR, FrictionData, FrictionParams, fit_friction
+from texterity_jax.friction.fit import lift_onto_floor
 from texterity_jax.friction.model import step as friction_step
 from texterity_jax.geometry import compose, relative
 from texterity_jax.logs import Log, save
@@ -54,11 +55,18 @@ __all__ = [
     "friction_report",
     "clearance_label",
     "validate",
+    "MJX_ONE_STEP_NOISE",
     "print_summary",
 ]
 
 STAGES = ("single_shot", "discrete", "continuous")
 """The pipeline's stages, in order."""
+
+
+MJX_ONE_STEP_NOISE = 3e-4
+"""Std of one scaled one-step residual component of the friction model on MJX logs (its mismatch to the
+physics, at the true parameters): the fit's ``noise`` for them. The library default (0.02) is for estimated
+poses, and on MJX's ground truth it let the prior outweigh every log."""
 
 
 def clearance_label(clearance: float) -> str:
@@ -284,7 +292,8 @@ def friction_report(
     parameters with the logged ``o_t+1`` over every step of the held-out ``test`` logs, and over the
     held-out steps where the object slips in the grasp (the logged relative pose ``X = g^-1 o`` changes by
     more than ``slip = (m, rad)``: where the parameters matter; a step that sticks in the grasp is carried
-    rigidly whatever they are). ``fit_options`` go to ``friction.fit_friction``.
+    rigidly whatever they are). ``fit_options`` go to ``friction.fit_friction`` (``noise`` defaults to
+    :data:`MJX_ONE_STEP_NOISE`).
 
     Returns:
         ``prior`` and ``fitted`` parameters (``ratio`` in 1/m, ``mu``; the fit's ``std``, ``identified``,
@@ -297,7 +306,7 @@ def friction_report(
     data = FrictionData.from_arrays(
         arrays(train, "gripper_poses"), arrays(train, "object_poses"), arrays(train, "contacts"), obj.hull, floor
     )
-    fit = fit_friction(data, prior, **fit_options)
+    fit = fit_friction(data, prior, **{"noise": MJX_ONE_STEP_NOISE, **fit_options})
     g, o, c = (jnp.asarray(arrays(test, n), jnp.float32) for n in ("gripper_poses", "object_poses", "contacts"))
     l_obj = float(obj.l_obj)
 
@@ -339,9 +348,10 @@ def friction_report(
 
 @jax.jit
 def _predict(g, o, c, params, hull, floor):
-    """``(B, T, 3)`` / ``(B, T, 2)`` logs -> ``(B, T-1, 3)`` one-step predicted object poses in W."""
+    """``(B, T, 3)`` / ``(B, T, 2)`` logs -> ``(B, T-1, 3)`` one-step predicted object poses in W (from the
+    contacts lifted onto the floor, as the fit predicts)."""
     one = lambda g0, o0, c0, g1: friction_step(g0, o0, c0, g1, params, hull, floor).o_next  # noqa: E731
-    return jax.vmap(jax.vmap(one))(g[:, :-1], o[:, :-1], c[:, :-1], g[:, 1:])
+    return jax.vmap(jax.vmap(one))(g[:, :-1], o[:, :-1], lift_onto_floor(c[:, :-1], floor), g[:, 1:])
 
 
 def _plots(out: Path, prep: Prepared, logs: list[Log], per_log: list, report: dict, sim: Episode, goals: Goal):

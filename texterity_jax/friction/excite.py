@@ -2,14 +2,15 @@
 
 A log that only sticks says little about ``mu`` and a grasp that slips one way little about the grasp
 ratio, so a fit of such logs returns the prior. Because the step model is differentiable, a motion can be
-designed for the fit: the gripper's next ``steps`` increments ``(steps, 3)`` (W, metres and radians,
-each bounded by ``max_step``) maximise the expected D-optimality ``E_V log det I(V)`` of the one-step
-predictions' Fisher information ``I = J^T J / noise^2 + I_prior`` with ``J = d(rolled-out object poses) /
-d(log V)``, over a few parameter draws around the prior (the truth is what the motion is for, so no single
-value of it is assumed). Optimised by Adam (``optax``) through ``model.rollout``, from a press along the
-floor normal and a few random starts, all in one jitted program. The motion also keeps the contact
-loaded (it opens for no step, a step without floor force carries no information) and the object within
-``max_slip`` of its start in the grasp.
+designed for the fit: the gripper's next ``steps`` increments ``(steps, 3)`` (W, metres and radians, each
+bounded by ``max_step``) maximise the D-optimality ``log det I(V)`` of the one-step predictions' Fisher
+information ``I = J^T J / noise^2 + I_prior`` with ``J = d(rolled-out object poses) / d(log V)``, at the
+prior and at points a factor ``exp(spread)`` either side of it in each parameter (the truth is what the
+motion is for, so no single value of it is assumed), combined by a soft minimum so that the motion informs
+every plausible truth rather than the prior's best case. Optimised by Adam (``optax``) through
+``model.rollout`` from a press along the floor normal, drags and turns both ways and random starts, all in
+one jitted program. The motion also keeps the contact loaded (a step without floor force carries no
+information), the object within ``max_slip`` of its start in the grasp, and its increments smooth.
 """
 
 from __future__ import annotations
@@ -78,9 +79,23 @@ def fisher_information(gripper, o0, c0, theta, hull, floor: Floor, noise, length
 @jax.jit
 def _design(g0, o0, c0, draws, prior_info, hull, floor, bounds, noise, length_scale, max_slip, key, iterations):
     steps = bounds.shape[0]
-    n = floor.normal()
-    press = jnp.concatenate([-n * bounds[0, :2].min() * 0.5, jnp.zeros(1)])
+    n, t = floor.normal(), floor.tangent()
     X0 = relative(g0, o0)
+    # Starts: a press, drags along the floor both ways, turns both ways (each with a light press), and
+    # random ones. The information about mu is flat until the contact slides (a mode change), so gradient
+    # ascent from a press alone never finds a drag; the starts cover each regime.
+    trn, rot = bounds[0, 0], bounds[0, 2]
+    down = jnp.concatenate([-0.3 * trn * n, jnp.zeros(1)])
+    moves = jnp.stack(
+        [
+            down,
+            down + jnp.concatenate([trn * t, jnp.zeros(1)]),
+            down - jnp.concatenate([trn * t, jnp.zeros(1)]),
+            down + jnp.array([0.0, 0.0, 1.0]) * rot,
+            down - jnp.array([0.0, 0.0, 1.0]) * rot,
+        ]
+    )
+    structured = jnp.broadcast_to(jnp.arctanh(jnp.clip(moves / bounds[0], -0.95, 0.95))[:, None], (5, steps, 3))
 
     def trajectory(z):
         return jnp.concatenate([g0[None], g0 + jnp.cumsum(jnp.tanh(z) * bounds, axis=0)])
@@ -96,28 +111,35 @@ def _design(g0, o0, c0, draws, prior_info, hull, floor, bounds, noise, length_sc
             opened = jnp.mean(out.mode[1:] == Mode.SEPARATE)
             return jnp.linalg.slogdet(info)[1] - 10.0 * over**2 - 10.0 * opened
 
-        return -jnp.mean(jax.vmap(one)(draws))
+        # soft minimum over the points: a motion must inform whichever of them is the truth (a drag that
+        # slides at the prior's mu may stick at a larger one, and then tells nothing about mu)
+        worst = -jax.nn.logsumexp(-jax.vmap(one)(draws))
+        jerk = jnp.sum(jnp.diff(jnp.tanh(z), axis=0) ** 2) / steps
+        return -worst + jerk
 
-    start = jnp.arctanh(jnp.clip(press / bounds[0], -0.99, 0.99))
-    starts = jnp.concatenate(
-        [jnp.broadcast_to(start, (1, steps, 3)), start + jax.random.normal(key, (3, steps, 3))], axis=0
-    )
-    opt = optax.adam(0.1)
+    starts = jnp.concatenate([structured, 0.5 * jax.random.normal(key, (3, steps, 3))], axis=0)
+    opt = optax.adam(0.05)
 
     def run(z):
+        """Adam from ``z``, keeping the best motion seen: the objective jumps where modes change, and a
+        step across such a jump can lose a drag's information for good."""
+
         def body(_, carry):
-            z, state = carry
-            grad = jax.grad(objective)(z)
+            z, state, best_z, best = carry
+            value, grad = jax.value_and_grad(objective)(z)
+            better = value < best
+            best_z, best = jnp.where(better, z, best_z), jnp.where(better, value, best)
             grad = jnp.where(jnp.isfinite(grad), grad, 0.0)
             update, state = opt.update(grad, state)
-            return optax.apply_updates(z, update), state
+            return optax.apply_updates(z, update), state, best_z, best
 
-        z, _ = jax.lax.fori_loop(0, iterations, body, (z, opt.init(z)))
-        return z, objective(z)
+        z, _, best_z, best = jax.lax.fori_loop(0, iterations, body, (z, opt.init(z), z, jnp.inf))
+        last = objective(z)
+        return jnp.where(last < best, z, best_z), jnp.minimum(last, best)
 
     zs, values = jax.vmap(run)(starts)
     best = jnp.argmin(jnp.where(jnp.isfinite(values), values, jnp.inf))
-    return trajectory(zs[best]), trajectory(starts[0])
+    return trajectory(zs[best]), trajectory(structured[0])
 
 
 def excite(
@@ -133,7 +155,7 @@ def excite(
     max_slip: float = 3e-3,
     noise: float = 3e-4,
     prior_log_std: float = 1.0,
-    draws: int = 4,
+    spread: float = 0.7,
     iterations: int = 150,
     seed: int = 0,
 ) -> Excitation:
@@ -151,9 +173,10 @@ def excite(
         max_slip: bound (m) on the predicted in-grasp displacement, so that the object stays held.
         noise: std of one scaled one-step residual component (as ``fit.fit_friction``'s).
         prior_log_std: std of the prior on each log parameter.
-        draws: parameter draws (log-normal around ``prior`` with ``prior_log_std / 2``) the design averages over.
-        iterations: Adam iterations per start (4 starts).
-        seed: PRNG seed of the draws and the starts.
+        spread: the design must inform the prior and each log parameter ``spread`` above and below it (a
+            factor 2 by default: ``2 D + 1`` points combined by a soft minimum).
+        iterations: Adam iterations per start (8 starts).
+        seed: PRNG seed of the random starts.
 
     Raises:
         InputError: a non-finite pose, a non-positive bound or parameter, fewer than 2 steps.
@@ -164,21 +187,32 @@ def excite(
             raise InputError(f"excite: {name} must be a finite array of shape {shape}, got shape {value.shape}")
     if steps < 2:
         raise InputError(f"excite: steps must be >= 2, got {steps}")
-    if not (min(max_step) > 0 and max_slip > 0 and noise > 0 and prior_log_std > 0 and draws >= 1):
-        raise InputError("excite: max_step, max_slip, noise, prior_log_std must be positive and draws >= 1")
+    if not (min(max_step) > 0 and max_slip > 0 and noise > 0 and prior_log_std > 0 and spread >= 0):
+        raise InputError("excite: max_step, max_slip, noise and prior_log_std must be positive, spread >= 0")
     floor = Floor() if floor is None else floor
     hull = jnp.asarray(hull, jnp.float32)
     theta = _theta(prior).astype(jnp.float32)
     if not bool(jnp.all(jnp.isfinite(theta))):
         raise InputError(f"excite: prior must have positive finite ratio and mu and an exponent above 1, got {prior}")
-    key_draws, key_starts = jax.random.split(jax.random.PRNGKey(seed))
-    spread = 0.5 * prior_log_std * jax.random.normal(key_draws, (draws - 1, theta.shape[0]))
-    samples = jnp.concatenate([theta[None], theta + spread])
+    offsets = spread * jnp.eye(theta.shape[0])
+    samples = jnp.concatenate([theta[None], theta + offsets, theta - offsets])
     prior_info = jnp.eye(theta.shape[0]) / prior_log_std**2
     length_scale = 0.5 * jnp.max(jnp.linalg.norm(hull[:, None] - hull[None], axis=-1))
     bounds = jnp.broadcast_to(jnp.asarray([max_step[0], max_step[0], max_step[1]], jnp.float32), (steps, 3))
     gripper, pressed = _design(
-        g0, o0, c0, samples, prior_info, hull, floor, bounds, noise, length_scale, max_slip, key_starts, iterations
+        g0,
+        o0,
+        c0,
+        samples,
+        prior_info,
+        hull,
+        floor,
+        bounds,
+        noise,
+        length_scale,
+        max_slip,
+        jax.random.PRNGKey(seed),
+        iterations,
     )
 
     def report(traj):

@@ -35,7 +35,7 @@ from texterity_jax.estimation.solver import (
 from texterity_jax.friction.model import FrictionParams, step
 from texterity_jax.geometry import Floor, between, transform_points
 
-__all__ = ["FrictionData", "FitStatus", "FitResult", "fit_friction"]
+__all__ = ["FrictionData", "FitStatus", "FitResult", "fit_friction", "lift_onto_floor"]
 
 
 @jdc.pytree_dataclass
@@ -201,15 +201,21 @@ def _params(theta: jax.Array) -> FrictionParams:
 
 def _prediction(theta, g_prev, o_prev, c_prev, g_next, o_next, hull, floor) -> jax.Array:
     """One-step-prediction residual ``(3,)``: ``log(o_pred^-1 o_next)`` (jaxlie order ``[vx, vy, omega]``),
-    ``o_pred = step(g_prev, o_prev, c_prev, g_next, V(theta)).o_next``; ``floor`` is ``[height, normal_angle]``.
-
-    A logged contact below the floor (a compliant floor, as in MuJoCo, where a loaded contact sinks by a
-    fraction of a millimetre) is lifted onto it first: the penetration is the floor's, not a gap the step
-    should close, and closing it each step was a larger error than the friction parameters' effect."""
+    ``o_pred = step(g_prev, o_prev, c_prev, g_next, V(theta)).o_next`` from the contact lifted onto the floor
+    (:func:`lift_onto_floor`); ``floor`` is ``[height, normal_angle]``."""
     floor = Floor(height=floor[0], normal_angle=floor[1])
-    c_prev = c_prev - jnp.minimum(floor.signed_distance(c_prev), 0.0) * floor.normal()
-    pred = step(g_prev, o_prev, c_prev, g_next, _params(theta), hull, floor)
+    pred = step(g_prev, o_prev, lift_onto_floor(c_prev, floor), g_next, _params(theta), hull, floor)
     return between(pred.o_next, o_next)
+
+
+def lift_onto_floor(contact: jax.Array, floor: Floor) -> jax.Array:
+    """``(..., 2)`` contact points in W, those below the floor moved onto it along its normal.
+
+    A logged contact below the floor is a compliant floor's penetration (in MuJoCo a loaded contact sinks by
+    a fraction of a millimetre), not a gap the next step should close; one-step predictions of logs start
+    from the lifted contact (closing the penetration each step was a larger error than the friction
+    parameters' effect)."""
+    return contact - jnp.minimum(floor.signed_distance(contact), 0.0)[..., None] * floor.normal()
 
 
 def _prior(theta, mean) -> jax.Array:
