@@ -19,11 +19,12 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
+from texterity_jax.errors import InputError
 from texterity_jax.friction import PRIOR, FitStatus, FrictionData, FrictionParams, fit_friction
 from texterity_jax.logs import LogError, load
 from texterity_jax.outputs import write_json
 
-__all__ = ["fit_files"]
+__all__ = ["fit_files", "load_fitted"]
 
 
 def _load_for_fit(path: Path):
@@ -157,6 +158,45 @@ def fit_files(paths, prior: FrictionParams | None = None, *, out: str | Path | N
     if out is not None:
         print(f"wrote {out}")
     return payload
+
+
+def load_fitted(path: str | Path, object_name: str | None = None) -> FrictionParams:
+    """The fitted parameters of ``object_name`` from a ``fit_files`` JSON (``texterity fit-friction --out``),
+    for use as the estimator's prior (``--friction FILE.json``).
+
+    A file with one group needs no name; with several, the group of ``object_name`` (one per object, else the
+    name is ambiguous). A parameter the fit did not identify is still returned (it is the fit's best value,
+    usually the prior it started from).
+
+    Raises:
+        InputError: a missing, unreadable or malformed file, no group of that object, several groups of it, or
+            non-positive values; the message names the file.
+    """
+    path = Path(path)
+    if path.is_dir():
+        raise InputError(f"--friction {str(path)!r}: is a directory, expected the JSON file of texterity fit-friction")
+    try:
+        payload = json.loads(path.read_text())
+    except FileNotFoundError:
+        raise InputError(f"--friction {str(path)!r}: no such file") from None
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise InputError(f"--friction {str(path)!r}: not a readable JSON file ({exc})") from None
+    groups = payload.get("groups") if isinstance(payload, dict) else None
+    if not isinstance(groups, list) or not groups:
+        raise InputError(f"--friction {str(path)!r}: expected the output of texterity fit-friction (a 'groups' list)")
+    if object_name is not None and len(groups) > 1:
+        groups = [g for g in groups if g.get("object") == object_name]
+    if len(groups) != 1:
+        names = ", ".join(sorted({str(g.get("object")) for g in payload["groups"]}))
+        what = "no group" if not groups else "several groups"
+        raise InputError(f"--friction {str(path)!r}: {what} of object {object_name!r} (the file has: {names})")
+    try:
+        ratio, mu = float(groups[0]["ratio"]["fitted"]), float(groups[0]["mu"]["fitted"])
+    except (KeyError, TypeError, ValueError):
+        raise InputError(f"--friction {str(path)!r}: a group lacks ratio.fitted or mu.fitted") from None
+    if not (np.isfinite(ratio) and ratio > 0 and np.isfinite(mu) and mu > 0):
+        raise InputError(f"--friction {str(path)!r}: fitted ratio and mu must be positive, got {ratio}, {mu}")
+    return FrictionParams(ratio=ratio, mu=mu)
 
 
 def _print_table(results) -> None:
