@@ -126,7 +126,7 @@ def test_missing_and_unreadable_files(tmp_path):
 
 
 def test_empty_and_nonfinite_meshes():
-    with pytest.raises(MeshError, match="empty"):
+    with pytest.raises(MeshError, match="holds no triangles"):
         ObjectModel.from_mesh(trimesh.Trimesh(vertices=np.zeros((0, 3)), faces=np.zeros((0, 3), int)))
     box = _box()
     verts = np.array(box.vertices)
@@ -137,7 +137,7 @@ def test_empty_and_nonfinite_meshes():
 
 def test_implausible_size_suggests_millimetres():
     connector = _box((3.0, 0.01, 0.005))  # a 3 m "connector"
-    with pytest.raises(MeshError, match=r"3 m at scale=1 .*scale=1e-3"):
+    with pytest.raises(MeshError, match=r"3 m at scale 1 .*pass --scale 1e-3, scale=1e-3 in Python"):
         ObjectModel.from_mesh(connector, scale=1.0)
     assert float(ObjectModel.from_mesh(_box((30.0, 10.0, 5.0)), scale=1e-3).l_obj) == pytest.approx(
         np.hypot(0.03, 0.01), rel=1e-5
@@ -150,7 +150,7 @@ def test_open_mesh_is_refused_unless_allowed():
     sphere = trimesh.creation.icosphere(radius=0.01)
     keep = sphere.triangles_center[:, 2] < 0.004  # cut the cap off: a large hole
     open_mesh = trimesh.Trimesh(vertices=sphere.vertices, faces=sphere.faces[keep])
-    with pytest.raises(MeshError, match="not watertight.*allow_open=True"):
+    with pytest.raises(MeshError, match=r"not watertight.*pass --allow-open \(allow_open=True in Python\)"):
         ObjectModel.from_mesh(open_mesh)
     with pytest.warns(UserWarning, match="open"):
         model = ObjectModel.from_mesh(open_mesh, allow_open=True)

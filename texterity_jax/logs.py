@@ -10,8 +10,9 @@ and radians):
 =================  ======================  ======================================================
 ``format``          str                     ``"texterity-log"``
 ``version``         int                     ``1``
-``meta``            str (JSON)              ``object`` (``{"name": ...}`` or ``{"mesh": path, "scale": s}``;
-                                            a relative path is relative to the log file), ``sensor``
+``meta``            str (JSON)              ``object`` (``{"name": ...}`` or ``{"mesh": path, "scale": s}``,
+                                            with ``"allow_open": true`` for an open mesh; a relative
+                                            path is relative to the log file), ``sensor``
                                             (SensorModel scalar fields), ``floor`` (``height``,
                                             ``normal_angle``), free-form ``info``
 ``timestamps``      (T,) float64            seconds, strictly increasing
@@ -29,15 +30,15 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import os
-import tempfile
 import zipfile
+import zlib
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from texterity_jax.errors import InputError
+from texterity_jax.errors import InputError, open_input
+from texterity_jax.outputs import atomic_write
 
 __all__ = ["Log", "LogError", "FORMAT", "VERSION", "load", "save", "sensor_to_dict"]
 
@@ -103,6 +104,14 @@ class Log:
                 f"{where}: field 'object' must be {{'name': builtin}} or {{'mesh': path, 'scale': s}}, "
                 f"got {self.object!r}"
             )
+        if "name" in self.object:
+            from texterity_jax.objects import BUILTIN_OBJECTS
+
+            if str(self.object["name"]).lower() not in BUILTIN_OBJECTS:
+                raise LogError(
+                    f"{where}: field 'object.name' {self.object['name']!r} is not a built-in object "
+                    f"({', '.join(BUILTIN_OBJECTS)})"
+                )
         for key in ("height", "normal_angle"):
             value = self.floor.get(key) if isinstance(self.floor, dict) else None
             if not isinstance(value, int | float) or not np.isfinite(value):
@@ -113,14 +122,15 @@ class Log:
 
     def object_ref(self, log_dir: str | Path | None = None) -> dict[str, Any]:
         """The ``object`` entry with a relative mesh path resolved against ``log_dir`` (absolute then):
-        ``{"name": builtin}`` (lower case) or ``{"mesh": path, "scale": s}``. Equal refs are the same object,
-        also for logs in different folders."""
+        ``{"name": builtin}`` (lower case) or ``{"mesh": path, "scale": s}`` (and ``"allow_open": True`` for an
+        open mesh). Equal refs are the same object, also for logs in different folders."""
         if "name" in self.object:
             return {"name": str(self.object["name"]).lower()}
         path = Path(self.object["mesh"])
         if not path.is_absolute() and log_dir is not None:
             path = (Path(log_dir) / path).resolve()
-        return {"mesh": str(path), "scale": float(self.object.get("scale", 1.0))}
+        ref = {"mesh": str(path), "scale": float(self.object.get("scale", 1.0))}
+        return ref | ({"allow_open": True} if self.object.get("allow_open") else {})
 
     def object_model(self, log_dir: str | Path | None = None):
         """The ``ObjectModel`` this log refers to (mesh paths resolved relative to ``log_dir``)."""
@@ -129,7 +139,7 @@ class Log:
         ref = self.object_ref(log_dir)
         if "name" in ref:
             return ObjectModel.builtin(ref["name"])
-        return ObjectModel.from_mesh(ref["mesh"], scale=ref["scale"])
+        return ObjectModel.from_mesh(ref["mesh"], scale=ref["scale"], allow_open=ref.get("allow_open", False))
 
     def sensor_model(self):
         """The ``SensorModel`` this log was recorded with."""
@@ -140,7 +150,7 @@ class Log:
             params["shape"] = tuple(int(n) for n in params["shape"])
         try:
             return SensorModel.create(**params)
-        except (TypeError, ValueError) as exc:
+        except (TypeError, InputError) as exc:
             raise LogError(f"log field 'sensor': {exc}") from exc
 
     def floor_model(self):
@@ -175,35 +185,36 @@ _ARRAYS = ("timestamps", "gripper_poses", "rgb", "rgb_reference", "masks", "obje
 
 
 def save(log: Log, path: str | Path) -> Path:
-    """Validate and write ``log`` to ``path`` (``.npz``) atomically (temp file + rename)."""
+    """Validate and write ``log`` to ``path`` (``.npz``) atomically (``outputs.atomic_write``)."""
     path = Path(path)
     log.validate(where=str(path))
     meta = {"object": log.object, "sensor": log.sensor, "floor": log.floor, "info": log.info}
     arrays = {k: getattr(log, k) for k in _ARRAYS if getattr(log, k) is not None}
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, suffix=".npz.tmp")
-    try:
-        with os.fdopen(fd, "wb") as f:
+
+    def write(tmp: Path) -> None:
+        with tmp.open("wb") as f:
             np.savez_compressed(
                 f, format=np.array(FORMAT), version=np.array(VERSION), meta=np.array(json.dumps(meta)), **arrays
             )
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+
+    atomic_write(path, write)
     return path
 
 
 def load(path: str | Path) -> Log:
     """Read and validate a log file; ``LogError`` names the file and what is wrong."""
     path = Path(path)
-    if not path.is_file():
-        raise LogError(f"log file {str(path)!r} does not exist")
-    try:
-        with np.load(path, allow_pickle=False) as data:
-            entries = {k: data[k] for k in data.files}
-    except (zipfile.BadZipFile, EOFError, OSError, ValueError) as exc:
-        raise LogError(f"log file {str(path)!r} is not a readable .npz archive (truncated or corrupt?): {exc}") from exc
+    with open_input(path, "log file", "a .npz file", LogError) as f:
+        try:
+            data = np.load(f, allow_pickle=False)
+            if not isinstance(data, np.lib.npyio.NpzFile):
+                raise ValueError("it holds one array, not an archive of entries")
+            with data:
+                entries = {k: data[k] for k in data.files}
+        except OSError as exc:
+            raise LogError(f"log file {str(path)!r} cannot be read ({exc.strerror or exc})") from exc
+        except (zipfile.BadZipFile, zlib.error, EOFError, ValueError) as exc:
+            raise LogError(f"log file {str(path)!r} is not a .npz archive (truncated or corrupt?): {exc}") from exc
     if "format" not in entries or str(entries["format"]) != FORMAT:
         raise LogError(f"log file {str(path)!r} is not a texterity log (missing or wrong 'format' entry)")
     version = int(entries.get("version", -1))

@@ -20,7 +20,7 @@ import numpy as np
 import trimesh
 from scipy.spatial import ConvexHull
 
-from texterity_jax.errors import InputError
+from texterity_jax.errors import InputError, open_input
 from texterity_jax.geometry import Floor, lowest_point
 
 __all__ = ["ObjectModel", "MeshError", "BUILTIN_OBJECTS", "FAR_DEPTH", "builtin_asset"]
@@ -135,12 +135,12 @@ class ObjectModel:
             MeshError: unreadable, empty, non-finite, open or flat mesh, or an implausible size for
                 ``scale``; the message says what to do.
         """
-        tm, label = _load_mesh(mesh, name)
+        tm, label, where = _load_mesh(mesh, name)
         if not (np.isfinite(scale) and scale > 0):
-            raise MeshError(f"mesh {label}: scale must be a positive number, got {scale!r}")
+            raise MeshError(f"{where}: scale must be a positive number, got {scale!r}")
         tm = tm.copy()
         tm.apply_scale(scale)
-        _check_mesh(tm, label, scale, allow_open)
+        _check_mesh(tm, where, scale, allow_open)
         verts = np.asarray(tm.vertices, dtype=np.float64)
         hull = _convex_hull_2d(verts[:, :2])
         l_obj = float(np.max(np.linalg.norm(hull[:, None] - hull[None], axis=-1)))
@@ -212,55 +212,62 @@ def builtin_asset(relative: str) -> Path:
     return path
 
 
-def _load_mesh(mesh, name: str | None) -> tuple[trimesh.Trimesh, str]:
+def _load_mesh(mesh, name: str | None) -> tuple[trimesh.Trimesh, str, str]:
+    """``(mesh, label, where)``: the loaded mesh, the model's name and how messages name it (the file)."""
     if isinstance(mesh, trimesh.Trimesh):
-        return mesh, name or "mesh"
+        return mesh, name or "mesh", f"mesh {name or 'mesh'}"
     if not isinstance(mesh, str | Path):
         raise MeshError(f"mesh: expected a file path or a trimesh.Trimesh, got {type(mesh).__name__}")
     path = Path(mesh)
-    label = name or path.stem
-    if not path.is_file():
-        raise MeshError(f"mesh file {str(path)!r} does not exist")
+    where = f"mesh file {str(path)!r}"
+    open_input(path, "mesh file", "a mesh file (STL, OBJ, PLY, ...)", MeshError).close()
+    kind = path.suffix.lower().lstrip(".")
+    if kind not in trimesh.available_formats():
+        raise MeshError(
+            f"{where}: {path.suffix or 'no extension'!r} is not a mesh format; export it as STL, OBJ or PLY"
+        )
     try:
         loaded = trimesh.load(path, force="mesh")
     except Exception as exc:  # noqa: BLE001 - trimesh raises many types for bad files
         raise MeshError(
-            f"mesh file {str(path)!r} could not be read ({type(exc).__name__}: {exc}); export it as STL, OBJ or PLY"
+            f"{where} is not a readable {kind.upper()} file ({type(exc).__name__}: {exc}); export it as STL, OBJ or PLY"
         ) from exc
     if not isinstance(loaded, trimesh.Trimesh):
-        raise MeshError(f"mesh file {str(path)!r} holds no triangle mesh (got {type(loaded).__name__})")
-    return loaded, label
+        raise MeshError(f"{where} holds no triangle mesh (got {type(loaded).__name__})")
+    return loaded, name or path.stem, where
 
 
-def _check_mesh(tm: trimesh.Trimesh, label: str, scale: float, allow_open: bool) -> None:
+def _check_mesh(tm: trimesh.Trimesh, where: str, scale: float, allow_open: bool) -> None:
     if len(tm.faces) == 0 or len(tm.vertices) < 3:
-        raise MeshError(f"mesh {label}: it is empty (no triangles); check the export")
+        raise MeshError(f"{where} holds no triangles (it reads, but is empty); check the export")
     if not np.all(np.isfinite(tm.vertices)):
-        raise MeshError(f"mesh {label}: vertices contain NaN or inf; repair or re-export the mesh")
+        raise MeshError(f"{where}: vertices contain NaN or inf; repair or re-export the mesh")
     ext = tm.extents
     size = float(np.max(ext))
     if not (MIN_SIZE <= size <= MAX_SIZE):
-        hint = " (is the file in millimetres? pass scale=1e-3)" if size > MAX_SIZE and scale == 1.0 else ""
+        hint = (
+            " (is the file in millimetres? pass --scale 1e-3, scale=1e-3 in Python)"
+            if size > MAX_SIZE and scale == 1.0
+            else ""
+        )
         raise MeshError(
-            f"mesh {label}: largest extent {size:.4g} m at scale={scale:g} is implausible for a "
+            f"{where}: largest extent {size:.4g} m at scale {scale:g} is implausible for a "
             f"hand-held object (expected {MIN_SIZE:g} m to {MAX_SIZE:g} m){hint}"
         )
     if min(ext[0], ext[1]) < 1e-4 or ext[2] < 1e-5:
         raise MeshError(
-            f"mesh {label}: it is flat (extents {ext[0]:.3g} x {ext[1]:.3g} x {ext[2]:.3g} m); "
+            f"{where}: it is flat (extents {ext[0]:.3g} x {ext[1]:.3g} x {ext[2]:.3g} m); "
             "the grasp plane must be x-y with thickness along z"
         )
     if not tm.is_watertight:
         open_edges = len(trimesh.grouping.group_rows(tm.edges_sorted, require_count=1))
         if not allow_open:
             raise MeshError(
-                f"mesh {label}: it is not watertight ({open_edges} open edges); a closed surface is needed "
+                f"{where}: it is not watertight ({open_edges} open edges); a closed surface is needed "
                 "for its volume and inertia in simulation. Repair it (e.g. trimesh.repair.fill_holes, "
-                "MeshLab) or pass allow_open=True to use its contact face only"
+                "MeshLab) or pass --allow-open (allow_open=True in Python) to use its contact face only"
             )
-        warnings.warn(
-            f"mesh {label} is open ({open_edges} open edges): simulation will use its convex hull", stacklevel=3
-        )
+        warnings.warn(f"{where} is open ({open_edges} open edges): simulation will use its convex hull", stacklevel=3)
 
 
 def _convex_hull_2d(points: np.ndarray) -> np.ndarray:

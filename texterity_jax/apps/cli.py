@@ -7,31 +7,59 @@ texterity validate --object NAME|MESH --episodes N --out DIR [--steps T] [--clos
 texterity estimate LOG... [--stage discrete|continuous] [--backend native|pgmax] --out FILE.json [--devices N]
 texterity fit-friction LOG... --out FILE.json [--prior-ratio R --prior-mu MU] [--noise SIGMA]
 texterity control --object NAME|MESH --goal CATEGORY|INDEX --out DIR [--steps T] [--spread F] [--seed S]
+
+Every command also takes ``--cache-dir DIR`` / ``--no-cache`` (``texterity_jax.cache``: JAX's compilation cache
+and the prepared per-object models, on by default in the user's cache folder) and, where it takes
+``--object``, ``--scale S`` and ``--allow-open``. Bad input (a mesh, log or sensor the library refuses, a
+flag out of range, an output path that cannot be written) ends the command with one line on stderr,
+``texterity COMMAND: error: ...``, and exit status 1 (bad data) or 2 (usage, as argparse's own errors);
+the output paths are checked before any computation. Warnings are one line each on stderr too; stdout holds
+results only. A new subcommand gets all of this by registering its parser in :func:`build_parser` (with
+:func:`add_object` and :func:`add_out` for those flags).
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import sys
 import time
+import warnings
 from pathlib import Path
 
 import numpy as np
 
-__all__ = ["main", "resolve_object"]
+from texterity_jax.errors import ArgumentError, InputError
+
+__all__ = ["main", "build_parser", "add_object", "add_out", "resolve_object"]
 
 
-def resolve_object(spec: str, scale: float | None = None):
-    """A built-in name (case-insensitive) or a mesh path -> ``ObjectModel``; a clear error otherwise."""
+def resolve_object(spec: str, scale: float | None = None, allow_open: bool = False):
+    """A built-in name (case-insensitive) or a mesh path -> ``ObjectModel``; ``ArgumentError`` for a spec that
+    is neither or a bad ``--scale``, ``MeshError`` for a mesh file the library refuses."""
     from texterity_jax.objects import BUILTIN_OBJECTS, ObjectModel
 
     if spec.lower() in BUILTIN_OBJECTS:
         return ObjectModel.builtin(spec)
-    if Path(spec).suffix and Path(spec).exists():
-        return ObjectModel.from_mesh(spec, scale=1.0 if scale is None else scale)
-    raise SystemExit(
-        f"--object {spec!r}: not a built-in object ({', '.join(BUILTIN_OBJECTS)}) and not an existing mesh file"
-    )
+    if scale is not None and not (np.isfinite(scale) and scale > 0):
+        raise ArgumentError(f"--scale: expected a positive number (1e-3 for a mesh in millimetres), got {scale}")
+    if not (Path(spec).suffix or Path(spec).exists()):
+        raise ArgumentError(f"--object {spec!r}: not a built-in object ({', '.join(BUILTIN_OBJECTS)}) nor a mesh file")
+    return ObjectModel.from_mesh(spec, scale=1.0 if scale is None else scale, allow_open=allow_open)
+
+
+def _object(args):
+    """The ``ObjectModel`` of ``--object``, ``--scale`` and ``--allow-open``."""
+    return resolve_object(args.object, args.scale, args.allow_open)
+
+
+def _sensor(args):
+    """The default ``SensorModel`` with the RGB pixel noise of ``--noise``."""
+    from texterity_jax.sensing.sensor import SensorModel
+
+    if not (np.isfinite(args.noise) and args.noise >= 0):
+        raise ArgumentError(f"--noise: expected a pixel noise std >= 0, got {args.noise}")
+    return SensorModel.create(noise_std=args.noise)
 
 
 def _cmd_tactile(args) -> int:
@@ -39,21 +67,26 @@ def _cmd_tactile(args) -> int:
 
     from texterity_jax.outputs import write_json, write_png
     from texterity_jax.sensing.reconstruct import reconstruct_mask
-    from texterity_jax.sensing.sensor import SensorModel, reference_image, render_depth, render_mask, render_rgb
+    from texterity_jax.sensing.sensor import reference_image, render_depth, render_mask, render_rgb
 
-    obj = resolve_object(args.object, args.scale)
-    sensor = SensorModel.create(noise_std=args.noise)
     X = np.asarray(args.pose, dtype=np.float32)
     if not np.all(np.isfinite(X)):
-        raise SystemExit(f"--pose: expected three finite numbers X Y THETA (m, m, rad), got {args.pose}")
+        raise ArgumentError(f"--pose: expected three finite numbers X Y THETA (m, m, rad), got {args.pose}")
+    obj, sensor = _object(args), _sensor(args)
     depth = np.asarray(render_depth(sensor, obj, X))
     mask = np.asarray(render_mask(sensor, obj, X))
     fine = render_depth(sensor, obj, X, fine=True)
     rgb = np.asarray(render_rgb(sensor, fine, jax.random.PRNGKey(args.seed)))
     ref = np.asarray(reference_image(sensor))
     recon = reconstruct_mask(rgb, ref, rgb_upsample=sensor.rgb_upsample)
+    if not mask.any():
+        warnings.warn(
+            f"--pose {' '.join(f'{v:g}' for v in args.pose)}: the object's imprint misses the sensor pad (no contact); "
+            "the frames show the bare pad",
+            stacklevel=1,
+        )
     union = np.logical_or(mask, recon).sum()
-    iou = float(np.logical_and(mask, recon).sum() / union) if union else 1.0
+    iou = float(np.logical_and(mask, recon).sum() / union) if union else None
     out = Path(args.out)
     write_png(out / "mask.png", mask)
     write_png(out / "depth.png", depth / max(float(depth.max()), 1e-12))
@@ -64,6 +97,7 @@ def _cmd_tactile(args) -> int:
     summary = {
         "object": obj.name,
         "pose": X.tolist(),
+        "contact": bool(mask.any()),
         "mask_area_px": int(mask.sum()),
         "mask_area_mm2": float(mask.sum() * px_area * 1e6),
         "reconstructed_area_px": int(recon.sum()),
@@ -72,17 +106,19 @@ def _cmd_tactile(args) -> int:
     write_json(out / "tactile.json", summary)
     print(
         f"{obj.name}: contact {summary['mask_area_px']} px ({summary['mask_area_mm2']:.1f} mm^2), "
-        f"reconstruction IoU {iou:.3f} -> {out}/"
+        f"reconstruction IoU {'n/a (no contact)' if iou is None else f'{iou:.3f}'} -> {out}/"
     )
     return 0
 
 
-def _object_ref(spec: str, scale: float | None) -> dict:
+def _object_ref(args) -> dict:
+    """The logs' ``object`` entry of ``--object``, ``--scale`` and ``--allow-open``."""
     from texterity_jax.objects import BUILTIN_OBJECTS
 
-    if spec.lower() in BUILTIN_OBJECTS:
-        return {"name": spec.lower()}
-    return {"mesh": str(Path(spec).resolve()), "scale": 1.0 if scale is None else scale}
+    if args.object.lower() in BUILTIN_OBJECTS:
+        return {"name": args.object.lower()}
+    ref = {"mesh": str(Path(args.object).resolve()), "scale": 1.0 if args.scale is None else args.scale}
+    return ref | ({"allow_open": True} if args.allow_open else {})
 
 
 def _cmd_simulate(args) -> int:
@@ -92,22 +128,21 @@ def _cmd_simulate(args) -> int:
     from texterity_jax.geometry import Floor
     from texterity_jax.logs import save
     from texterity_jax.perception.grid import PoseGrid
-    from texterity_jax.sensing.sensor import SensorModel
     from texterity_jax.sim.kinematic import episode_log, kinematic_episode
 
     if not args.kinematic:
         return _simulate_mjx(args)
     if args.episodes < 1 or args.steps < 2:
-        raise SystemExit(f"simulate: --episodes must be >= 1 and --steps >= 2, got {args.episodes}, {args.steps}")
-    obj = resolve_object(args.object, args.scale)
-    sensor, floor = SensorModel.create(noise_std=args.noise), Floor()
+        raise ArgumentError(f"--episodes must be >= 1 and --steps >= 2, got {args.episodes}, {args.steps}")
+    obj = _object(args)
+    sensor, floor = _sensor(args), Floor()
     starts = np.asarray(PoseGrid.build(obj, sensor).poses)
     out = Path(args.out)
     key = jax.random.PRNGKey(args.seed)
     for i in tqdm(range(args.episodes), desc=f"simulate {obj.name}", unit="episode"):
         k_ep, k_obs = jax.random.split(jax.random.fold_in(key, i))
         episode = kinematic_episode(obj, sensor, floor, k_ep, args.steps, starts)
-        log = episode_log(episode, obj, sensor, floor, k_obs, object_ref=_object_ref(args.object, args.scale))
+        log = episode_log(episode, obj, sensor, floor, k_obs, object_ref=_object_ref(args))
         save(log, out / f"episode_{i:04d}.npz")
     print(f"wrote {args.episodes} logs of {args.steps} steps to {out}/")
     return 0
@@ -118,14 +153,12 @@ def _simulate_mjx(args) -> int:
     import jax
 
     from texterity_jax.apps.validate import simulate_mjx
-    from texterity_jax.sensing.sensor import SensorModel
 
     if args.episodes < 1 or args.steps < 3:
-        raise SystemExit(f"simulate: --episodes must be >= 1 and --steps >= 3, got {args.episodes}, {args.steps}")
-    obj = resolve_object(args.object, args.scale)
-    sensor = SensorModel.create(noise_std=args.noise)
+        raise ArgumentError(f"--episodes must be >= 1 and --steps >= 3, got {args.episodes}, {args.steps}")
+    obj, sensor = _object(args), _sensor(args)
     key = jax.random.PRNGKey(args.seed)
-    ref = _object_ref(args.object, args.scale)
+    ref = _object_ref(args)
     simulate_mjx(obj, sensor, args.episodes, args.steps, key, object_ref=ref, out=Path(args.out))
     print(f"wrote {args.episodes} MJX logs of {args.steps} steps to {args.out}/")
     return 0
@@ -140,7 +173,7 @@ def _devices(args):
     try:
         resolve_devices(args.devices)
     except ValueError as exc:
-        raise SystemExit(f"{args.command}: --{exc}") from exc
+        raise ArgumentError(f"--{exc}") from exc
     return args.devices
 
 
@@ -150,18 +183,18 @@ def _cmd_validate(args) -> int:
     from texterity_jax.apps.validate import print_summary, validate
 
     if args.episodes < 1 or args.steps < 3 or args.closed_loop_steps < 1:
-        raise SystemExit(
-            f"validate: --episodes must be >= 1, --steps >= 3, --closed-loop-steps >= 1, got {args.episodes}, "
+        raise ArgumentError(
+            f"--episodes must be >= 1, --steps >= 3, --closed-loop-steps >= 1, got {args.episodes}, "
             f"{args.steps}, {args.closed_loop_steps}"
         )
     summary = validate(
-        resolve_object(args.object, args.scale),
+        _object(args),
         Path(args.out),
         episodes=args.episodes,
         steps=args.steps,
         closed_loop_steps=args.closed_loop_steps,
         key=jax.random.PRNGKey(args.seed),
-        object_ref=_object_ref(args.object, args.scale),
+        object_ref=_object_ref(args),
         devices=_devices(args),
     )
     print_summary(summary)
@@ -186,19 +219,16 @@ def _cmd_fit_friction(args) -> int:
     )
     for flag, value in (("--prior-ratio", prior.ratio), ("--prior-mu", prior.mu), ("--noise", args.noise)):
         if value is not None and not (np.isfinite(value) and value > 0):
-            raise SystemExit(f"fit-friction: {flag} must be a positive number, got {value}")
+            raise ArgumentError(f"{flag} must be a positive number, got {value}")
     options = {} if args.noise is None else {"noise": args.noise}
-    try:
-        fit_files(args.logs, prior, out=Path(args.out), **options)
-    except ValueError as exc:  # LogError included: a bad log or nothing to fit, named in the message
-        raise SystemExit(f"fit-friction: {exc}") from exc
+    fit_files(args.logs, prior, out=Path(args.out), **options)
     return 0
 
 
 def _cmd_control(args) -> int:
     from texterity_jax.apps.control_run import run_control
 
-    run_control(resolve_object(args.object, args.scale), args.goal, Path(args.out), args.steps, args.seed, args.spread)
+    run_control(_object(args), args.goal, Path(args.out), args.steps, args.seed, args.spread)
     return 0
 
 
@@ -214,19 +244,45 @@ def _cmd_demo(args) -> int:
 DEVICES_HELP = "split the batch over the first N local devices (default: all of them)"
 
 
+def add_object(p: argparse.ArgumentParser) -> None:
+    """``--object NAME|MESH``, ``--scale S`` and ``--allow-open`` (read by :func:`resolve_object`)."""
+    p.add_argument("--object", required=True, help="built-in object name or mesh file")
+    p.add_argument("--scale", type=float, default=None, help="mesh scale to metres (1e-3 for mm files)")
+    p.add_argument(
+        "--allow-open", action="store_true", help="accept an open (non-watertight) mesh: its contact face is used"
+    )
+
+
+def add_out(p: argparse.ArgumentParser, kind: str, help: str, default: str | None = None) -> None:
+    """``--out``, a ``kind`` (``"file"`` or ``"folder"``) that :func:`main` checks before the command runs
+    (``outputs.check_output``); required unless it has a ``default``."""
+    p.add_argument("--out", required=default is None, default=default, help=help)
+    p.set_defaults(out_kind=kind)
+
+
+def _add_cache_flags(p: argparse.ArgumentParser) -> None:
+    p.add_argument(
+        "--cache-dir",
+        default=None,
+        metavar="DIR",
+        help="cache folder: compiled code and prepared object models (default: $TEXTERITY_CACHE_DIR, else "
+        "$XDG_CACHE_HOME/texterity_jax, else ~/.cache/texterity_jax)",
+    )
+    p.add_argument("--no-cache", action="store_true", help="neither read nor write the cache")
+
+
 def build_parser() -> argparse.ArgumentParser:
     """The ``texterity`` argument parser, one subparser per command."""
     parser = argparse.ArgumentParser(prog="texterity", description="Tactile extrinsic dexterity in JAX")
     sub = parser.add_subparsers(dest="command", required=True)
 
     p = sub.add_parser("demo", help="run the built-in demo on the Allen key")
-    p.add_argument("--out", default="texterity_demo", help="output folder (default: texterity_demo)")
+    add_out(p, "folder", "output folder (default: texterity_demo)", default="texterity_demo")
     p.add_argument("--seed", type=int, default=0)
     p.set_defaults(func=_cmd_demo)
 
     p = sub.add_parser("tactile", help="render the tactile observation of one relative pose")
-    p.add_argument("--object", required=True, help="built-in object name or mesh file")
-    p.add_argument("--scale", type=float, default=None, help="mesh scale to metres (1e-3 for mm files)")
+    add_object(p)
     p.add_argument(
         "--pose",
         nargs=3,
@@ -237,29 +293,27 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--noise", type=float, default=0.01, help="RGB pixel noise std (default 0.01)")
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--out", required=True, help="output folder")
+    add_out(p, "folder", "output folder")
     p.set_defaults(func=_cmd_tactile)
 
     p = sub.add_parser("simulate", help="write synthetic episodes in the log format (MuJoCo MJX by default)")
     p.add_argument("--kinematic", action="store_true", help="kinematic sliding (no physics) instead of MJX")
-    p.add_argument("--object", required=True, help="built-in object name or mesh file")
-    p.add_argument("--scale", type=float, default=None, help="mesh scale to metres (1e-3 for mm files)")
+    add_object(p)
     p.add_argument("--episodes", type=int, default=4)
     p.add_argument("--steps", type=int, default=60)
     p.add_argument("--noise", type=float, default=0.01, help="RGB pixel noise std (default 0.01)")
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--out", required=True, help="output folder")
+    add_out(p, "folder", "output folder")
     p.set_defaults(func=_cmd_simulate)
 
     p = sub.add_parser("validate", help="MJX episodes -> full pipeline errors, closed-loop goal and insertion success")
-    p.add_argument("--object", required=True, help="built-in object name or mesh file")
-    p.add_argument("--scale", type=float, default=None, help="mesh scale to metres (1e-3 for mm files)")
+    add_object(p)
     p.add_argument("--episodes", type=int, default=4, help="open-loop and closed-loop episodes each (default 4)")
     p.add_argument("--steps", type=int, default=60, help="control steps per open-loop episode (default 60)")
     p.add_argument("--closed-loop-steps", type=int, default=80, help="steps per closed-loop episode (default 80)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--devices", type=int, default=None, help=DEVICES_HELP)
-    p.add_argument("--out", required=True, help="output folder")
+    add_out(p, "folder", "output folder")
     p.set_defaults(func=_cmd_validate)
 
     p = sub.add_parser("estimate", help="batched offline estimation on log files")
@@ -272,7 +326,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--backend", choices=("native", "pgmax"), default="native")
     p.add_argument("--devices", type=int, default=None, help=DEVICES_HELP)
-    p.add_argument("--out", required=True, help="output JSON file")
+    add_out(p, "file", "output JSON file")
     p.set_defaults(func=_cmd_estimate)
 
     p = sub.add_parser("fit-friction", help="fit the friction parameters (F_max/M_max, mu) to log files")
@@ -280,26 +334,58 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--prior-ratio", type=float, default=None, help="prior F_max/M_max in 1/m (default 100)")
     p.add_argument("--prior-mu", type=float, default=None, help="prior floor friction coefficient (default 0.5)")
     p.add_argument("--noise", type=float, default=None, help="std of one scaled pose residual (default 0.02)")
-    p.add_argument("--out", required=True, help="output JSON file")
+    add_out(p, "file", "output JSON file")
     p.set_defaults(func=_cmd_fit_friction)
 
     p = sub.add_parser("control", help="closed-loop estimation and control on the friction-model plant")
-    p.add_argument("--object", required=True, help="built-in object name or mesh file")
-    p.add_argument("--scale", type=float, default=None, help="mesh scale to metres (1e-3 for mm files)")
+    add_object(p)
     p.add_argument("--goal", required=True, help="goal category (e.g. relative_orientation) or index into goals.GOALS")
     p.add_argument("--steps", type=int, default=80, help="closed-loop steps (default 80)")
     p.add_argument("--spread", type=float, default=0.3, help="plant parameters off the prior by up to this fraction")
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--out", required=True, help="output folder")
+    add_out(p, "folder", "output folder")
     p.set_defaults(func=_cmd_control)
+
+    for p in {id(p): p for p in sub.choices.values()}.values():  # once per parser, aliases included
+        _add_cache_flags(p)
     return parser
 
 
+@contextlib.contextmanager
+def _one_line_warnings(prog: str):
+    """Python warnings as one line on stderr, ``<prog>: warning: <message>``, within the block."""
+    previous = warnings.showwarning
+
+    def show(message, category, filename, lineno, file=None, line=None):
+        print(f"{prog}: warning: {' '.join(str(message).splitlines())}", file=sys.stderr)
+
+    warnings.showwarning = show
+    try:
+        yield
+    finally:
+        warnings.showwarning = previous
+
+
 def main(argv: list[str] | None = None) -> int:
-    """The ``texterity`` command: parse ``argv`` (default ``sys.argv[1:]``), run the subcommand, return its
-    exit code."""
+    """The ``texterity`` command: parse ``argv`` (default ``sys.argv[1:]``), check ``--out`` (:func:`add_out`),
+    run the subcommand with the disk cache on (``cache.enabled``) and return its exit code: 0, or 1 for bad
+    data and 2 for a bad argument (``errors.InputError`` / ``errors.ArgumentError``, shown as one line on
+    stderr). Any other exception is a bug and propagates with its traceback."""
     args = build_parser().parse_args(argv)
-    return args.func(args)
+    prog = f"texterity {args.command}"
+    try:
+        with _one_line_warnings(prog):
+            if getattr(args, "out_kind", None):
+                from texterity_jax.outputs import check_output
+
+                check_output(args.out, args.out_kind)
+            from texterity_jax import cache
+
+            with cache.enabled(None if args.no_cache else args.cache_dir or cache.default_dir()):
+                return args.func(args)
+    except InputError as exc:
+        print(f"{prog}: error: {' '.join(str(exc).splitlines())}", file=sys.stderr)
+        return 2 if isinstance(exc, ArgumentError) else 1
 
 
 if __name__ == "__main__":

@@ -17,6 +17,7 @@ import numpy as np
 from texterity_jax.apps.plots import animate_silhouettes, plot_error_series, plot_silhouettes
 from texterity_jax.control.goals import run_goals, select
 from texterity_jax.control.loop import episode_summary
+from texterity_jax.errors import ArgumentError, InputError
 from texterity_jax.friction.model import PRIOR, FrictionParams
 from texterity_jax.geometry import Floor, compose, relative
 from texterity_jax.metrics import nearest_twin, normalized_error
@@ -43,16 +44,16 @@ def run_control(
     continuous, discrete and single-shot estimates), with ``gif`` also ``silhouettes.gif`` (the same over
     time), and ``summary.json`` under ``out``; print a table and return the summary."""
     if steps < 2:
-        raise SystemExit(f"control: --steps must be >= 2, got {steps}")
+        raise ArgumentError(f"--steps must be >= 2, got {steps}")
     try:
         configs = select(goal)
-    except ValueError as e:
-        raise SystemExit(f"--goal: {e}") from None
+    except InputError as e:
+        raise ArgumentError(f"--goal: {e}") from None
     own = [gc for gc in configs if gc.object == obj.name]
     gc = (own or configs)[0]._replace(object=obj.name)
     sensor, floor = SensorModel.create(), Floor()
     if not bool(render_mask(sensor, obj, np.asarray(gc.start, np.float32)).any()):
-        raise SystemExit(f"control: {obj.name!r} at the start grasp {gc.start} of goal {goal!r} does not touch the pad")
+        raise InputError(f"{obj.name!r} at the start grasp {gc.start} of goal {goal!r} does not touch the sensor pad")
     key = jax.random.PRNGKey(seed)
     t0 = time.perf_counter()
     prep = prepare(obj, sensor, floor, key=jax.random.fold_in(key, 0))

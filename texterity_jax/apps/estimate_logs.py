@@ -3,12 +3,14 @@
 from __future__ import annotations
 
 import json
+import warnings
 from pathlib import Path
 
 import numpy as np
 from tqdm import tqdm
 
 from texterity_jax.apps.pipeline import estimate_continuous, estimate_discrete, log_masks
+from texterity_jax.errors import InputError
 from texterity_jax.geometry import relative
 from texterity_jax.logs import load
 from texterity_jax.metrics import error_summary
@@ -32,23 +34,41 @@ def estimate_files(paths, *, stage: str = "discrete", backend: str = "native", o
 
     Each group's batch of logs is split over ``devices`` (``sharding.Devices``; default every local device).
 
+    Every log, object, sensor and floor is loaded and checked before any estimation. A log with frames
+    whose contact mask is empty (no contact: no tactile evidence there) gives a warning naming it and the
+    count; its entry flags those frames' estimates in ``low_confidence``.
+
     Returns the written payload: ``logs`` (one entry per file: path, steps, per-stage relative-pose
-    estimates (gripper frame) and, with ground truth, errors; for ``continuous`` also the estimated
+    estimates (gripper frame), ``empty_masks`` (the number of frames without contact), ``low_confidence``
+    (``(T,)`` bool, those frames) and, with ground truth, errors; for ``continuous`` also the estimated
     friction parameters and the solver status) and ``summary`` (mean errors per stage).
     """
     if stage not in STAGES:
-        raise ValueError(f"stage: expected one of {STAGES}, got {stage!r}")
+        raise InputError(f"stage: expected one of {STAGES}, got {stage!r}")
     names = ("single_shot", "discrete") + (("continuous",) if stage == "continuous" else ())
-    logs = [(Path(p), load(p)) for p in tqdm(paths, desc="load logs", unit="log")]
+    with tqdm(paths, desc="load logs", unit="log", disable=None) as bar:  # closed before an error is shown
+        logs = [(Path(p), load(p)) for p in bar]
     groups: dict[str, list] = {}
     for path, log in logs:
         groups.setdefault(_group_key(path, log), []).append((path, log))
+    models = [
+        (members[0][1].object_model(members[0][0].parent), members[0][1].sensor_model(), members[0][1].floor_model())
+        for members in groups.values()
+    ]
     entries = []
-    for members in tqdm(list(groups.values()), desc="estimate", unit="group"):
-        first_path, first = members[0]
-        obj = first.object_model(first_path.parent)
-        prep = prepare(obj, first.sensor_model(), first.floor_model())
+    for members, (obj, sensor, floor) in tqdm(
+        list(zip(groups.values(), models, strict=True)), desc="estimate", unit="group"
+    ):
         masks = [log_masks(log) for _, log in members]
+        no_contact = [~np.any(m, axis=(1, 2)) for m in masks]
+        for (path, log), empty in zip(members, no_contact, strict=True):
+            if empty.any():
+                warnings.warn(
+                    f"log file {str(path)!r}: {int(empty.sum())} of {log.num_steps} frames have an empty contact "
+                    "mask (no contact, so no tactile evidence); their estimates are flagged low_confidence",
+                    stacklevel=2,
+                )
+        prep = prepare(obj, sensor, floor)
         member_logs = [log for _, log in members]
         estimates = estimate_discrete(prep, member_logs, backend=backend, masks=masks, devices=devices)
         continuous = (
@@ -65,6 +85,8 @@ def estimate_files(paths, *, stage: str = "discrete", backend: str = "native", o
                 "single_shot": est.single_shot.tolist(),
                 "discrete": est.discrete.tolist(),
                 "confidence": est.confidence.tolist(),
+                "empty_masks": int(no_contact[k].sum()),
+                "low_confidence": no_contact[k].tolist(),
             }
             if continuous is not None:
                 cont = continuous[k]

@@ -19,6 +19,7 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
+from texterity_jax.errors import InputError
 from texterity_jax.friction import PRIOR, FitStatus, FrictionData, FrictionParams, fit_friction
 from texterity_jax.logs import LogError, load
 from texterity_jax.outputs import write_json
@@ -89,7 +90,7 @@ def fit_files(paths, prior: FrictionParams | None = None, *, out: str | Path | N
     Raises:
         LogError: a log that does not load, lacks ``object_poses`` or ``contacts``, has fewer than 2 steps,
             or names an object that cannot be built; the message names the file and the field.
-        ValueError: a non-positive prior, or a group with no step left to fit (the message names the group).
+        InputError: a non-positive prior, or a group with no step left to fit (the message names the group).
 
     Returns:
         The payload: ``prior`` (``ratio``, ``mu``), ``fit_options`` and ``groups``, in order of first
@@ -103,22 +104,26 @@ def fit_files(paths, prior: FrictionParams | None = None, *, out: str | Path | N
     for name in ("ratio", "mu"):
         value = float(getattr(prior, name))
         if not (np.isfinite(value) and value > 0):
-            raise ValueError(f"prior {name}: must be positive and finite, got {value}")
+            raise InputError(f"prior {name}: must be positive and finite, got {value}")
     paths = [Path(p) for p in paths]
     if not paths:
-        raise ValueError("fit_files: no log files given")
+        raise InputError("fit_files: no log files given")
     groups: dict[str, list] = {}
-    for path in tqdm(paths, desc="load logs", unit="log"):
-        log = _load_for_fit(path)
-        groups.setdefault(_group_key(path, log), []).append((path, log))
+    with tqdm(paths, desc="load logs", unit="log", disable=None) as bar:  # closed before an error is shown
+        for path in bar:
+            log = _load_for_fit(path)
+            groups.setdefault(_group_key(path, log), []).append((path, log))
+
+    objects = {}
+    for key, ((first_path, first), *_) in groups.items():  # every object built before any fit
+        try:
+            objects[key] = first.object_model(first_path.parent)
+        except InputError as exc:
+            raise LogError(f"log file {str(first_path)!r}: field 'object' {first.object!r}: {exc}") from exc
 
     results = []
     for key, members in tqdm(list(groups.items()), desc="fit friction", unit="group"):
-        first_path, first = members[0]
-        try:
-            obj = first.object_model(first_path.parent)
-        except (KeyError, OSError, ValueError) as exc:
-            raise LogError(f"log file {str(first_path)!r}: field 'object' {first.object!r}: {exc}") from exc
+        (first_path, first), obj = members[0], objects[key]
         logs = [log for _, log in members]
         arrays, valid = _padded(logs)
         data = FrictionData.from_arrays(
@@ -126,8 +131,8 @@ def fit_files(paths, prior: FrictionParams | None = None, *, out: str | Path | N
         )
         try:
             fit = fit_friction(data, prior, **fit_options)
-        except ValueError as exc:
-            raise ValueError(f"object {obj.name} ({len(members)} logs from {str(first_path)!r}): {exc}") from exc
+        except InputError as exc:
+            raise InputError(f"object {obj.name} ({len(members)} logs from {str(first_path)!r}): {exc}") from exc
         group = json.loads(key)
         results.append(
             {

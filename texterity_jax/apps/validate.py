@@ -29,6 +29,7 @@ import numpy as np
 
 from texterity_jax.apps.pipeline import estimate_continuous, estimate_discrete, log_masks
 from texterity_jax.control.loop import Episode, goal_reached, run_episodes
+from texterity_jax.errors import InputError
 from texterity_jax.estimation.estimator import EstimatorController, Goal
 from texterity_jax.friction import PRIOR, FrictionData, FrictionParams, fit_friction
 from texterity_jax.friction.model import step as friction_step
@@ -89,7 +90,7 @@ def simulate_mjx(
     unless given) and the logs.
     """
     if episodes < 1 or steps < 3:
-        raise ValueError(f"simulate_mjx: expected episodes >= 1 and steps >= 3, got {episodes}, {steps}")
+        raise InputError(f"simulate_mjx: expected episodes >= 1 and steps >= 3, got {episodes}, {steps}")
     from tqdm import tqdm
 
     scene = build_scene(obj) if scene is None else scene

@@ -25,6 +25,7 @@ import numpy as np
 
 from texterity_jax.control.loop import Episode, run_episodes
 from texterity_jax.control.plants import FrictionPlant, PlantNoise, perturbed_params, resting_start
+from texterity_jax.errors import InputError
 from texterity_jax.estimation.estimator import EstimatorConfig, EstimatorController, Goal
 from texterity_jax.friction.model import FrictionParams
 from texterity_jax.geometry import Floor, compose, wrap_angle
@@ -152,13 +153,13 @@ def select(spec: str) -> tuple[GoalConfig, ...]:
     if spec.isdigit():
         i = int(spec)
         if not 0 <= i < len(GOALS):
-            raise ValueError(f"goal index {i} out of range 0..{len(GOALS) - 1}")
+            raise InputError(f"goal index {i} out of range 0..{len(GOALS) - 1}")
         return (GOALS[i],)
     try:
         category = Category(spec)
     except ValueError:
         names = ", ".join(c.value for c in Category)
-        raise ValueError(f"goal {spec!r}: expected an index 0..{len(GOALS) - 1} or a category ({names})") from None
+        raise InputError(f"goal {spec!r}: expected an index 0..{len(GOALS) - 1} or a category ({names})") from None
     return tuple(g for g in GOALS if g.category is category)
 
 

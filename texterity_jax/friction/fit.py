@@ -22,6 +22,7 @@ import jax.numpy as jnp
 import jax_dataclasses as jdc
 import numpy as np
 
+from texterity_jax.errors import InputError
 from texterity_jax.estimation.solver import (
     FactorGroup,
     LMConfig,
@@ -75,22 +76,22 @@ class FrictionData:
             valid: ``(B, T)`` bool mask (default: all valid).
 
         Raises:
-            ValueError: a shape, dtype or value problem; the message names the field.
+            InputError: a shape, dtype or value problem; the message names the field.
         """
         floor = Floor() if floor is None else floor
         if not isinstance(floor, Floor):
-            raise ValueError(f"FrictionData.floor: expected a geometry.Floor, got {type(floor).__name__}")
+            raise InputError(f"FrictionData.floor: expected a geometry.Floor, got {type(floor).__name__}")
         g = _as_float("gripper", gripper)
         if g.ndim != 3 or g.shape[-1] != 3:
-            raise ValueError(f"FrictionData.gripper: expected shape (B, T, 3), got {g.shape}")
+            raise InputError(f"FrictionData.gripper: expected shape (B, T, 3), got {g.shape}")
         b, t = g.shape[:2]
         if t < 2:
-            raise ValueError(f"FrictionData.gripper: need T >= 2 steps per log, got shape {g.shape}")
+            raise InputError(f"FrictionData.gripper: need T >= 2 steps per log, got shape {g.shape}")
         o = _as_float("object", object)
         c = _as_float("contact", contact)
         for name, arr, width in (("object", o, 3), ("contact", c, 2)):
             if arr.shape != (b, t, width):
-                raise ValueError(
+                raise InputError(
                     f"FrictionData.{name}: expected shape (B, T, {width}) = {(b, t, width)} to match "
                     f"gripper, got {arr.shape}"
                 )
@@ -99,24 +100,24 @@ class FrictionData:
         else:
             mask = np.asarray(valid)
             if mask.dtype != np.bool_:
-                raise ValueError(f"FrictionData.valid: expected a bool array, got dtype {mask.dtype}")
+                raise InputError(f"FrictionData.valid: expected a bool array, got dtype {mask.dtype}")
             if mask.shape != (b, t):
-                raise ValueError(f"FrictionData.valid: expected shape (B, T) = {(b, t)}, got {mask.shape}")
+                raise InputError(f"FrictionData.valid: expected shape (B, T) = {(b, t)}, got {mask.shape}")
         if not np.any(mask[:, :-1] & mask[:, 1:]):
-            raise ValueError("FrictionData.valid: no two consecutive valid entries, so no step to fit")
+            raise InputError("FrictionData.valid: no two consecutive valid entries, so no step to fit")
         for name, arr in (("gripper", g), ("object", o), ("contact", c)):
             bad = ~np.isfinite(arr).all(axis=-1) & mask
             if bad.any():
                 i, j = np.argwhere(bad)[0]
-                raise ValueError(
+                raise InputError(
                     f"FrictionData.{name}: non-finite value at log {i}, step {j} (marked valid); "
                     "mark it invalid or fix the log"
                 )
         h = _as_float("hull", hull)
         if h.ndim != 2 or h.shape[1] != 2 or h.shape[0] < 3:
-            raise ValueError(f"FrictionData.hull: expected shape (K, 2) with K >= 3, got {h.shape}")
+            raise InputError(f"FrictionData.hull: expected shape (K, 2) with K >= 3, got {h.shape}")
         if not np.isfinite(h).all():
-            raise ValueError("FrictionData.hull: non-finite vertex")
+            raise InputError("FrictionData.hull: non-finite vertex")
 
         def pack(arr):
             return jnp.asarray(np.where(mask[..., None], arr, 0.0))
@@ -135,7 +136,7 @@ def _as_float(name: str, value) -> np.ndarray:
     try:
         arr = np.asarray(value, dtype=np.float64)
     except (TypeError, ValueError) as exc:
-        raise ValueError(f"FrictionData.{name}: expected a numeric array ({exc})") from exc
+        raise InputError(f"FrictionData.{name}: expected a numeric array ({exc})") from exc
     return arr
 
 
@@ -344,7 +345,7 @@ def fit_friction(
             biased the fitted ratio by 9-31 % on the built-in objects when such steps counted.
 
     Raises:
-        ValueError: a non-positive or non-finite prior, or no step left to count.
+        InputError: a non-positive or non-finite prior, or no step left to count.
 
     Returns:
         ``FitResult``.
@@ -352,7 +353,7 @@ def fit_friction(
     for name in ("ratio", "mu"):
         value = np.asarray(getattr(prior, name))
         if not (np.all(np.isfinite(value)) and np.all(value > 0)):
-            raise ValueError(f"fit_friction: prior.{name} must be positive and finite, got {value}")
+            raise InputError(f"fit_friction: prior.{name} must be positive and finite, got {value}")
     if length_scale is None:
         hull = data.hull
         length_scale = 0.5 * jnp.max(jnp.linalg.norm(hull[:, None] - hull[None], axis=-1))
@@ -361,7 +362,7 @@ def fit_friction(
         face = _on_face(data.object, data.hull, data.floor, face_tol, face_len)
         counted = counted & ~face[:, :-1] & ~face[:, 1:]
     if not bool(jnp.any(counted)):
-        raise ValueError(
+        raise InputError(
             "fit_friction: no valid step off a face is left to fit; check data.valid or pass face_tol=None"
         )
     dtype = data.object.dtype

@@ -34,6 +34,7 @@ import jax.numpy as jnp
 import jax_dataclasses as jdc
 import numpy as np
 
+from texterity_jax.errors import InputError
 from texterity_jax.geometry import to_se2
 from texterity_jax.objects import FAR_DEPTH, ObjectModel
 
@@ -115,7 +116,7 @@ class SensorModel:
     def create(cls, **kwargs) -> SensorModel:
         """Validated constructor: keyword arguments are the fields (defaults as in the class).
 
-        Checks every value on the host before any compilation and raises ``ValueError`` (``TypeError``
+        Checks every value on the host before any compilation and raises ``InputError`` (``TypeError``
         for unknown names) whose message names the offending field. Numeric fields come back as arrays
         of the default float dtype; light directions are normalised.
         """
@@ -131,22 +132,22 @@ class SensorModel:
 
         shape = values["shape"]
         if not isinstance(shape, tuple | list) or len(shape) != 2 or not all(integer(n) for n in shape):
-            raise ValueError(f"SensorModel field 'shape' must be (rows, cols) of ints, got {shape!r}")
+            raise InputError(f"SensorModel field 'shape' must be (rows, cols) of ints, got {shape!r}")
         if min(shape) < 2:
-            raise ValueError(f"SensorModel field 'shape' must have rows, cols >= 2, got {tuple(shape)}")
+            raise InputError(f"SensorModel field 'shape' must have rows, cols >= 2, got {tuple(shape)}")
         up = values["rgb_upsample"]
         if not integer(up) or up < 1:
-            raise ValueError(f"SensorModel field 'rgb_upsample' must be an int >= 1, got {up!r}")
+            raise InputError(f"SensorModel field 'rgb_upsample' must be an int >= 1, got {up!r}")
 
         def scalar(name: str, lo: float, hi: float = math.inf, lo_open: bool = False) -> float:
             try:
                 v = float(np.asarray(values[name]))
             except (TypeError, ValueError):
-                raise ValueError(f"SensorModel field '{name}' must be a real scalar, got {values[name]!r}") from None
+                raise InputError(f"SensorModel field '{name}' must be a real scalar, got {values[name]!r}") from None
             below = v <= lo if lo_open else v < lo
             if not math.isfinite(v) or below or v > hi:
                 hi_s = "" if hi == math.inf else f" and <= {hi}"
-                raise ValueError(
+                raise InputError(
                     f"SensorModel field '{name}' must be finite, {'>' if lo_open else '>='} {lo}{hi_s}; got {v}"
                 )
             return v
@@ -166,31 +167,31 @@ class SensorModel:
             try:
                 a = np.asarray(values[name], dtype=float)
             except (TypeError, ValueError):
-                raise ValueError(f"SensorModel field '{name}' must be a real array, got {values[name]!r}") from None
+                raise InputError(f"SensorModel field '{name}' must be a real array, got {values[name]!r}") from None
             if a.ndim != len(want) or any(w is not None and a.shape[i] != w for i, w in enumerate(want)):
                 want_s = "(L, 3)" if want[0] is None else str(want)
-                raise ValueError(f"SensorModel field '{name}' must have shape {want_s}, got {a.shape}")
+                raise InputError(f"SensorModel field '{name}' must have shape {want_s}, got {a.shape}")
             if not np.all(np.isfinite(a)):
-                raise ValueError(f"SensorModel field '{name}' must be finite, got {a.tolist()}")
+                raise InputError(f"SensorModel field '{name}' must be finite, got {a.tolist()}")
             return a
 
         dirs = array("light_directions", (None, 3))
         if dirs.shape[0] < 1 or np.any(dirs[:, 2] <= 0):
-            raise ValueError(
+            raise InputError(
                 "SensorModel field 'light_directions' must hold >= 1 vector, each with z > 0 (lights shine"
                 f" on the membrane from the camera side); got {dirs.tolist()}"
             )
         out["light_directions"] = dirs / np.linalg.norm(dirs, axis=1, keepdims=True)
         colors = array("light_colors", (None, 3))
         if colors.shape != dirs.shape or np.any(colors < 0):
-            raise ValueError(
+            raise InputError(
                 "SensorModel field 'light_colors' must be non-negative, one row per light direction"
                 f" (shape {dirs.shape}); got {colors.tolist()}"
             )
         out["light_colors"] = colors
         bg = array("background", (3,))
         if np.any(bg < 0) or np.any(bg > 1):
-            raise ValueError(f"SensorModel field 'background' must lie in [0, 1], got {bg.tolist()}")
+            raise InputError(f"SensorModel field 'background' must lie in [0, 1], got {bg.tolist()}")
         out["background"] = bg
 
         dtype = jnp.result_type(float)
@@ -219,7 +220,7 @@ def pixel_points(sensor: SensorModel, *, fine: bool = False) -> jax.Array:
 def _check_pose(X: jax.Array) -> jax.Array:
     X = jnp.asarray(X)
     if X.shape != (3,):
-        raise ValueError(f"argument 'X' must be one (3,) pose [x, y, theta], got shape {X.shape} (vmap for batches)")
+        raise InputError(f"argument 'X' must be one (3,) pose [x, y, theta], got shape {X.shape} (vmap for batches)")
     return X
 
 
@@ -326,9 +327,9 @@ def render_masks(sensor: SensorModel, obj: ObjectModel, poses: jax.Array, batch_
     """
     poses = jnp.asarray(poses)
     if poses.ndim != 2 or poses.shape[1] != 3:
-        raise ValueError(f"argument 'poses' must have shape (N, 3), got {poses.shape}")
+        raise InputError(f"argument 'poses' must have shape (N, 3), got {poses.shape}")
     if not isinstance(batch_size, int | np.integer) or batch_size < 1:
-        raise ValueError(f"argument 'batch_size' must be an int >= 1, got {batch_size!r}")
+        raise InputError(f"argument 'batch_size' must be an int >= 1, got {batch_size!r}")
     return _render_masks(sensor, _face(obj), poses, int(batch_size))
 
 
@@ -426,7 +427,7 @@ def render_rgb(
     shape = sensor.rgb_shape
     depth = jnp.asarray(depth)
     if depth.shape != shape:
-        raise ValueError(
+        raise InputError(
             f"argument 'depth' must have the camera shape sensor.rgb_shape = {shape}, got {depth.shape};"
             " render it with render_depth(sensor, obj, X, fine=True)"
         )
@@ -436,7 +437,7 @@ def render_rgb(
     except ValueError:
         ok = False
     if not ok:
-        raise ValueError(f"argument 'marker_shift' must broadcast to {(*shape, 2)}, got shape {marker_shift.shape}")
+        raise InputError(f"argument 'marker_shift' must broadcast to {(*shape, 2)}, got shape {marker_shift.shape}")
     return _render_rgb(sensor, depth, key, jnp.broadcast_to(marker_shift, (*shape, 2)), bool(markers))
 
 

@@ -12,6 +12,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from texterity_jax.errors import InputError
 from texterity_jax.geometry import Floor, compose, transform_points
 from texterity_jax.logs import Log, sensor_to_dict
 from texterity_jax.objects import ObjectModel
@@ -78,10 +79,10 @@ def kinematic_episode(
         max_tries: rejection-sampling attempts before giving up with an error.
     """
     if steps < 1:
-        raise ValueError(f"kinematic_episode steps: expected >= 1, got {steps}")
+        raise InputError(f"kinematic_episode steps: expected >= 1, got {steps}")
     cands = start_candidates(obj, sensor, np.asarray(start_poses, np.float64), margin=2e-3)
     if len(cands) == 0:
-        raise ValueError(f"kinematic_episode: no start pose of {obj.name!r} sticks out below the sensor pad")
+        raise InputError(f"kinematic_episode: no start pose of {obj.name!r} sticks out below the sensor pad")
     half = np.array([float(sensor.pad_width), float(sensor.pad_height)]) / 2
     pad_corners = np.array([[-1, -1], [1, -1], [-1, 1], [1, 1]]) * half
     for _ in range(max_tries):

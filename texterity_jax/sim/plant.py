@@ -11,13 +11,12 @@ from __future__ import annotations
 
 import jax
 import jax_dataclasses as jdc
-from mujoco import mjx
 
 from texterity_jax.control.plants import Observation, Truth, noisy_observation, resting_start
 from texterity_jax.objects import ObjectModel
 from texterity_jax.sensing.sensor import SensorModel
 from texterity_jax.sim.rollout import control_step, floor_record
-from texterity_jax.sim.scene import GRIPPER_DOFS, Scene, qpos_from_poses
+from texterity_jax.sim.scene import GRIPPER_DOFS, Scene, mjx, qpos_from_poses
 from texterity_jax.sim.tasks import EpisodeParams, randomized_model, true_floor
 
 __all__ = ["MjxPlant"]

@@ -21,7 +21,6 @@ import jax.numpy as jnp
 import mujoco
 import numpy as np
 from jax import lax
-from mujoco import mjx
 
 from texterity_jax.geometry import Floor, compose, lowest_point, relative, transform_points, wrap_angle
 from texterity_jax.logs import Log, sensor_to_dict
@@ -29,7 +28,7 @@ from texterity_jax.objects import ObjectModel
 from texterity_jax.sensing.sensor import SensorModel, render_masks
 from texterity_jax.sharding import Devices, replicate, shard_batch, unpad
 from texterity_jax.sim.kinematic import observe, start_candidates
-from texterity_jax.sim.scene import CONTACT_RADIUS, GRIPPER_DOFS, Scene, qpos_from_poses, relative_from_qpos
+from texterity_jax.sim.scene import CONTACT_RADIUS, GRIPPER_DOFS, Scene, mjx, qpos_from_poses, relative_from_qpos
 
 __all__ = [
     "CONTACT_TOLERANCE",

@@ -53,7 +53,9 @@ geoms for MuJoCo's viewer, with the sensor pad.
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
+import sys
 import warnings
 from pathlib import Path
 
@@ -62,7 +64,9 @@ import jax.numpy as jnp
 import mujoco
 import numpy as np
 import trimesh
-from mujoco import mjx
+
+with contextlib.redirect_stdout(sys.stderr):  # without the optional warp, mujoco.mjx prints so on import
+    from mujoco import mjx
 
 from texterity_jax.geometry import Floor
 from texterity_jax.objects import BUILTIN_OBJECTS, ObjectModel, builtin_asset

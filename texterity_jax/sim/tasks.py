@@ -22,16 +22,16 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 import numpy as np
-from mujoco import mjx
 
 from texterity_jax.control.plants import PlantNoise
+from texterity_jax.errors import InputError
 from texterity_jax.estimation.estimator import Goal
 from texterity_jax.geometry import Floor, compose, lowest_point, relative, transform_points, wrap_angle
 from texterity_jax.metrics import nearest_twin
 from texterity_jax.objects import ObjectModel
 from texterity_jax.sensing.sensor import SensorModel
 from texterity_jax.sim.rollout import GRASP_CENTRE, validation_starts
-from texterity_jax.sim.scene import OBJECT_DOFS, SceneParams
+from texterity_jax.sim.scene import OBJECT_DOFS, SceneParams, mjx
 
 __all__ = [
     "EpisodeParams",
@@ -143,7 +143,7 @@ def regrasp_tasks(
         ``(n, 3)`` start relative poses.
 
     Raises:
-        ValueError: no start of ``obj`` has a tilt in range.
+        InputError: no start of ``obj`` has a tilt in range.
     """
     k_start, k_turn = jax.random.split(key)
     cands = np.asarray(validation_starts(obj, sensor, k_start, None, grid_poses, centre=centre, tilt=None))
@@ -151,7 +151,7 @@ def regrasp_tasks(
     angle = np.arctan2(low[:, 0], -low[:, 1])  # tilt of the lowest point off the gripper's -y axis
     ok = (np.abs(angle) >= tilt[0]) & (np.abs(angle) <= tilt[1])
     if not ok.any():
-        raise ValueError(f"regrasp_tasks: no start of {obj.name!r} has its lowest point tilted by {tilt} rad")
+        raise InputError(f"regrasp_tasks: no start of {obj.name!r} has its lowest point tilted by {tilt} rad")
     k_pick, k_mag = jax.random.split(k_turn)
     pick = np.asarray(jax.random.choice(k_pick, int(ok.sum()), (n,), replace=int(ok.sum()) < n))
     X0s = cands[ok][pick]
