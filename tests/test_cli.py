@@ -20,9 +20,9 @@ def test_tactile_command_writes_images_and_summary(tmp_path):
     assert summary["iou"] > 0.85
 
 
-def test_unknown_object_is_named(tmp_path):
-    with pytest.raises(SystemExit, match="--object 'hammer'"):
-        main(["tactile", "--object", "hammer", "--pose", "0", "0", "0", "--out", str(tmp_path)])
+def test_unknown_object_is_named(tmp_path, capsys):
+    assert main(["tactile", "--object", "hammer", "--pose", "0", "0", "0", "--out", str(tmp_path / "t")]) == 2
+    assert capsys.readouterr().err.startswith("texterity tactile: error: --object 'hammer': not a built-in object")
 
 
 def test_simulate_then_estimate_with_both_backends(tmp_path):

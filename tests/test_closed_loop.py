@@ -183,7 +183,7 @@ def test_exact_episode_is_finite_and_reports_its_solves(exact_run):
 
 
 @pytest.mark.slow
-def test_control_command_writes_figures_and_summary(tmp_path, exact_run):
+def test_control_command_writes_figures_and_summary(tmp_path, exact_run, capsys):
     out = tmp_path / "ctl"
     assert main(["control", "--object", "aux", "--goal", "0", "--steps", str(STEPS), "--out", str(out)]) == 0
     for name in ("silhouettes.png", "errors.png"):
@@ -198,5 +198,6 @@ def test_control_command_writes_figures_and_summary(tmp_path, exact_run):
     cont = summary["errors"]["continuous"]["normalized_error"]
     assert 0.0 < cont < summary["errors"]["single_shot"]["normalized_error"]
     assert summary["final_relative_rot_deg"] < 30.0
-    with pytest.raises(SystemExit, match="--goal"):
-        main(["control", "--object", "aux", "--goal", "juggling", "--out", str(out)])
+    capsys.readouterr()
+    assert main(["control", "--object", "aux", "--goal", "juggling", "--out", str(out)]) == 2
+    assert capsys.readouterr().err.startswith("texterity control: error: --goal: goal 'juggling'")

@@ -4,7 +4,6 @@ clear errors for logs without object poses or contacts, and one fit per object."
 from __future__ import annotations
 
 import json
-import re
 
 import numpy as np
 import pytest
@@ -89,17 +88,19 @@ def test_recovers_known_parameters_from_a_prior_off_by_two(log_files, tmp_path, 
 
 
 @pytest.mark.parametrize("field", ["object_poses", "contacts"])
-def test_log_without_poses_or_contacts_is_named(tmp_path, log_files, field):
+def test_log_without_poses_or_contacts_is_named(tmp_path, log_files, field, capsys):
     bad = _write_logs(tmp_path, "usb", 0, **{field: None})[2]
     out = tmp_path / "friction.json"
-    with pytest.raises(SystemExit, match=re.escape(f"fit-friction: log file '{bad}' lacks the field '{field}'")):
-        main(["fit-friction", log_files["usb"][0], bad, "--out", str(out)])
+    assert main(["fit-friction", log_files["usb"][0], bad, "--out", str(out)]) == 1
+    err = capsys.readouterr().err
+    assert err.startswith(f"texterity fit-friction: error: log file '{bad}' lacks the field '{field}'")
+    assert err.count("\n") == 1
     assert not out.exists()
 
 
-def test_bad_prior_is_refused(log_files, tmp_path):
-    with pytest.raises(SystemExit, match="--prior-mu must be a positive number"):
-        main(["fit-friction", *log_files["usb"], "--out", str(tmp_path / "f.json"), "--prior-mu", "-0.5"])
+def test_bad_prior_is_refused(log_files, tmp_path, capsys):
+    assert main(["fit-friction", *log_files["usb"], "--out", str(tmp_path / "f.json"), "--prior-mu", "-0.5"]) == 2
+    assert capsys.readouterr().err == "texterity fit-friction: error: --prior-mu must be a positive number, got -0.5\n"
 
 
 def test_two_objects_are_fitted_separately(log_files, tmp_path):

@@ -80,12 +80,14 @@ def test_repeated_devices_and_wrong_meshes_are_named():
         shard_batch((np.ones((2, 3)), np.ones((3, 3))))
 
 
-def test_cli_rejects_a_device_count_beyond_the_local_devices(tmp_path):
+def test_cli_rejects_a_device_count_beyond_the_local_devices(tmp_path, capsys):
     from texterity_jax.apps.cli import main
 
     n = len(jax.local_devices()) + 1
-    with pytest.raises(SystemExit, match=rf"estimate: --devices: expected a count from 1 to {n - 1}"):
-        main(["estimate", str(tmp_path / "missing.npz"), "--devices", str(n), "--out", str(tmp_path / "o.json")])
+    argv = ["estimate", str(tmp_path / "missing.npz"), "--devices", str(n), "--out", str(tmp_path / "o.json")]
+    assert main(argv) == 2
+    expected = f"texterity estimate: error: --devices: expected a count from 1 to {n - 1}"
+    assert capsys.readouterr().err.startswith(expected)
 
 
 # ------------------------------------------------------------------------------------- sharded cases

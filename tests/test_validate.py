@@ -93,7 +93,7 @@ def test_randomization_reaches_the_mjx_model():
     assert float(nominal.F_max) == 4.0 and float(nominal.floor_offset) == 0.0
 
 
-def test_simulate_defaults_to_mjx(tmp_path):
+def test_simulate_defaults_to_mjx(tmp_path, capsys):
     out = tmp_path / "mjx"
     assert main(["simulate", "--object", "pin", "--episodes", "2", "--steps", "8", "--out", str(out)]) == 0
     files = sorted(out.glob("*.npz"))
@@ -107,8 +107,9 @@ def test_simulate_defaults_to_mjx(tmp_path):
         assert log.masks.any(axis=(1, 2)).mean() > 0.8  # the object is in the pad
         np.testing.assert_allclose(log.timestamps, np.arange(8) * SceneParams().control_dt)
     assert not list(out.glob(".*"))  # atomic writes leave no temp files
-    with pytest.raises(SystemExit, match="--steps"):
-        main(["simulate", "--object", "pin", "--episodes", "1", "--steps", "2", "--out", str(out)])
+    capsys.readouterr()
+    assert main(["simulate", "--object", "pin", "--episodes", "1", "--steps", "2", "--out", str(out)]) == 2
+    assert capsys.readouterr().err == "texterity simulate: error: --episodes must be >= 1 and --steps >= 3, got 1, 2\n"
 
 
 @pytest.fixture

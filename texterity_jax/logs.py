@@ -238,4 +238,4 @@ def load(path: str | Path) -> Log:
         info=meta.get("info", {}),
         **{k: entries.get(k) for k in _ARRAYS},
     )
-    return log.validate(where=str(path))
+    return log.validate(where=f"log file {str(path)!r}")

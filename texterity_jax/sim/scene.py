@@ -55,7 +55,7 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
-import sys
+import io
 import warnings
 from pathlib import Path
 
@@ -65,7 +65,7 @@ import mujoco
 import numpy as np
 import trimesh
 
-with contextlib.redirect_stdout(sys.stderr):  # without the optional warp, mujoco.mjx prints so on import
+with contextlib.redirect_stdout(io.StringIO()):  # mujoco.mjx prints that the optional warp (unused) is missing
     from mujoco import mjx
 
 from texterity_jax.geometry import Floor
