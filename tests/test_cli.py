@@ -1,8 +1,10 @@
+import dataclasses
 import json
 
 import numpy as np
 import pytest
 
+from texterity_jax import logs
 from texterity_jax.apps.cli import main
 from texterity_jax.estimation.estimator import OFFLINE_LM
 
@@ -25,11 +27,17 @@ def test_unknown_object_is_named(tmp_path, capsys):
     assert capsys.readouterr().err.startswith("texterity tactile: error: --object 'hammer': not a built-in object")
 
 
-def test_simulate_then_estimate_with_both_backends(tmp_path):
-    logs = tmp_path / "logs"
+@pytest.fixture(scope="module")
+def aux_logs(tmp_path_factory) -> list[str]:
+    """Two kinematic logs of 8 steps of the audio plug."""
+    logs = tmp_path_factory.mktemp("aux_logs")
     args = ["simulate", "--kinematic", "--object", "aux", "--episodes", "2", "--steps", "8", "--out", str(logs)]
     assert main(args) == 0
-    files = sorted(str(p) for p in logs.glob("*.npz"))
+    return sorted(str(p) for p in logs.glob("*.npz"))
+
+
+def test_simulate_then_estimate_with_both_backends(tmp_path, aux_logs):
+    files = aux_logs
     assert len(files) == 2
     results = {}
     for backend in ("native", "pgmax"):
@@ -51,6 +59,39 @@ def test_simulate_then_estimate_with_both_backends(tmp_path):
             assert value == pytest.approx(np.mean([e["errors"][stage][key] for e in native["logs"]])), (stage, key)
     assert summary["discrete"]["normalized_error"] < 0.4
     assert summary["discrete"]["normalized_error"] < 0.5 * summary["single_shot"]["normalized_error"]
+
+
+def test_frames_without_contact_are_warned_about_and_flagged(tmp_path, aux_logs, capsys):
+    """A log whose masks are all empty (a good one's gripper path, no RGB frames) and a good log: one warning line
+    naming the empty one and its count, its frames flagged low_confidence, the good log's none."""
+    good = logs.load(aux_logs[0])
+    bare = dataclasses.replace(good, rgb=None, rgb_reference=None, masks=np.zeros_like(good.masks))
+    empty = logs.save(bare, tmp_path / "no_contact.npz")
+    out = tmp_path / "estimate.json"
+    capsys.readouterr()
+    assert main(["estimate", aux_logs[0], str(empty), "--out", str(out)]) == 0
+    warnings = [line for line in capsys.readouterr().err.splitlines() if "warning" in line]
+    assert warnings == [
+        f"texterity estimate: warning: log file {str(empty)!r}: 8 of 8 frames have an empty contact mask (no "
+        "contact, so no tactile evidence); their estimates are flagged low_confidence"
+    ]
+    entries = json.loads(out.read_text())["logs"]
+    assert [e["empty_masks"] for e in entries] == [int((~good.masks.any(axis=(1, 2))).sum()), 8]
+    assert entries[1]["low_confidence"] == [True] * 8
+    assert entries[0]["low_confidence"] == (~good.masks.any(axis=(1, 2))).tolist()
+
+
+def test_a_pose_off_the_pad_is_warned_about(tmp_path, capsys):
+    out = tmp_path / "tac"
+    assert main(["tactile", "--object", "stud", "--pose", "1", "0", "0", "--out", str(out)]) == 0
+    captured = capsys.readouterr()
+    assert captured.err.splitlines() == [
+        "texterity tactile: warning: --pose 1 0 0: the object's imprint misses the sensor pad (no contact); the "
+        "frames show the bare pad"
+    ]
+    assert "IoU n/a (no contact)" in captured.out
+    summary = json.loads((out / "tactile.json").read_text())
+    assert summary["contact"] is False and summary["mask_area_px"] == 0 and summary["iou"] is None
 
 
 def test_estimate_continuous_stage(tmp_path):

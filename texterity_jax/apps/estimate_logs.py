@@ -52,27 +52,28 @@ def estimate_files(paths, *, stage: str = "discrete", backend: str = "native", o
     for path, log in logs:
         groups.setdefault(_group_key(path, log), []).append((path, log))
     models = [
-        (members[0][1].object_model(members[0][0].parent), members[0][1].sensor_model(), members[0][1].floor_model())
-        for members in groups.values()
+        (log.object_model(path.parent), log.sensor_model(), log.floor_model()) for (path, log), *_ in groups.values()
     ]
+    masks = {path: log_masks(log) for path, log in logs}
+    for path, log in logs:
+        if not masks[path].any(axis=(1, 2)).all():
+            warnings.warn(
+                f"log file {str(path)!r}: {int((~masks[path].any(axis=(1, 2))).sum())} of {log.num_steps} frames "
+                "have an empty contact mask (no contact, so no tactile evidence); their estimates are flagged "
+                "low_confidence",
+                stacklevel=2,
+            )
     entries = []
     for members, (obj, sensor, floor) in tqdm(
         list(zip(groups.values(), models, strict=True)), desc="estimate", unit="group"
     ):
-        masks = [log_masks(log) for _, log in members]
-        no_contact = [~np.any(m, axis=(1, 2)) for m in masks]
-        for (path, log), empty in zip(members, no_contact, strict=True):
-            if empty.any():
-                warnings.warn(
-                    f"log file {str(path)!r}: {int(empty.sum())} of {log.num_steps} frames have an empty contact "
-                    "mask (no contact, so no tactile evidence); their estimates are flagged low_confidence",
-                    stacklevel=2,
-                )
+        member_logs, member_masks = [log for _, log in members], [masks[path] for path, _ in members]
         prep = prepare(obj, sensor, floor)
-        member_logs = [log for _, log in members]
-        estimates = estimate_discrete(prep, member_logs, backend=backend, masks=masks, devices=devices)
+        estimates = estimate_discrete(prep, member_logs, backend=backend, masks=member_masks, devices=devices)
         continuous = (
-            estimate_continuous(prep, member_logs, masks=masks, devices=devices) if stage == "continuous" else None
+            estimate_continuous(prep, member_logs, masks=member_masks, devices=devices)
+            if stage == "continuous"
+            else None
         )
         for k, ((path, log), est) in enumerate(zip(members, estimates, strict=True)):
             stages = {"single_shot": est.single_shot, "discrete": est.discrete}
@@ -85,8 +86,8 @@ def estimate_files(paths, *, stage: str = "discrete", backend: str = "native", o
                 "single_shot": est.single_shot.tolist(),
                 "discrete": est.discrete.tolist(),
                 "confidence": est.confidence.tolist(),
-                "empty_masks": int(no_contact[k].sum()),
-                "low_confidence": no_contact[k].tolist(),
+                "empty_masks": int((~masks[path].any(axis=(1, 2))).sum()),
+                "low_confidence": (~masks[path].any(axis=(1, 2))).tolist(),
             }
             if continuous is not None:
                 cont = continuous[k]
