@@ -17,6 +17,7 @@ import jax.numpy as jnp
 import jax_dataclasses as jdc
 import numpy as np
 
+from texterity_jax.errors import InputError
 from texterity_jax.objects import ObjectModel
 from texterity_jax.sensing.sensor import SensorModel, render_masks
 
@@ -99,10 +100,10 @@ class PoseGrid:
             chunk: poses rendered per compiled batch.
         """
         if not (np.isfinite(trans_res) and 1e-4 <= trans_res <= 0.05):
-            raise ValueError(f"PoseGrid trans_res: expected a cell size in metres in [1e-4, 0.05], got {trans_res!r}")
+            raise InputError(f"PoseGrid trans_res: expected a cell size in metres in [1e-4, 0.05], got {trans_res!r}")
         n_angles = 2 * np.pi / rot_res if rot_res > 0 else np.inf
         if not (np.isfinite(n_angles) and abs(n_angles - round(n_angles)) < 1e-6 and round(n_angles) >= 3):
-            raise ValueError(
+            raise InputError(
                 f"PoseGrid rot_res: expected a positive angle (rad) dividing 2*pi into >= 3 bins, got {rot_res!r}"
             )
         n_angles = int(round(n_angles))
@@ -119,7 +120,7 @@ class PoseGrid:
         masks = np.asarray(render_masks(sensor, obj, jnp.asarray(dense_poses, jnp.float32), batch_size=chunk))
         valid = masks.reshape(len(masks), -1).any(axis=1)
         if not valid.any():
-            raise ValueError(
+            raise InputError(
                 f"PoseGrid: no pose of object {obj.name!r} touches the sensor pad; check the mesh convention "
                 "(contact face at the largest z) and the sensor's penetration_depth"
             )
