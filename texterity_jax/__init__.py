@@ -25,8 +25,9 @@ Subpackages, in the order data flows (import modules directly; this package impo
 * `texterity_jax.control`: goals, plants and the closed loop.
 * `texterity_jax.sim`: MuJoCo MJX scenes, rollouts and synthetic logs.
 * `texterity_jax.apps`: offline pipelines, validation and the ``texterity`` command line.
-* `texterity_jax.metrics`, `texterity_jax.outputs`, `texterity_jax.sharding`, `texterity_jax.cpu_threads`:
-  errors, atomic writers, batches over devices, the XLA CPU thread pool.
+* `texterity_jax.metrics`, `texterity_jax.outputs`, `texterity_jax.errors`, `texterity_jax.cache`,
+  `texterity_jax.sharding`, `texterity_jax.cpu_threads`: the paper's errors, atomic writers, the bad-input
+  error, the disk caches, batches over devices, the XLA CPU thread pool.
 
 A minimal offline estimate from log files (see ``examples/`` for more):
 
