@@ -365,6 +365,26 @@ def mjx_rows(res: Results) -> list[tuple[str, Callable[[dict], str | None], str]
     return rows
 
 
+def cli_cache_rows(res: Results) -> list[tuple[str, Callable[[dict], str | None], str]]:
+    """The second ``texterity estimate`` in a fresh process against the first (``benchmarks/cli_cache.py``)."""
+    cc = res.get("cli_cache") or res.get("cli_cache", gpu=True)
+    if cc is None:
+        return []
+
+    def cell(d):
+        m = d["median_s"]
+        return (
+            f"{fmt_time(m['second'])} vs {fmt_time(m['first'])} ({d['second_over_first']:.2f} of the first; "
+            f"`--no-cache` {fmt_time(m['no_cache'])}; median of {d['repeats']})"
+        )
+
+    label = (
+        f"`texterity estimate`, {cc['logs']} logs x {cc['steps']} steps of {cc['object']}, fresh process: "
+        "second run vs first (disk caches)"
+    )
+    return [(label, cell, "cli_cache")]
+
+
 def is_headline_speed(label: str) -> bool:
     """A speed row of the summary: ours against the PGMax and GTSAM references."""
     return "PGMax" in label or "GTSAM" in label
@@ -373,7 +393,7 @@ def is_headline_speed(label: str) -> bool:
 def speed_table(res: Results, summary: bool = False) -> list[str]:
     """Markdown lines of the speed table (CPU column from ``<name>.json``, GPU from ``<name>_gpu.json``);
     ``summary``: only the rows against PGMax and GTSAM."""
-    specs = [*discrete_rows(res), *estimator_rows(res), *friction_rows(res), *mjx_rows(res)]
+    specs = [*discrete_rows(res), *estimator_rows(res), *friction_rows(res), *mjx_rows(res), *cli_cache_rows(res)]
     if summary:
         specs = [spec for spec in specs if is_headline_speed(spec[0])]
     lines = []
