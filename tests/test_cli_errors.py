@@ -195,6 +195,18 @@ def test_unwritable_output_is_refused_before_any_work(tmp_path, capsys, command)
     assert not list((tmp_path / "taken_dir").iterdir())
 
 
+def test_a_bug_keeps_its_traceback(tmp_path, monkeypatch):
+    """Only bad input becomes one line: any other exception propagates (Python shows its traceback)."""
+    from texterity_jax.apps import cli
+
+    def broken(args):
+        raise ZeroDivisionError("a bug")
+
+    monkeypatch.setattr(cli, "_cmd_demo", broken)
+    with pytest.raises(ZeroDivisionError, match="a bug"):
+        cli.main(["demo", "--out", str(tmp_path / "demo"), "--no-cache"])
+
+
 def test_outputs_keep_the_umask(tmp_path):
     previous = os.umask(0o027)
     try:
