@@ -3,12 +3,14 @@
 from __future__ import annotations
 
 import json
+import warnings
 from pathlib import Path
 
 import numpy as np
 from tqdm import tqdm
 
 from texterity_jax.apps.pipeline import estimate_continuous, estimate_discrete, log_masks
+from texterity_jax.errors import InputError
 from texterity_jax.geometry import relative
 from texterity_jax.logs import load
 from texterity_jax.metrics import error_summary
@@ -32,27 +34,46 @@ def estimate_files(paths, *, stage: str = "discrete", backend: str = "native", o
 
     Each group's batch of logs is split over ``devices`` (``sharding.Devices``; default every local device).
 
+    Every log, object, sensor and floor is loaded and checked before any estimation. A log with frames
+    whose contact mask is empty (no contact: no tactile evidence there) gives a warning naming it and the
+    count; its entry flags those frames' estimates in ``low_confidence``.
+
     Returns the written payload: ``logs`` (one entry per file: path, steps, per-stage relative-pose
-    estimates (gripper frame) and, with ground truth, errors; for ``continuous`` also the estimated
+    estimates (gripper frame), ``empty_masks`` (the number of frames without contact), ``low_confidence``
+    (``(T,)`` bool, those frames) and, with ground truth, errors; for ``continuous`` also the estimated
     friction parameters and the solver status) and ``summary`` (mean errors per stage).
     """
     if stage not in STAGES:
-        raise ValueError(f"stage: expected one of {STAGES}, got {stage!r}")
+        raise InputError(f"stage: expected one of {STAGES}, got {stage!r}")
     names = ("single_shot", "discrete") + (("continuous",) if stage == "continuous" else ())
-    logs = [(Path(p), load(p)) for p in tqdm(paths, desc="load logs", unit="log")]
+    with tqdm(paths, desc="load logs", unit="log", disable=None) as bar:  # closed before an error is shown
+        logs = [(Path(p), load(p)) for p in bar]
     groups: dict[str, list] = {}
     for path, log in logs:
         groups.setdefault(_group_key(path, log), []).append((path, log))
+    models = [
+        (log.object_model(path.parent), log.sensor_model(), log.floor_model()) for (path, log), *_ in groups.values()
+    ]
+    masks = {path: log_masks(log) for path, log in logs}
+    for path, log in logs:
+        if not masks[path].any(axis=(1, 2)).all():
+            warnings.warn(
+                f"log file {str(path)!r}: {int((~masks[path].any(axis=(1, 2))).sum())} of {log.num_steps} frames "
+                "have an empty contact mask (no contact, so no tactile evidence); their estimates are flagged "
+                "low_confidence",
+                stacklevel=2,
+            )
     entries = []
-    for members in tqdm(list(groups.values()), desc="estimate", unit="group"):
-        first_path, first = members[0]
-        obj = first.object_model(first_path.parent)
-        prep = prepare(obj, first.sensor_model(), first.floor_model())
-        masks = [log_masks(log) for _, log in members]
-        member_logs = [log for _, log in members]
-        estimates = estimate_discrete(prep, member_logs, backend=backend, masks=masks, devices=devices)
+    for members, (obj, sensor, floor) in tqdm(
+        list(zip(groups.values(), models, strict=True)), desc="estimate", unit="group"
+    ):
+        member_logs, member_masks = [log for _, log in members], [masks[path] for path, _ in members]
+        prep = prepare(obj, sensor, floor)
+        estimates = estimate_discrete(prep, member_logs, backend=backend, masks=member_masks, devices=devices)
         continuous = (
-            estimate_continuous(prep, member_logs, masks=masks, devices=devices) if stage == "continuous" else None
+            estimate_continuous(prep, member_logs, masks=member_masks, devices=devices)
+            if stage == "continuous"
+            else None
         )
         for k, ((path, log), est) in enumerate(zip(members, estimates, strict=True)):
             stages = {"single_shot": est.single_shot, "discrete": est.discrete}
@@ -65,6 +86,8 @@ def estimate_files(paths, *, stage: str = "discrete", backend: str = "native", o
                 "single_shot": est.single_shot.tolist(),
                 "discrete": est.discrete.tolist(),
                 "confidence": est.confidence.tolist(),
+                "empty_masks": int((~masks[path].any(axis=(1, 2))).sum()),
+                "low_confidence": (~masks[path].any(axis=(1, 2))).tolist(),
             }
             if continuous is not None:
                 cont = continuous[k]
