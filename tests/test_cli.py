@@ -115,3 +115,12 @@ def test_estimate_continuous_stage(tmp_path):
     # near the truth and near the discrete one (measured 0.20 vs 0.16; single shot 0.89).
     assert summary["continuous"]["normalized_error"] < 0.3
     assert summary["continuous"]["normalized_error"] < 0.5 * summary["single_shot"]["normalized_error"]
+    # --friction: a fit's parameters become the estimator's prior (same programs: the prior is data)
+    fit = tmp_path / "fit.json"
+    fit.write_text(json.dumps({"groups": [{"object": "stud", "ratio": {"fitted": 180.0}, "mu": {"fitted": 0.7}}]}))
+    again = tmp_path / "with_fit.json"
+    assert main(["estimate", *files, "--stage", "continuous", "--friction", str(fit), "--out", str(again)]) == 0
+    for entry, before in zip(json.loads(again.read_text())["logs"], payload["logs"], strict=True):
+        assert entry["friction"]["prior"] == {"ratio": 180.0, "mu": pytest.approx(0.7)}
+        assert before["friction"]["prior"] == {"ratio": 100.0, "mu": 0.5}
+        assert entry["friction"]["ratio"] != before["friction"]["ratio"]

@@ -11,6 +11,8 @@ import pytest
 from texterity_jax import friction as fr
 from texterity_jax import logs
 from texterity_jax.apps.cli import main
+from texterity_jax.apps.fit_logs import load_fitted
+from texterity_jax.errors import InputError
 from texterity_jax.objects import ObjectModel
 from texterity_jax.sensing.sensor import SensorModel
 
@@ -116,3 +118,38 @@ def test_two_objects_are_fitted_separately(log_files, tmp_path):
         assert group["object_ref"] == {"name": group["object"]}
         assert group["floor"] == {"height": 0.0, "normal_angle": pytest.approx(np.pi / 2)}
         _assert_recovers(group, TRUTH[group["object"]])
+    # fit -> use: the file gives each object's fitted parameters to --friction
+    for name in TRUTH:
+        fitted = load_fitted(out, name)
+        group = next(g for g in payload["groups"] if g["object"] == name)
+        assert (fitted.ratio, fitted.mu) == (group["ratio"]["fitted"], group["mu"]["fitted"])
+    with pytest.raises(InputError, match="several groups of object None"):
+        load_fitted(out)
+    with pytest.raises(InputError, match="no group of object 'pin'"):
+        load_fitted(out, "pin")
+
+
+@pytest.mark.parametrize(
+    "content, message",
+    [
+        (None, "no such file"),
+        ("{", "not a readable JSON file"),
+        ('{"groups": []}', "expected the output of texterity fit-friction"),
+        ('{"groups": [{"object": "usb", "ratio": {"fitted": -1.0}, "mu": {"fitted": 0.5}}]}', "must be positive"),
+        ('{"groups": [{"object": "usb", "ratio": {}}]}', "lacks ratio.fitted"),
+    ],
+)
+def test_friction_file_errors_name_the_file(tmp_path, content, message):
+    path = tmp_path / "fit.json"
+    if content is not None:
+        path.write_text(content)
+    with pytest.raises(InputError, match=message):
+        load_fitted(path, "usb")
+    with pytest.raises(InputError, match="is a directory"):
+        load_fitted(tmp_path, "usb")
+
+
+def test_estimate_refuses_friction_without_the_continuous_stage(log_files, tmp_path, capsys):
+    args = ["estimate", log_files["usb"][0], "--friction", str(tmp_path / "f.json"), "--out", str(tmp_path / "e.json")]
+    assert main(args) == 2
+    assert "--friction: the friction prior is used by --stage continuous only" in capsys.readouterr().err

@@ -187,9 +187,11 @@ def _cmd_validate(args) -> int:
             f"--episodes must be >= 1, --steps >= 3, --closed-loop-steps >= 1, got {args.episodes}, "
             f"{args.steps}, {args.closed_loop_steps}"
         )
+    obj = _object(args)
     summary = validate(
-        _object(args),
+        obj,
         Path(args.out),
+        prior=_friction_prior(args, obj.name),
         episodes=args.episodes,
         steps=args.steps,
         closed_loop_steps=args.closed_loop_steps,
@@ -205,7 +207,16 @@ def _cmd_validate(args) -> int:
 def _cmd_estimate(args) -> int:
     from texterity_jax.apps.estimate_logs import estimate_files
 
-    estimate_files(args.logs, stage=args.stage, backend=args.backend, out=Path(args.out), devices=_devices(args))
+    if args.friction is not None and args.stage != "continuous":
+        raise ArgumentError("--friction: the friction prior is used by --stage continuous only")
+    estimate_files(
+        args.logs,
+        stage=args.stage,
+        backend=args.backend,
+        out=Path(args.out),
+        devices=_devices(args),
+        friction=args.friction,
+    )
     return 0
 
 
@@ -228,7 +239,9 @@ def _cmd_fit_friction(args) -> int:
 def _cmd_control(args) -> int:
     from texterity_jax.apps.control_run import run_control
 
-    run_control(_object(args), args.goal, Path(args.out), args.steps, args.seed, args.spread)
+    obj = _object(args)
+    prior = _friction_prior(args, obj.name)
+    run_control(obj, args.goal, Path(args.out), args.steps, args.seed, args.spread, prior=prior)
     return 0
 
 
@@ -242,6 +255,16 @@ def _cmd_demo(args) -> int:
 
 
 DEVICES_HELP = "split the batch over the first N local devices (default: all of them)"
+FRICTION_HELP = "the estimator's friction prior from a texterity fit-friction JSON (default: the library's prior)"
+
+
+def _friction_prior(args, object_name: str):
+    """``--friction FILE.json`` -> that object's fitted parameters (``apps.fit_logs.load_fitted``), else the
+    library's ``friction.PRIOR``."""
+    from texterity_jax.apps.fit_logs import load_fitted
+    from texterity_jax.friction.model import PRIOR
+
+    return PRIOR if args.friction is None else load_fitted(args.friction, object_name)
 
 
 def add_object(p: argparse.ArgumentParser) -> None:
@@ -313,6 +336,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--closed-loop-steps", type=int, default=80, help="steps per closed-loop episode (default 80)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--devices", type=int, default=None, help=DEVICES_HELP)
+    p.add_argument("--friction", default=None, metavar="FILE.json", help=FRICTION_HELP)
     add_out(p, "folder", "output folder")
     p.set_defaults(func=_cmd_validate)
 
@@ -326,6 +350,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--backend", choices=("native", "pgmax"), default="native")
     p.add_argument("--devices", type=int, default=None, help=DEVICES_HELP)
+    p.add_argument("--friction", default=None, metavar="FILE.json", help=FRICTION_HELP + "; --stage continuous")
     add_out(p, "file", "output JSON file")
     p.set_defaults(func=_cmd_estimate)
 
@@ -343,6 +368,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--steps", type=int, default=80, help="closed-loop steps (default 80)")
     p.add_argument("--spread", type=float, default=0.3, help="plant parameters off the prior by up to this fraction")
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--friction", default=None, metavar="FILE.json", help=FRICTION_HELP)
     add_out(p, "folder", "output folder")
     p.set_defaults(func=_cmd_control)
 

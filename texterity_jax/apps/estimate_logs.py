@@ -9,8 +9,10 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
+from texterity_jax.apps.fit_logs import load_fitted
 from texterity_jax.apps.pipeline import estimate_continuous, estimate_discrete, log_masks
 from texterity_jax.errors import InputError
+from texterity_jax.friction.model import PRIOR
 from texterity_jax.geometry import relative
 from texterity_jax.logs import load
 from texterity_jax.metrics import error_summary
@@ -29,10 +31,14 @@ STAGES = ("discrete", "continuous")
 estimator-controller (estimation only) on top."""
 
 
-def estimate_files(paths, *, stage: str = "discrete", backend: str = "native", out: Path, devices=None) -> dict:
+def estimate_files(
+    paths, *, stage: str = "discrete", backend: str = "native", out: Path, devices=None, friction=None
+) -> dict:
     """Load, group by (object, sensor, floor), estimate, and write per-log results to ``out`` (JSON).
 
     Each group's batch of logs is split over ``devices`` (``sharding.Devices``; default every local device).
+    ``friction``: a ``texterity fit-friction`` JSON whose fitted parameters of each group's object are the
+    continuous estimator's prior (``apps.fit_logs.load_fitted``; default ``friction.PRIOR``).
 
     Every log, object, sensor and floor is loaded and checked before any estimation. A log with frames
     whose contact mask is empty (no contact: no tactile evidence there) gives a warning naming it and the
@@ -54,6 +60,7 @@ def estimate_files(paths, *, stage: str = "discrete", backend: str = "native", o
     models = [
         (log.object_model(path.parent), log.sensor_model(), log.floor_model()) for (path, log), *_ in groups.values()
     ]
+    priors = [PRIOR if friction is None else load_fitted(friction, obj.name) for obj, _, _ in models]
     masks = {path: log_masks(log) for path, log in logs}
     for path, log in logs:
         if not masks[path].any(axis=(1, 2)).all():
@@ -64,14 +71,14 @@ def estimate_files(paths, *, stage: str = "discrete", backend: str = "native", o
                 stacklevel=2,
             )
     entries = []
-    for members, (obj, sensor, floor) in tqdm(
-        list(zip(groups.values(), models, strict=True)), desc="estimate", unit="group"
+    for members, (obj, sensor, floor), prior in tqdm(
+        list(zip(groups.values(), models, priors, strict=True)), desc="estimate", unit="group"
     ):
         member_logs, member_masks = [log for _, log in members], [masks[path] for path, _ in members]
         prep = prepare(obj, sensor, floor)
         estimates = estimate_discrete(prep, member_logs, backend=backend, masks=member_masks, devices=devices)
         continuous = (
-            estimate_continuous(prep, member_logs, masks=member_masks, devices=devices)
+            estimate_continuous(prep, member_logs, prior=prior, masks=member_masks, devices=devices)
             if stage == "continuous"
             else None
         )
@@ -93,7 +100,11 @@ def estimate_files(paths, *, stage: str = "discrete", backend: str = "native", o
                 cont = continuous[k]
                 stages["continuous"] = cont.relative
                 entry["continuous"] = cont.relative.tolist()
-                entry["friction"] = {"ratio": float(cont.params[-1, 0]), "mu": float(cont.params[-1, 1])}
+                entry["friction"] = {
+                    "prior": {"ratio": float(prior.ratio), "mu": float(prior.mu)},
+                    "ratio": float(cont.params[-1, 0]),
+                    "mu": float(cont.params[-1, 1]),
+                }
                 entry["half_turn"] = cont.half_turn
                 entry["solver"] = {
                     "converged_share": float(cont.converged.mean()),

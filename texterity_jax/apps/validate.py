@@ -133,7 +133,11 @@ def _mean_over(entries: list[dict]) -> dict:
 
 
 def estimation_report(
-    prep: Prepared, logs: list[Log], masks: list[np.ndarray] | None = None, devices: Devices = None
+    prep: Prepared,
+    logs: list[Log],
+    masks: list[np.ndarray] | None = None,
+    devices: Devices = None,
+    prior: FrictionParams = PRIOR,
 ) -> tuple[dict, list]:
     """Run single shot, discrete and continuous estimation on logs with ground truth and score them.
 
@@ -142,6 +146,7 @@ def estimation_report(
         logs: logs with ``object_poses``.
         masks: optional precomputed ``apps.pipeline.log_masks`` per log (else reconstructed from the RGB frames).
         devices: the batch of logs is split over these (``sharding.Devices``; default every local device).
+        prior: the continuous estimator's friction prior.
 
     Returns:
         ``(report, per_log)``: ``report`` holds the mean over logs of each stage's mean errors
@@ -157,7 +162,7 @@ def estimation_report(
         raise ValueError("estimation_report: needs logs, every one with object_poses (ground truth)")
     masks = [log_masks(log) for log in logs] if masks is None else masks
     disc = estimate_discrete(prep, logs, masks=masks, devices=devices)
-    cont = estimate_continuous(prep, logs, masks=masks, devices=devices)
+    cont = estimate_continuous(prep, logs, prior=prior, masks=masks, devices=devices)
     per_log = []
     for log, d, c in zip(logs, disc, cont, strict=True):
         truth = np.asarray(relative(log.gripper_poses, log.object_poses))
@@ -251,6 +256,13 @@ def closed_loop_report(
                 "insertion_angle_deg": float(np.rad2deg(angle[b])),
                 "inserted": {k: bool(v[b]) for k, v in inserted.items()},
                 "conditions": {k: np.asarray(v[b]).tolist() for k, v in params._asdict().items()},
+                # the estimator's in-graph friction variables at the end, beside the plant's grasp ratio
+                "friction": {
+                    "plant_ratio": float(params.F_max[b] / params.M_max[b]),
+                    "plant_mu": float(params.floor_mu[b]),
+                    "estimated_ratio": float(ep.params[-1, 0]),
+                    "estimated_mu": float(ep.params[-1, 1]),
+                },
                 "in_contact_share": float(np.mean(ep.in_contact)),
                 "finite": bool(np.all(np.isfinite(np.asarray(ep.estimate)))),
                 "errors": err["summary"],
@@ -399,6 +411,7 @@ def validate(
     batch_size: int | None = 1,
     progress: bool = True,
     devices: Devices = None,
+    prior: FrictionParams = PRIOR,
 ) -> dict:
     """Simulate, estimate and control in MJX; write ``out/summary.json``, PNGs and the open-loop logs.
 
@@ -418,6 +431,7 @@ def validate(
         progress: progress bars.
         devices: the batches of episodes and logs are split over these (``sharding.Devices``; default every
             local device); the closed loop's ``batch_size`` is rounded up to a multiple of their number.
+        prior: the estimator's friction prior, open and closed loop (``--friction``: a fit's parameters).
 
     Returns:
         The summary: ``object``, ``episodes``, ``normalized_error`` / ``translation_error_mm`` /
@@ -451,11 +465,11 @@ def validate(
     )
     seconds["simulate"] = time.perf_counter() - t0
     t0 = time.perf_counter()
-    report, per_log = estimation_report(prep, logs, devices=devices)
+    report, per_log = estimation_report(prep, logs, devices=devices, prior=prior)
     seconds["estimate"] = time.perf_counter() - t0
     t0 = time.perf_counter()
     closed, sim, goals = closed_loop_report(
-        scene, prep, episodes, closed_loop_steps, k_loop, batch_size=batch_size, devices=devices
+        scene, prep, episodes, closed_loop_steps, k_loop, prior=prior, batch_size=batch_size, devices=devices
     )
     seconds["closed_loop"] = time.perf_counter() - t0
     _plots(out, prep, logs, per_log, report, sim, goals)
