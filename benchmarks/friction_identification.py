@@ -15,7 +15,8 @@ parameters. Also the speed of a batched per-log fit of ``--speed-logs`` syntheti
 compilation reported separately.
 
 Run from the repository root: ``python -m benchmarks.friction_identification [--logs N] [--quick]``;
-writes ``benchmarks/results/friction_identification.json`` (``--out`` to change).
+writes ``benchmarks/results/friction_identification.json`` (``--out`` to change; ``--speed-only`` times the
+batched fit alone, for a GPU column: ``--speed-only --out friction_identification_gpu``).
 """
 
 from __future__ import annotations
@@ -151,9 +152,10 @@ def main() -> None:
     ap.add_argument("--press", type=int, default=8, help="steps of the press before the excitation")
     ap.add_argument("--speed-logs", type=int, default=1000)
     ap.add_argument("--quick", action="store_true", help="one object, 4 logs, 100 speed logs")
+    ap.add_argument("--speed-only", action="store_true", help="only the batched fit's speed (e.g. on a GPU)")
     ap.add_argument("--out", default="friction_identification")
     args = ap.parse_args()
-    objects = ["pin"] if args.quick else list(BUILTIN_OBJECTS)
+    objects = [] if args.speed_only else ["pin"] if args.quick else list(BUILTIN_OBJECTS)
     n = 4 if args.quick else args.logs
     rows = {}
     for name in objects:
