@@ -1,28 +1,30 @@
-"""Tactile sensing: render the contact depth, mask and RGB image of a relative pose; RGB -> contact mask."""
+"""Tactile sensing: render the contact depth, mask and RGB image of a relative pose; camera frame -> contact mask.
 
-from texterity_jax.sensing.reconstruct import estimate_noise, reconstruct_mask
-from texterity_jax.sensing.sensor import (
-    DEFAULT_RGB_UPSAMPLE,
-    SensorModel,
-    pixel_points,
-    reference_image,
-    render_depth,
-    render_mask,
-    render_masks,
-    render_rgb,
-    render_soft_mask,
-)
+The names below load their module on first use, so that ``texterity_jax.sensing.reconstruct`` and
+``texterity_jax.sensing.description`` (NumPy and OpenCV only) can be imported without JAX.
+"""
 
-__all__ = [
-    "DEFAULT_RGB_UPSAMPLE",
-    "SensorModel",
-    "pixel_points",
-    "render_depth",
-    "render_mask",
-    "render_soft_mask",
-    "render_masks",
-    "render_rgb",
-    "reference_image",
-    "reconstruct_mask",
-    "estimate_noise",
-]
+import importlib
+
+_WHERE = {
+    "DEFAULT_RGB_UPSAMPLE": "description",
+    "SensorDescription": "description",
+    "SensorModel": "sensor",
+    "pixel_points": "sensor",
+    "render_depth": "sensor",
+    "render_mask": "sensor",
+    "render_soft_mask": "sensor",
+    "render_masks": "sensor",
+    "render_rgb": "sensor",
+    "reference_image": "sensor",
+    "reconstruct_mask": "reconstruct",
+    "estimate_noise": "reconstruct",
+}
+
+__all__ = list(_WHERE)
+
+
+def __getattr__(name: str):
+    if name not in _WHERE:
+        raise AttributeError(f"module 'texterity_jax.sensing' has no attribute {name!r}")
+    return getattr(importlib.import_module(f"texterity_jax.sensing.{_WHERE[name]}"), name)

@@ -1,34 +1,47 @@
-"""RGB tactile image -> binary contact mask, on the host (NumPy + OpenCV), batched over frames.
+"""Camera frame(s) of a tactile sensor -> binary contact mask, on the host (NumPy + OpenCV), batched over frames.
 
-Each camera frame is compared with the sensor's no-contact reference image (so the uneven lighting and
-the markers, present in both, cancel), at the camera resolution, and the result is brought down to the
-mask grid:
+Each frame is compared with the sensor's no-contact reference image (so the uneven lighting and the
+markers, present in both, cancel), at the camera resolution, and the result is brought down to the mask
+grid. Every size below is physical (mm, from a :class:`~texterity_jax.sensing.description.SensorDescription`
+and the frame's size), so the camera and the mask resolution are free:
 
-1. **Markers out.** Both images are smoothed (Gaussian, ``smooth`` mask pixels) and then closed with a
-   grey-level morphological closing whose disc (``marker_size`` mask pixels) is wider than a blurred
-   marker dot: dark features narrower than the disc disappear, wherever they are. Done to the frame and
-   the reference separately, this removes the dots from both *including dots that moved with shear*,
-   which a plain difference would show as dark/bright pairs. The price: dark contact features narrower
-   than the disc are lost too, but a contact also brightens its slopes that face a light, or is wider.
+1. **Markers out.** Both images are smoothed (Gaussian, ``smooth`` mm) and then closed with a grey-level
+   morphological closing whose disc (``marker_size``, by default 2.29 marker diameters) is wider than a
+   blurred marker dot: dark features narrower than the disc disappear, wherever they are. Done to the
+   frame and the reference separately, this removes the dots from both *including dots that moved with
+   shear*, which a plain difference would show as dark/bright pairs. The price: dark contact features
+   narrower than the disc are lost too, but a contact also brightens its slopes that face a light, or is
+   wider. A signed difference image (no reference) is closed and then opened: a moved dot's dark and
+   bright halves both go.
 2. **Difference.** ``s = ||frame - E[reference]||`` over the colour channels. The closing does not treat
    noise linearly (it lifts it, less so next to a dot, and correlates it), so a noisy frame is compared
    with the closing's expected output for the reference carrying the frame's noise, from a few seeded
    noise draws; the noise std of each image comes from a robust estimate (:func:`estimate_noise`).
-3. **Threshold** ``max(Otsu(s), threshold_sigma * spread, min_change)``, where ``spread`` is the std of
+3. **Lighting drift out.** A slow change of the lights or the gel between the reference and the frame
+   shows as a smooth difference over the whole pad. Per channel, the difference is fitted (trimmed least
+   squares on the pixels well below the threshold) by ``a E[reference] + b + c x + d y``; where the fit's
+   median over the pad exceeds a quarter of the noise floor it is subtracted (a drift below that cannot
+   create a contact, and the test keeps noise and a contact's halo from being taken for drift).
+4. **Threshold** ``max(Otsu(s), threshold_sigma * spread, min_change)``, where ``spread`` is the std of
    ``s``'s channels under noise alone, measured on the same draws: a fixed false-alarm rate whatever the
    noise. Otsu splits contact from background when there is contact and adapts to the sensor's
-   contrast; ``min_change`` (an intensity change in ``[0, 1]`` units) keeps clean images from reporting
-   tiny, meaningless differences. Noisy frames are smoothed more (up to 2 mask pixels)
-   until the noise floor is about ``min_change``, trading edge sharpness for detection.
-4. **Clean up.** Opening (3x3) removes speckle, closing (3x3) fills pinholes. The gel deformation and
-   the optics spread the visible change slightly beyond the contact, so the detection is eroded by
-   ``edge_shrink`` mask pixels.
-5. **Down to the mask grid.** A mask pixel is contact when at least ``vote`` of its
-   ``rgb_upsample x rgb_upsample`` camera pixels are; components smaller than ``min_area`` mask pixels
-   are dropped.
+   contrast; ``min_change`` (the description's noise floor, an intensity change in ``[0, 1]``) keeps clean
+   images from reporting tiny, meaningless differences, and a frame whose change stays below it is
+   empty. Noisy frames are smoothed more (up to 1 mm) until the noise floor is about ``min_change``,
+   trading edge sharpness for detection. Pixels outside the region of interest never count.
+5. **Clean up.** Opening (3x3) removes speckle, closing (3x3) fills pinholes, and every hole enclosed by
+   contact is filled: the flat top of a press hardly changes the shading, so only its rim shows, but a
+   press has no holes. With ``weak_rims``, a rim whose shading fades in places is completed by hysteresis
+   and gaps of up to 2 mm are bridged before the fill. The gel deformation and the optics spread the
+   visible change slightly beyond the contact, so the detection is eroded by ``edge_shrink`` mm.
+6. **Down to the mask grid.** A mask pixel is contact when at least ``vote`` of its area is (camera
+   pixels averaged over it; any ratio of frame to mask size); regions smaller than ``min_area`` mm^2 are
+   dropped.
 
 The defaults suit :class:`~texterity_jax.sensing.sensor.SensorModel`'s default photometry;
-``tests/test_reconstruct.py`` measures them (IoU against the rendered mask, false contacts).
+``tests/test_reconstruct.py`` measures them on simulated frames and on the artefact set of
+:mod:`texterity_jax.sensing.artefacts` (IoU against the true mask, false contacts). NumPy and OpenCV only:
+importing this module does not load JAX.
 """
 
 from __future__ import annotations
@@ -36,50 +49,109 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
-from texterity_jax.sensing.sensor import DEFAULT_RGB_UPSAMPLE
+from texterity_jax.errors import InputError
+from texterity_jax.sensing.description import DEFAULT_RGB_UPSAMPLE, SensorDescription
 
-__all__ = ["reconstruct_mask", "estimate_noise"]
+__all__ = ["reconstruct_mask", "estimate_noise", "as_frames"]
 
 _NOISE_DRAWS = 4
 """Noise draws used to estimate how the marker removal treats the frame's noise."""
 
-_MAX_SMOOTH = 2.0
-"""Largest smoothing std (mask pixels) the noise adaptation may reach."""
+_MAX_SMOOTH_MM = 1.0
+"""Largest smoothing std (mm) the noise adaptation may reach."""
 
 _NOISE_STEP = 1.05
 """Frames whose noise std agree within this ratio share one calibration (see ``reconstruct_mask``)."""
 
+_MARKER_CLOSING = 2.29
+"""Default diameter of the marker-removing closing, in marker diameters (a blurred dot and a margin)."""
+
+_BRIDGE_MM = 2.0
+"""Gaps in a contact's rim up to this wide (mm) still enclose its hole (which is then filled)."""
+
+_WEAK = 0.5
+"""Hysteresis: pixels above this fraction of the threshold that connect to contact are contact."""
+
+_DRIFT_GATE = 0.25
+"""Lighting drift is subtracted where its fit's median over the pad exceeds this fraction of the noise floor."""
+
+_DRIFT_STRIDE = 4
+"""The drift fit samples every this many camera pixels along each axis."""
+
 _IMMERKAER = np.array([[1, -2, 1], [-2, 4, -2], [1, -2, 1]], np.float32)
 """Noise estimation kernel (Immerkaer 1996): cancels locally linear and bilinear image structure."""
 
-
-def _as_image(name: str, a: object, batch_ok: bool) -> np.ndarray:
-    """Validate an RGB image argument -> float32 in ``[0, 1]``, shape ``(H, W, 3)`` or ``(N, H, W, 3)``."""
-    arr = np.asarray(a)
-    ndims = (3, 4) if batch_ok else (3,)
-    if arr.ndim not in ndims or arr.shape[-1] != 3:
-        want = "(H, W, 3) or (N, H, W, 3)" if batch_ok else "(H, W, 3)"
-        raise ValueError(f"argument '{name}' must have shape {want}, got {arr.shape}")
-    if arr.dtype == np.uint8:
-        return arr.astype(np.float32) / 255.0
-    if not np.issubdtype(arr.dtype, np.floating):
-        raise ValueError(f"argument '{name}' must be uint8 or floating point in [0, 1], got dtype {arr.dtype}")
-    if not np.all(np.isfinite(arr)):
-        raise ValueError(f"argument '{name}' contains NaN or infinite values")
-    lo, hi = float(arr.min(initial=0.0)), float(arr.max(initial=0.0))
-    if lo < 0.0 or hi > 1.0:
-        raise ValueError(f"argument '{name}' must lie in [0, 1] (floating point images), got values in [{lo}, {hi}]")
-    return arr.astype(np.float32)
+_SCALES = {np.dtype(np.uint8): 255.0, np.dtype(np.uint16): 65535.0}
+"""Integer frame types and their full scale."""
 
 
-def estimate_noise(image: np.ndarray) -> float:
+def as_frames(rgb: object, reference: object | None) -> tuple[np.ndarray, np.ndarray | None]:
+    """Validate frames and their reference -> float32 ``(N, H, W, C)`` frames and ``(H, W, C)`` reference.
+
+    With a reference: it is ``(H, W)`` (grey) or ``(H, W, C)`` with ``C`` 1 or 3, and the frames are one
+    frame of that shape or ``(N, ...)`` of them; uint8 and uint16 are scaled to ``[0, 1]``, floats must lie
+    in it. Without one (``None``), the frames are signed difference images ``frame - reference``:
+    ``(H, W)``, ``(H, W, 3)`` or ``(N, H, W, 3)``, floats in ``[-1, 1]`` or int16 differences of uint8
+    frames (units of 1/255). Anything else raises ``InputError`` naming the argument.
+    """
+
+    def scaled(name: str, a: np.ndarray, signed: bool) -> np.ndarray:
+        if signed and a.dtype == np.int16:
+            return a.astype(np.float32) / 255.0
+        if not signed and a.dtype in _SCALES:
+            return a.astype(np.float32) / _SCALES[a.dtype]
+        if not np.issubdtype(a.dtype, np.floating):
+            want = "int16 or floating point in [-1, 1]" if signed else "uint8, uint16 or floating point in [0, 1]"
+            raise InputError(f"argument '{name}' must be {want}, got dtype {a.dtype}")
+        if not np.all(np.isfinite(a)):
+            raise InputError(f"argument '{name}' contains NaN or infinite values")
+        lo, hi = float(a.min(initial=0.0)), float(a.max(initial=0.0))
+        if lo < (-1.0 if signed else 0.0) or hi > 1.0:
+            span = "[-1, 1] (signed difference images)" if signed else "[0, 1] (floating point images)"
+            raise InputError(f"argument '{name}' must lie in {span}, got values in [{lo}, {hi}]")
+        return a.astype(np.float32)
+
+    frames = np.asarray(rgb)
+    if reference is None:
+        if frames.ndim == 2:
+            frames = frames[None, ..., None]
+        elif frames.ndim in (3, 4) and frames.shape[-1] == 3:
+            frames = frames.reshape(-1, *frames.shape[-3:])
+        else:
+            raise InputError(
+                f"argument 'rgb' (difference images, no reference) must have shape (H, W), (H, W, 3) or"
+                f" (N, H, W, 3), got {frames.shape}"
+            )
+        return scaled("rgb", frames, signed=True), None
+    ref = np.asarray(reference)
+    if ref.ndim == 2:
+        ref_shape, ref = ref.shape, ref[..., None]
+    elif ref.ndim == 3 and ref.shape[-1] in (1, 3):
+        ref_shape = ref.shape
+    else:
+        raise InputError(f"argument 'reference' must have shape (H, W), (H, W, 1) or (H, W, 3), got {ref.shape}")
+    if frames.shape == ref_shape:
+        frames = frames[None]
+    elif frames.ndim != len(ref_shape) + 1 or frames.shape[1:] != ref_shape:
+        raise InputError(
+            f"argument 'rgb' must be one frame of the reference's shape {ref_shape} or (N, *{ref_shape}),"
+            f" got {frames.shape}"
+        )
+    frames = frames.reshape(*frames.shape[:3], ref.shape[-1])
+    return scaled("rgb", frames, signed=False), scaled("reference", ref, signed=False)
+
+
+def estimate_noise(image: np.ndarray, roi: np.ndarray | None = None) -> float:
     """Robust per-pixel noise std of an ``(H, W, C)`` float image (e.g. a tactile frame).
 
-    Median absolute response of Immerkaer's kernel, pooled over channels: the kernel cancels smooth
-    structure (lighting gradients, gentle shading), and what it leaves of marker dots and contact edges
-    covers a minority of the pixels, which the median ignores.
+    Median absolute response of Immerkaer's kernel, pooled over channels (and over the ``(H, W)`` bool
+    region of interest, if given): the kernel cancels smooth structure (lighting gradients, gentle
+    shading), and what it leaves of marker dots and contact edges covers a minority of the pixels, which
+    the median ignores.
     """
     resp = np.stack([cv2.filter2D(image[..., c], -1, _IMMERKAER)[1:-1, 1:-1] for c in range(image.shape[-1])])
+    if roi is not None:
+        resp = resp[:, roi[1:-1, 1:-1]]
     # 6 = ||kernel||_2; 1.4826 turns a median absolute deviation into a Gaussian std.
     return float(1.4826 * np.median(np.abs(resp)) / 6.0)
 
@@ -92,85 +164,168 @@ def _odd(x: float) -> int:
     return max(1, 2 * round((x - 1) / 2) + 1)
 
 
+def _holes(m: np.ndarray) -> np.ndarray:
+    """``(H, W)`` uint8 0/1: the background regions of the 0/1 mask ``m`` that do not reach the border."""
+    h, w = m.shape
+    outside = np.zeros((h + 2, w + 2), np.uint8)
+    outside[1:-1, 1:-1] = m
+    cv2.floodFill(outside, np.zeros((h + 4, w + 4), np.uint8), (0, 0), 1)
+    return (outside[1:-1, 1:-1] == 0).astype(np.uint8)
+
+
+def _bridged_holes(m: np.ndarray, bridge: np.ndarray) -> np.ndarray:
+    """``(H, W)`` uint8 0/1 mask with the holes filled that are enclosed once gaps narrower than the
+    ``bridge`` disc are closed (a rim whose shading fades in places), up to the closed rim."""
+    closed = cv2.morphologyEx(m, cv2.MORPH_CLOSE, bridge)
+    return m | (cv2.dilate(_holes(closed), bridge) & closed)
+
+
+def _drift(d: np.ndarray, ref: np.ndarray, floor: float, roi: np.ndarray | None, signed: bool) -> np.ndarray:
+    """Smooth lighting drift in the ``(H, W, C)`` difference ``d``: per channel ``a ref + b + c x + d y``,
+    fitted by least squares on the sampled pixels that stay below half the ``floor`` once the drift is out
+    (trimming rounds from the lower half of the change, which keep the contact and its halo out); ``ref``
+    is left out for difference images. Zero unless the fit's median reaches ``_DRIFT_GATE * floor``."""
+    h, w, nc = d.shape
+    k = _DRIFT_STRIDE
+    y, x = np.mgrid[0:h, 0:w].astype(np.float32)
+    x, y = 2 * x / max(w - 1, 1) - 1, 2 * y / max(h - 1, 1) - 1
+    base = [np.ones_like(x), x, y]
+    sample = np.zeros((h, w), bool)
+    sample[k // 2 :: k, k // 2 :: k] = True
+    if roi is not None:
+        sample &= roi
+    ds = d[sample]
+    s = np.sqrt(np.einsum("ic,ic->i", ds, ds))
+    keep = s <= np.median(s)
+    designs = [np.stack([*(b[sample] for b in base), *([] if signed else [ref[sample][:, c]])], 1) for c in range(nc)]
+    for _ in range(3):
+        coef = [np.linalg.lstsq(a[keep], ds[keep, c], rcond=None)[0] for c, a in enumerate(designs)]
+        fit = np.stack([a @ co for a, co in zip(designs, coef, strict=True)], 1)
+        r = ds - fit
+        keep = np.sqrt(np.einsum("ic,ic->i", r, r)) < 0.5 * floor
+        if keep.sum() < 16:
+            return np.zeros_like(d)
+    if np.median(np.sqrt(np.einsum("ic,ic->i", fit, fit))) <= _DRIFT_GATE * floor:
+        return np.zeros_like(d)
+    return np.stack(
+        [
+            sum(co[i] * b for i, b in enumerate(base)) + (0 if signed else co[3] * ref[..., c])
+            for c, co in enumerate(coef)
+        ],
+        axis=-1,
+    ).astype(np.float32)
+
+
 def reconstruct_mask(
     rgb: object,
-    reference: object,
+    reference: object | None,
+    sensor: SensorDescription | None = None,
     *,
-    rgb_upsample: int = DEFAULT_RGB_UPSAMPLE,
+    rgb_upsample: int | None = None,
     threshold_sigma: float = 5.0,
-    min_change: float = 0.03,
-    smooth: float = 0.25,
-    marker_size: float = 2.75,
-    edge_shrink: float = 0.25,
+    min_change: float | None = None,
+    smooth: float = 0.125,
+    marker_size: float | None = None,
+    edge_shrink: float = 0.125,
     vote: float = 0.7,
-    min_area: float = 2.0,
+    min_area: float = 0.5,
+    fill_holes: bool = True,
+    weak_rims: bool = False,
 ) -> np.ndarray:
-    """Contact mask from RGB tactile image(s) and the no-contact reference (see the module docstring).
+    """Contact mask from tactile frame(s) and the no-contact reference (see the module docstring).
 
     Args:
-        rgb: ``(H, W, 3)`` camera frame or ``(N, H, W, 3)`` frames, uint8 or float in ``[0, 1]``;
-            ``H, W`` are multiples of ``rgb_upsample``.
-        reference: ``(H, W, 3)`` no-contact image of the same sensor (e.g. an average of frames).
-        rgb_upsample: camera pixels per mask pixel along each axis (``SensorModel.rgb_upsample``).
+        rgb: one camera frame or ``(N, ...)`` frames of any size ``(H, W)``, RGB or grey, uint8, uint16 or
+            float in ``[0, 1]``; with ``reference=None``, signed difference images (see :func:`as_frames`).
+        reference: the no-contact image of the same sensor (e.g. an average of frames), or ``None``.
+        sensor: the pad in physical units (mask shape, mm, markers, noise floor, region of interest);
+            ``None``: the default sensor's 0.5 mm mask pixels and markers, for masks of ``H / rgb_upsample x
+            W / rgb_upsample``.
+        rgb_upsample: camera pixels per mask pixel along each axis: the masks are ``(round(H / u), round(W
+            / u))`` instead of ``sensor.shape`` (only the output resolution changes). Default: ``sensor``'s
+            shape, or ``DEFAULT_RGB_UPSAMPLE`` without a description.
         threshold_sigma: contact needs a colour change above this many noise standard deviations.
-        min_change: ... and above this absolute change (intensity units in ``[0, 1]``), > 0.
-        smooth: Gaussian smoothing of both images (mask pixels, standard deviation); more for noisy
-            frames.
-        marker_size: diameter of the grey closing that removes marker dots (mask pixels); larger than
-            a blurred dot.
-        edge_shrink: erosion of the detection to undo the gel's and the optics' spread (mask pixels).
-        vote: fraction of a mask pixel's camera pixels that must be contact.
-        min_area: smallest connected contact region kept (mask pixels).
+        min_change: ... and above this absolute change (intensity in ``[0, 1]``), > 0; default the
+            description's ``min_change``.
+        smooth: Gaussian smoothing of both images (mm, standard deviation); more for noisy frames.
+        marker_size: diameter of the grey closing that removes marker dots (mm, larger than a blurred
+            dot); default 2.29 marker diameters; ``0`` turns marker removal off.
+        edge_shrink: erosion of the detection to undo the gel's and the optics' spread (mm).
+        vote: fraction of a mask pixel's area that must be contact.
+        min_area: smallest connected contact region kept (mm^2).
+        fill_holes: fill holes enclosed by contact (off for an object face with a real hole).
+        weak_rims: for flat-topped presses whose rim fades in places (real GelSight frames): hysteresis
+            (pixels above half the threshold that join contact count) and holes enclosed up to rim gaps of
+            2 mm filled. Off by default: on the simulated sensor it spreads masks over the gel's halo.
 
     Returns:
-        bool mask ``(H // rgb_upsample, W // rgb_upsample)``, or with a leading ``N`` for batched input.
+        bool masks ``(rows, cols)``, or ``(N, rows, cols)`` for batched input.
     """
-    if not isinstance(rgb_upsample, int | np.integer) or isinstance(rgb_upsample, bool) or rgb_upsample < 1:
-        raise ValueError(f"argument 'rgb_upsample' must be an int >= 1, got {rgb_upsample!r}")
+    if rgb_upsample is not None and (
+        not isinstance(rgb_upsample, int | np.integer) or isinstance(rgb_upsample, bool) or rgb_upsample < 1
+    ):
+        raise InputError(f"argument 'rgb_upsample' must be an int >= 1, got {rgb_upsample!r}")
+    if sensor is not None and not isinstance(sensor, SensorDescription):
+        raise InputError(f"argument 'sensor' must be a SensorDescription, got {type(sensor).__name__}")
     for name, v, lo, hi in (
         ("threshold_sigma", threshold_sigma, 0.0, np.inf),
-        ("min_change", min_change, 1e-6, np.inf),
+        ("min_change", 1.0 if min_change is None else min_change, 1e-6, np.inf),
         ("smooth", smooth, 0.0, np.inf),
-        ("marker_size", marker_size, 0.0, np.inf),
+        ("marker_size", 0.0 if marker_size is None else marker_size, 0.0, np.inf),
         ("edge_shrink", edge_shrink, 0.0, np.inf),
         ("vote", vote, 0.0, 1.0),
         ("min_area", min_area, 0.0, np.inf),
     ):
         if not (isinstance(v, int | float | np.number) and np.isfinite(v) and lo <= v <= hi):
-            raise ValueError(f"argument '{name}' must be a finite number in [{lo}, {hi}], got {v!r}")
-    frames = _as_image("rgb", rgb, batch_ok=True)
-    ref = _as_image("reference", reference, batch_ok=False)
-    if frames.shape[-3:] != ref.shape:
-        raise ValueError(
-            f"argument 'reference' must match the frames' (H, W, 3) = {frames.shape[-3:]}, got {ref.shape}"
-        )
-    h, w = ref.shape[:2]
-    u = int(rgb_upsample)
-    if h % u or w % u:
-        raise ValueError(f"argument 'rgb' has (H, W) = {(h, w)}, not multiples of rgb_upsample = {u}")
+            raise InputError(f"argument '{name}' must be a finite number in [{lo}, {hi}], got {v!r}")
+    batched = np.ndim(rgb) == (np.ndim(reference) + 1 if reference is not None else 4)
+    frames, ref = as_frames(rgb, reference)
+    signed = ref is None
+    n, h, w, nc = frames.shape
+    if rgb_upsample is None and sensor is not None:
+        rows, cols = sensor.shape
+    else:
+        u = DEFAULT_RGB_UPSAMPLE if rgb_upsample is None else int(rgb_upsample)
+        rows, cols = max(1, round(h / u)), max(1, round(w / u))
+    if sensor is None:
+        sensor = SensorDescription.for_mask_shape((rows, cols))
+    sensor.check_frame_shape((h, w))
+    roi = sensor.roi
+    if signed:
+        ref = np.zeros((h, w, nc), np.float32)
+    min_change = sensor.min_change if min_change is None else float(min_change)
+    marker_size = _MARKER_CLOSING * sensor.marker_diameter if marker_size is None else marker_size
 
-    sigma0 = smooth * u
-    closing = _disc(_odd(marker_size * u)) if marker_size > 0 else None
-    shrink = round(edge_shrink * u)
+    px = sensor.camera_pixel((h, w))
+    sigma0 = smooth / px
+    closing = _disc(_odd(marker_size / px)) if marker_size > 0 else None
+    shrink = round(edge_shrink / px)
+    bridge = _disc(_odd(_BRIDGE_MM / px))
+    min_pixels = min_area / ((sensor.pad_width / cols) * (sensor.pad_height / rows))
 
     def prepare(img: np.ndarray) -> np.ndarray:
         if sigma0 > 0:
             img = cv2.GaussianBlur(img, (0, 0), sigma0, borderType=cv2.BORDER_REFLECT)
         if closing is not None:
             img = cv2.morphologyEx(img, cv2.MORPH_CLOSE, closing, borderType=cv2.BORDER_REPLICATE)
-        return img
+            if signed:
+                img = cv2.morphologyEx(img, cv2.MORPH_OPEN, closing, borderType=cv2.BORDER_REPLICATE)
+        return img.reshape(h, w, nc)
 
     def blur(img: np.ndarray, extra: float) -> np.ndarray:
-        return cv2.GaussianBlur(img, (0, 0), extra, borderType=cv2.BORDER_REFLECT) if extra > 0 else img
+        return (
+            cv2.GaussianBlur(img, (0, 0), extra, borderType=cv2.BORDER_REFLECT).reshape(img.shape) if extra > 0 else img
+        )
 
     # A noisy frame and a clean reference do not cancel after the grey closing: it lifts noise (it takes
     # local maxima first), by less next to a marker (fewer bright neighbours), and leaves the noise
     # spatially correlated. So the frame is compared with the closing's *expected* output for the
     # reference carrying the frame's noise, estimated from a few noise draws (per noise level, cached),
     # and the threshold's noise floor is the measured spread of those draws.
-    ref_noise = estimate_noise(ref)
-    draws = np.random.default_rng(0).standard_normal((_NOISE_DRAWS, h, w, 3)).astype(np.float32)
+    ref_noise = 0.0 if signed else estimate_noise(ref, roi)
+    draws = np.random.default_rng(0).standard_normal((_NOISE_DRAWS, h, w, nc)).astype(np.float32)
     by_level: dict[int, tuple[np.ndarray, float, float]] = {}
+    lo_clip = -1.0 if signed else 0.0
 
     def calibrate(frame_noise: float) -> tuple[np.ndarray, float, float]:
         """(expected prepared reference, extra smoothing, threshold floor) for a frame's noise std."""
@@ -181,38 +336,58 @@ def reconstruct_mask(
             # min_change (a Gaussian of std sigma scales white noise by 1 / (2 sqrt(pi) sigma)).
             noise = np.hypot(frame_noise, ref_noise)
             sigma = threshold_sigma * noise / (2 * np.sqrt(np.pi) * min_change)
-            sigma = min(max(sigma0, sigma), max(sigma0, _MAX_SMOOTH * u))
+            sigma = min(max(sigma0, sigma), max(sigma0, _MAX_SMOOTH_MM / px))
             extra = float(np.sqrt(sigma**2 - sigma0**2))
             add = np.sqrt(max(frame_noise**2 - ref_noise**2, 0.0))
-            noisy = np.stack([prepare(np.clip(ref + add * d, 0.0, 1.0)) for d in draws])
+            noisy = np.stack([prepare(np.clip(ref + add * d, lo_clip, 1.0)) for d in draws])
             mean = noisy.mean(axis=0)
             # A frame's deviation from `mean` has (1 + 1/K) times the variance of one draw; a draw's
             # deviation from the mean of all K has (K - 1) / K times it.
             k = _NOISE_DRAWS
-            spread = np.std([blur(r, extra) for r in noisy - mean]) * np.sqrt((k + 1) / (k - 1))
+            dev = np.stack([blur(r, extra) for r in noisy - mean])
+            spread = np.std(dev if roi is None else dev[:, roi]) * np.sqrt((k + 1) / (k - 1))
             by_level[level] = mean, extra, max(threshold_sigma * float(spread), min_change)
         return by_level[level]
 
-    batch = frames.reshape(-1, h, w, 3)
-    out = np.empty((batch.shape[0], h // u, w // u), bool)
-    for i, frame in enumerate(batch):
-        mean, extra, floor = calibrate(estimate_noise(frame))
+    exact = h % rows == 0 and w % cols == 0
+    out = np.empty((n, rows, cols), bool)
+    for i, frame in enumerate(frames):
+        mean, extra, floor = calibrate(estimate_noise(frame, roi))
         d = blur(prepare(frame) - mean, extra)
+        d -= _drift(d, mean, floor, roi, signed)
         s = np.sqrt(np.einsum("ijc,ijc->ij", d, d))
+        if roi is not None:
+            s[~roi] = 0.0
         top = float(s.max())
         if top <= floor:
             out[i] = False
             continue
         s8 = np.round(s * (255.0 / top)).astype(np.uint8)
-        otsu, _ = cv2.threshold(s8, 0, 255, cv2.THRESH_BINARY + cv2.THRESH_OTSU)
-        m = (s > max(otsu * top / 255.0, floor)).astype(np.uint8)
+        otsu, _ = cv2.threshold(s8 if roi is None else s8[roi][None], 0, 255, cv2.THRESH_BINARY + cv2.THRESH_OTSU)
+        thr = max(otsu * top / 255.0, floor)
+        m = (s > thr).astype(np.uint8)
+        if weak_rims:
+            # Hysteresis: the weaker parts of a contact's rim that join its stronger parts count too.
+            n_weak, weak = cv2.connectedComponents((s > max(floor, _WEAK * thr)).astype(np.uint8), connectivity=8)
+            strong = np.zeros(n_weak, bool)
+            strong[weak[m > 0]] = True
+            strong[0] = False
+            m = strong[weak].astype(np.uint8)
         m = cv2.morphologyEx(m, cv2.MORPH_OPEN, np.ones((3, 3), np.uint8))
         m = cv2.morphologyEx(m, cv2.MORPH_CLOSE, np.ones((3, 3), np.uint8))
+        if fill_holes:
+            m = m | _holes(m)
+        if weak_rims:
+            m = _bridged_holes(m, bridge)
         if shrink > 0:
             m = cv2.erode(m, _disc(2 * shrink + 1))
-        coarse = (m.reshape(h // u, u, w // u, u).mean(axis=(1, 3)) >= vote).astype(np.uint8)
+        if exact:
+            share = m.reshape(rows, h // rows, cols, w // cols).mean(axis=(1, 3))
+        else:
+            share = cv2.resize(m.astype(np.float32), (cols, rows), interpolation=cv2.INTER_AREA)
+        coarse = (share >= vote).astype(np.uint8)
         _, labels, stats, _ = cv2.connectedComponentsWithStats(coarse, connectivity=8)
-        keep = stats[:, cv2.CC_STAT_AREA] >= min_area
+        keep = stats[:, cv2.CC_STAT_AREA] >= min_pixels
         keep[0] = False
         out[i] = keep[labels]
-    return out.reshape(frames.shape[:-3] + (h // u, w // u))
+    return out if batched else out[0]

@@ -36,6 +36,7 @@ import numpy as np
 
 from texterity_jax.geometry import to_se2
 from texterity_jax.objects import FAR_DEPTH, ObjectModel
+from texterity_jax.sensing.description import DEFAULT_RGB_UPSAMPLE
 
 __all__ = [
     "DEFAULT_RGB_UPSAMPLE",
@@ -49,9 +50,6 @@ __all__ = [
     "render_rgb_frames",
     "reference_image",
 ]
-
-DEFAULT_RGB_UPSAMPLE = 4
-"""Default camera pixels per mask pixel along each axis (``SensorModel.rgb_upsample``)."""
 
 _MARKER_SUPERSAMPLE = 4
 """Sub-samples per camera pixel side used to anti-alias the marker dots (area coverage)."""
