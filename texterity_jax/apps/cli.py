@@ -7,6 +7,8 @@ texterity validate --object NAME|MESH --episodes N --out DIR [--steps T] [--clos
 texterity estimate LOG... [--stage discrete|continuous] [--backend native|pgmax] --out FILE.json [--devices N]
 texterity fit-friction LOG... --out FILE.json [--prior-ratio R --prior-mu MU] [--noise SIGMA]
 texterity control --object NAME|MESH --goal CATEGORY|INDEX --out DIR [--steps T] [--spread F] [--seed S]
+texterity import FRAMES_DIR --poses POSES.csv --reference REF.png --sensor SENSOR.json --object NAME|MESH --out LOG.npz
+texterity calibrate-sensor FRAME... --reference REF.png --shape ROWS COLS --pad-mm W H [--roi ROI.png] --out SENSOR.json
 """
 
 from __future__ import annotations
@@ -211,6 +213,39 @@ def _cmd_demo(args) -> int:
     return 0
 
 
+def _cmd_import(args) -> int:
+    from texterity_jax.apps.import_log import import_log
+
+    resolve_object(args.object, args.scale)
+    log = import_log(
+        args.frames, args.poses, args.reference, args.sensor, _object_ref(args.object, args.scale), args.out, args.floor
+    )
+    print(f"wrote {args.out}: {log.num_steps} steps, contact in {int(log.masks.any(axis=(1, 2)).sum())} frames")
+    return 0
+
+
+def _cmd_calibrate_sensor(args) -> int:
+    from texterity_jax.apps.import_log import read_frames
+    from texterity_jax.errors import InputError
+    from texterity_jax.sensing.calibrate import calibrate_sensor
+
+    roi = None
+    if args.roi is not None:
+        roi = read_frames(args.roi)[0]
+        roi = (roi if roi.ndim == 2 else roi.mean(axis=-1)) > 127
+    if min(args.shape) < 1 or min(args.pad_mm) <= 0:
+        raise InputError(f"calibrate-sensor: --shape must be >= 1 and --pad-mm > 0, got {args.shape}, {args.pad_mm}")
+    frames = np.concatenate([read_frames(f) for f in args.frames])
+    reference = read_frames(args.reference)[0]
+    description = calibrate_sensor(reference, frames, tuple(args.shape), tuple(args.pad_mm), roi)
+    description.save(args.out)
+    print(
+        f"markers {description.marker_diameter:.3f} mm at {description.marker_pitch:.3f} mm pitch, noise floor"
+        f" {description.min_change:.4f} -> {args.out}"
+    )
+    return 0
+
+
 DEVICES_HELP = "split the batch over the first N local devices (default: all of them)"
 
 
@@ -292,6 +327,26 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", required=True, help="output folder")
     p.set_defaults(func=_cmd_control)
+
+    p = sub.add_parser("import", help="a recorded experiment (frames, poses CSV, reference, sensor) -> a log")
+    p.add_argument("frames", metavar="FRAMES_DIR", help="folder of PNG / JPG frames (name order) or a video file")
+    p.add_argument("--poses", required=True, help="CSV with header t_s|t_ms, x_m|x_mm, y_m|y_mm, theta_rad|theta_deg")
+    p.add_argument("--reference", required=True, help="the no-contact reference frame (image)")
+    p.add_argument("--sensor", required=True, help="sensor description SENSOR.json (texterity calibrate-sensor)")
+    p.add_argument("--object", required=True, help="built-in object name or mesh file")
+    p.add_argument("--scale", type=float, default=None, help="mesh scale to metres (1e-3 for mm files)")
+    p.add_argument("--floor", nargs=2, type=float, default=(0.0, 0.0), metavar=("HEIGHT", "ANGLE"))
+    p.add_argument("--out", required=True, help="output log file (.npz)")
+    p.set_defaults(func=_cmd_import)
+
+    p = sub.add_parser("calibrate-sensor", help="marker size and pitch, noise floor -> SENSOR.json")
+    p.add_argument("frames", nargs="+", metavar="FRAME", help="contact-free frames: image files, folders or videos")
+    p.add_argument("--reference", required=True, help="the no-contact reference frame (image)")
+    p.add_argument("--shape", nargs=2, type=int, required=True, metavar=("ROWS", "COLS"), help="contact mask size")
+    p.add_argument("--pad-mm", nargs=2, type=float, required=True, metavar=("W", "H"), help="area the frames cover")
+    p.add_argument("--roi", default=None, help="optional image of the pixels that see gel (white)")
+    p.add_argument("--out", required=True, help="output SENSOR.json")
+    p.set_defaults(func=_cmd_calibrate_sensor)
     return parser
 
 

@@ -1,0 +1,163 @@
+"""`texterity import` / `calibrate-sensor`: a simulated log exported to frames + CSV comes back the same."""
+
+import json
+import subprocess
+import sys
+
+import jax
+import numpy as np
+import pytest
+from sensing_helpers import box_object
+
+from texterity_jax import logs
+from texterity_jax.apps.import_log import export_log, import_log, read_poses
+from texterity_jax.errors import InputError
+from texterity_jax.sensing.sensor import SensorModel
+from texterity_jax.sim.kinematic import observe
+
+
+@pytest.fixture(scope="module")
+def simulated_log():
+    sensor = SensorModel.create()
+    rel = np.array([[0.0, 0.0, 0.3], [0.002, -0.001, 0.5], [0.004, 0.001, -0.2]])
+    rgb, ref, masks = observe(sensor, box_object(), rel, jax.random.PRNGKey(3))
+    assert masks.any(axis=(1, 2)).all()
+    return logs.Log(
+        timestamps=np.array([0.0, 0.1, 0.2]),
+        gripper_poses=np.array([[0.01, 0.02, 0.1], [0.011, 0.019, 0.12], [0.012, 0.018, 0.14]]),
+        object={"name": "pin"},
+        sensor=logs.sensor_to_dict(sensor),
+        floor={"height": 0.0, "normal_angle": 0.0},
+        rgb=rgb,
+        rgb_reference=ref,
+        masks=masks,
+    )
+
+
+def test_export_then_import_gives_the_same_log(simulated_log, tmp_path):
+    files = export_log(simulated_log, tmp_path / "rec")
+    back = import_log(
+        files["frames"], files["poses"], files["reference"], files["sensor"], {"name": "pin"}, tmp_path / "log.npz"
+    )
+    loaded = logs.load(tmp_path / "log.npz")
+    np.testing.assert_array_equal(loaded.masks, simulated_log.masks)
+    np.testing.assert_array_equal(back.masks, simulated_log.masks)
+    np.testing.assert_array_equal(loaded.timestamps, simulated_log.timestamps)
+    np.testing.assert_array_equal(loaded.gripper_poses, simulated_log.gripper_poses)
+    a, b = loaded.sensor_model(), simulated_log.sensor_model()
+    assert a.shape == b.shape and a.rgb_upsample == b.rgb_upsample
+    for f in ("pad_width", "pad_height", "marker_pitch", "marker_radius", "noise_std", "penetration_depth"):
+        assert float(getattr(a, f)) == float(getattr(b, f)), f
+
+
+def test_poses_csv_units_and_errors(tmp_path):
+    p = tmp_path / "p.csv"
+    p.write_text("t_ms,x_mm,y_mm,theta_deg\n0,1,2,90\n100,3,4,-90\n")
+    t, g = read_poses(p)
+    np.testing.assert_allclose(t, [0.0, 0.1])
+    np.testing.assert_allclose(g, [[1e-3, 2e-3, np.pi / 2], [3e-3, 4e-3, -np.pi / 2]])
+    p.write_text("t,x,y,theta\n0,1,2,3\n")
+    with pytest.raises(InputError, match="t_s or t_ms"):
+        read_poses(p)
+    p.write_text("t_s,x_m,y_m,theta_rad\n0,1,nan,3\n")
+    with pytest.raises(InputError, match="NaN"):
+        read_poses(p)
+
+
+def _cli(*args, cwd):
+    return subprocess.run(
+        [sys.executable, "-m", "texterity_jax.apps.cli", *args], capture_output=True, text=True, cwd=cwd
+    )
+
+
+def test_calibrate_sensor_cli_measures_markers_and_floor(simulated_log, tmp_path):
+    files = export_log(simulated_log, tmp_path)
+    ref = str(files["reference"])
+    r = _cli(
+        "calibrate-sensor",
+        ref,
+        "--reference",
+        ref,
+        "--shape",
+        "36",
+        "48",
+        "--pad-mm",
+        "24",
+        "18",
+        "--out",
+        str(tmp_path / "s.json"),
+        cwd=tmp_path,
+    )
+    assert r.returncode == 0, r.stderr
+    got = json.loads((tmp_path / "s.json").read_text())
+    # The default sensor: dots of 0.6 mm diameter at a 2.5 mm pitch.
+    assert got["marker_pitch_mm"] == pytest.approx(2.5, rel=0.03)
+    assert got["marker_diameter_mm"] == pytest.approx(0.6, rel=0.2)
+    assert 0.0 < got["min_change"] < 0.05
+
+
+def test_import_cli_rejects_mismatched_poses(simulated_log, tmp_path):
+    files = export_log(simulated_log, tmp_path)
+    files["poses"].write_text("t_s,x_m,y_m,theta_rad\n0,0,0,0\n")
+    r = _cli(
+        "import",
+        str(files["frames"]),
+        "--poses",
+        str(files["poses"]),
+        "--reference",
+        str(files["reference"]),
+        "--sensor",
+        str(files["sensor"]),
+        "--object",
+        "pin",
+        "--out",
+        str(tmp_path / "l.npz"),
+        cwd=tmp_path,
+    )
+    assert r.returncode != 0 and "1 rows" in r.stderr and not (tmp_path / "l.npz").exists()
+
+
+@pytest.mark.slow
+def test_simulated_log_round_trip_gives_the_same_estimates(tmp_path):
+    assert (
+        _cli(
+            "simulate",
+            "--kinematic",
+            "--object",
+            "pin",
+            "--episodes",
+            "1",
+            "--steps",
+            "6",
+            "--out",
+            str(tmp_path / "sim"),
+            cwd=tmp_path,
+        ).returncode
+        == 0
+    )
+    original = tmp_path / "sim" / "episode_0000.npz"
+    files = export_log(logs.load(original), tmp_path / "rec")
+    r = _cli(
+        "import",
+        str(files["frames"]),
+        "--poses",
+        str(files["poses"]),
+        "--reference",
+        str(files["reference"]),
+        "--sensor",
+        str(files["sensor"]),
+        "--object",
+        "pin",
+        "--out",
+        str(tmp_path / "imported.npz"),
+        cwd=tmp_path,
+    )
+    assert r.returncode == 0, r.stderr
+    for name in ("original", "imported"):
+        log = original if name == "original" else tmp_path / "imported.npz"
+        r = _cli("estimate", str(log), "--out", str(tmp_path / f"{name}.json"), cwd=tmp_path)
+        assert r.returncode == 0, r.stderr
+    a, b = (json.loads((tmp_path / f"{n}.json").read_text()) for n in ("original", "imported"))
+    ea, eb = a["logs"][0], b["logs"][0]
+    for key in ("single_shot", "discrete"):
+        np.testing.assert_array_equal(np.asarray(ea[key]), np.asarray(eb[key]))
