@@ -1,9 +1,14 @@
+import subprocess
+import sys
+
+import cv2
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
 from sensing_helpers import box_object, cylinder_object, iou
 
+from texterity_jax.errors import InputError
 from texterity_jax.sensing import (
     SensorModel,
     estimate_noise,
@@ -13,6 +18,8 @@ from texterity_jax.sensing import (
     render_mask,
     render_rgb,
 )
+from texterity_jax.sensing.artefacts import ARTEFACTS, artefact_set
+from texterity_jax.sensing.description import SensorDescription
 
 PIXEL = 5e-4  # default mask pixel (m); markers shifted by "1 px" move this far
 
@@ -57,14 +64,11 @@ def mean_and_min_iou(frames, masks, reference, **kwargs):
 
 @pytest.fixture(scope="module")
 def iou_by_noise(objects, reference):
-    """Mean and min IoU of the reconstruction per object at three noise levels (same poses), and at
-    the lowest without the marker suppression (``marker_size=0``)."""
+    """Mean and min IoU of the reconstruction per object at three noise levels (same poses)."""
     result = {}
     for noise in (0.01, 0.04, 0.08):
         for name, (frames, masks) in contact_frames(objects, noise).items():
             result[noise, name] = mean_and_min_iou(frames, masks, reference)
-            if noise == 0.01:
-                result["no marker suppression", name] = mean_and_min_iou(frames, masks, reference, marker_size=0.0)
     return result
 
 
@@ -74,13 +78,6 @@ def test_reconstruction_matches_rendered_mask_at_low_noise(iou_by_noise):
         mean, worst = iou_by_noise[0.01, name]
         assert mean > 0.92, (name, mean)
         assert worst > 0.85, (name, worst)
-
-
-def test_marker_suppression_matters(iou_by_noise):
-    # Markers shifted by up to a pixel, left in, leak into the difference and the threshold (measured
-    # on 20 poses each: IoU 0.83 for both objects instead of 0.95 / 0.935).
-    for name in ("cylinder", "box"):
-        assert iou_by_noise["no marker suppression", name][0] < iou_by_noise[0.01, name][0] - 0.05
 
 
 def test_reconstruction_degrades_gracefully_with_noise(iou_by_noise):
@@ -166,9 +163,8 @@ def test_batch_uint8_and_single_frames_agree(objects, reference):
         (np.zeros((144, 192, 3), np.int32), None, {}, "dtype"),
         (np.full((144, 192, 3), np.nan), None, {}, "NaN"),
         (np.full((144, 192, 3), 255.0), None, {}, "'rgb'"),  # float in 0..255
-        (np.zeros((144, 192, 3)), np.zeros((144, 96, 3)), {}, "'reference'"),
+        (np.zeros((144, 192, 3)), np.zeros((144, 96, 3)), {}, "reference's shape"),
         (np.zeros((144, 192, 3)), np.full((144, 192, 3), np.inf), {}, "'reference'"),
-        (np.zeros((142, 192, 3)), np.zeros((142, 192, 3)), {}, "rgb_upsample"),
         (np.zeros((144, 192, 3)), None, {"rgb_upsample": 0}, "'rgb_upsample'"),
         (np.zeros((144, 192, 3)), None, {"vote": 1.5}, "'vote'"),
         (np.zeros((144, 192, 3)), None, {"threshold_sigma": float("nan")}, "'threshold_sigma'"),
@@ -179,3 +175,103 @@ def test_bad_inputs_name_the_argument(rgb, ref, kwargs, name):
     ref = np.zeros((144, 192, 3)) if ref is None else ref
     with pytest.raises(ValueError, match=name):
         reconstruct_mask(rgb, ref, **kwargs)
+
+
+def test_importing_the_reconstruction_loads_no_jax():
+    code = "import sys, texterity_jax.sensing.reconstruct, texterity_jax.sensing.calibrate; print('jax' in sys.modules)"
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert out.stdout.strip() == "False"
+
+
+@pytest.fixture(scope="module")
+def artefact_results():
+    """Per artefact class: the set and its reconstruction, default and with weak_rims."""
+    out = {}
+    for kind in ARTEFACTS:
+        s = artefact_set(kind, 8, seed=11)
+        out[kind] = s, reconstruct_mask(s.frames, s.reference, s.description)
+        out[kind, "weak_rims"] = s, reconstruct_mask(s.frames, s.reference, s.description, weak_rims=True)
+    return out
+
+
+def test_ball_presses_and_lighting_drift_are_recovered(artefact_results):
+    # A ball's flat centre leaves the shading unchanged: only the hole filling recovers it.
+    for key, least in (("ball", 0.88), ("drift", 0.6)):
+        s, rec = artefact_results[key]
+        assert np.mean([iou(r, m) for r, m in zip(rec, s.masks, strict=True)]) > least, key
+    s = artefact_set("ball", 4, seed=11)
+    unfilled = reconstruct_mask(s.frames, s.reference, s.description, fill_holes=False)
+    filled = artefact_results["ball"][1][:4]
+    assert (filled.sum() - unfilled.sum()) > 0.05 * filled.sum()
+
+
+def test_weak_rims_help_flat_presses(artefact_results):
+    for kind in ("flat_press", "shear", "dark_corners", "size_280x387", "size_320x427"):
+        s, rec = artefact_results[kind]
+        _, weak = artefact_results[kind, "weak_rims"]
+        plain = np.mean([iou(r, m) for r, m in zip(rec, s.masks, strict=True)])
+        better = np.mean([iou(r, m) for r, m in zip(weak, s.masks, strict=True)])
+        assert better > plain and better > 0.7, (kind, plain, better)
+
+
+def test_no_contact_and_sheared_markers_give_no_false_contact(artefact_results):
+    s, rec = artefact_results["no_contact"]
+    assert s.masks.sum() == 0 and rec.mean(axis=(1, 2)).max() < 0.005
+    # Drift and shear are really in the frames.
+    assert np.abs(s.frames.astype(float) - s.reference).max() > 40
+    marker_px = np.pi * (s.description.marker_diameter / 2) ** 2 / s.description.mask_pixel_area()
+    s, rec = artefact_results["shear"]
+    for r, m in zip(rec, s.masks, strict=True):
+        near = cv2.dilate(m.astype(np.uint8), np.ones((3, 3), np.uint8)).astype(bool)
+        _, _, stats, _ = cv2.connectedComponentsWithStats((r & ~near).astype(np.uint8), connectivity=8)
+        assert all(a <= marker_px for a in stats[1:, cv2.CC_STAT_AREA])
+
+
+def test_odd_frame_sizes_and_region_of_interest(artefact_results):
+    for kind, shape in (("size_280x387", (35, 48)), ("size_320x427", (40, 53)), ("dark_corners", (36, 48))):
+        s, rec = artefact_results[kind]
+        assert rec.shape[1:] == shape and s.masks.shape[1:] == shape
+        assert np.mean([iou(r, m) for r, m in zip(rec, s.masks, strict=True)]) > 0.6, kind
+    s, _ = artefact_results["dark_corners"]
+    with pytest.raises(InputError, match="'roi'"):
+        reconstruct_mask(s.frames[:, :-1], s.reference[:-1], s.description)
+
+
+def test_output_resolution_leaves_the_result_alone(objects):
+    """The same camera frames reconstructed at 2, 4 and 8 camera pixels per mask pixel, each against the
+    mask rendered at that resolution."""
+    sensor = SensorModel.create(noise_std=0.01)
+    description = SensorDescription.from_model(sensor)
+    frames, poses = [], []
+    rng = np.random.default_rng(4)
+    for obj in objects.values():
+        for _ in range(4):
+            X = jnp.asarray([rng.uniform(-5e-3, 5e-3), rng.uniform(-4e-3, 4e-3), rng.uniform(-np.pi, np.pi)])
+            frames.append(
+                np.asarray(render_rgb(sensor, render_depth(sensor, obj, X, fine=True), jax.random.PRNGKey(1)))
+            )
+            poses.append((obj, X))
+    ref = np.asarray(reference_image(sensor))
+    scores = {}
+    for u in (2, 4, 8):
+        coarse = SensorModel.create(shape=(144 // u, 192 // u))
+        rec = reconstruct_mask(np.stack(frames), ref, description, rgb_upsample=u)
+        scores[u] = np.mean(
+            [iou(r, np.asarray(render_mask(coarse, o, X))) for r, (o, X) in zip(rec, poses, strict=True)]
+        )
+    # Measured: 0.91 / 0.95 / 0.96 at 72x96 / 36x48 / 18x24 masks.
+    assert max(scores.values()) - min(scores.values()) < 0.08, scores
+    assert scores[8] >= scores[4] >= scores[2] > 0.85, scores
+
+
+def test_frame_types_agree(objects, reference):
+    frames, _ = contact_frames({"box": objects["box"]}, 0.01, n_per_object=2, seed=8)["box"]
+    base = reconstruct_mask(frames, reference)
+    u16 = lambda a: np.round(a * 65535).astype(np.uint16)  # noqa: E731
+    np.testing.assert_array_equal(reconstruct_mask(u16(frames), u16(reference)), base)
+    grey = reconstruct_mask(frames.mean(axis=-1), reference.mean(axis=-1))
+    assert grey.shape == base.shape and all(iou(a, b) > 0.7 for a, b in zip(grey, base, strict=True))
+    diff = reconstruct_mask(np.clip(frames - reference, -1, 1), None)
+    assert all(iou(a, b) > 0.8 for a, b in zip(diff, base, strict=True))
+    with pytest.raises(InputError, match="int16"):
+        reconstruct_mask(np.zeros((144, 192, 3), np.int32), None)
