@@ -335,7 +335,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--sensor", required=True, help="sensor description SENSOR.json (texterity calibrate-sensor)")
     p.add_argument("--object", required=True, help="built-in object name or mesh file")
     p.add_argument("--scale", type=float, default=None, help="mesh scale to metres (1e-3 for mm files)")
-    p.add_argument("--floor", nargs=2, type=float, default=(0.0, 0.0), metavar=("HEIGHT", "ANGLE"))
+    p.add_argument(
+        "--floor",
+        nargs=2,
+        type=float,
+        default=(0.0, float(np.pi / 2)),
+        metavar=("HEIGHT", "ANGLE"),
+        help="floor height (m) and normal angle (rad) in W (default 0 and pi/2: horizontal, at y = 0)",
+    )
     p.add_argument("--out", required=True, help="output log file (.npz)")
     p.set_defaults(func=_cmd_import)
 

@@ -113,7 +113,7 @@ def import_log(
     sensor: str | Path,
     object_ref: dict[str, Any],
     out: str | Path,
-    floor: tuple[float, float] = (0.0, 0.0),
+    floor: tuple[float, float] = (0.0, float(np.pi / 2)),
 ) -> Log:
     """Write the log of a recorded experiment to ``out`` (``.npz``) and return it.
 
@@ -124,7 +124,7 @@ def import_log(
         sensor: the sensor description (``SENSOR.json``).
         object_ref: the log's ``object`` entry: ``{"name": builtin}`` or ``{"mesh": path, "scale": s}``.
         out: the log file to write.
-        floor: the floor's ``(height, normal_angle)`` (m, rad) in W.
+        floor: the floor's ``(height, normal_angle)`` (m, rad) in W; default the horizontal floor at 0.
     """
     description = SensorDescription.load(sensor)
     frames = read_frames(frames_dir)

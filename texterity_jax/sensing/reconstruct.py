@@ -31,8 +31,9 @@ and the frame's size), so the camera and the mask resolution are free:
    trading edge sharpness for detection. Pixels outside the region of interest never count.
 5. **Clean up.** Opening (3x3) removes speckle, closing (3x3) fills pinholes, and every hole enclosed by
    contact is filled: the flat top of a press hardly changes the shading, so only its rim shows, but a
-   press has no holes. With ``weak_rims``, a rim whose shading fades in places is completed by hysteresis
-   and gaps of up to 2 mm are bridged before the fill. The gel deformation and the optics spread the
+   press has no holes. A rim whose shading fades in places still counts as enclosing: the enclosure is
+   sought with the weaker pixels (above half the threshold) that join the detection and across gaps of
+   up to 2 mm, but only the hole is added, so no outline grows. The gel deformation and the optics spread the
    visible change slightly beyond the contact, so the detection is eroded by ``edge_shrink`` mm.
 6. **Down to the mask grid.** A mask pixel is contact when at least ``vote`` of its area is (camera
    pixels averaged over it; any ratio of frame to mask size); regions smaller than ``min_area`` mm^2 are
@@ -70,7 +71,7 @@ _BRIDGE_MM = 2.0
 """Gaps in a contact's rim up to this wide (mm) still enclose its hole (which is then filled)."""
 
 _WEAK = 0.5
-"""Hysteresis: pixels above this fraction of the threshold that connect to contact are contact."""
+"""Pixels above this fraction of the threshold that join the detection may close a contact's rim."""
 
 _DRIFT_GATE = 0.25
 """Lighting drift is subtracted where its fit's median over the pad exceeds this fraction of the noise floor."""
@@ -173,18 +174,40 @@ def _holes(m: np.ndarray) -> np.ndarray:
     return (outside[1:-1, 1:-1] == 0).astype(np.uint8)
 
 
-def _bridged_holes(m: np.ndarray, bridge: np.ndarray) -> np.ndarray:
-    """``(H, W)`` uint8 0/1 mask with the holes filled that are enclosed once gaps narrower than the
-    ``bridge`` disc are closed (a rim whose shading fades in places), up to the closed rim."""
-    closed = cv2.morphologyEx(m, cv2.MORPH_CLOSE, bridge)
-    return m | (cv2.dilate(_holes(closed), bridge) & closed)
+def _fill_holes(m: np.ndarray, weak: np.ndarray, bridge: int) -> np.ndarray:
+    """The ``(H, W)`` uint8 0/1 detection ``m`` with the holes of its contacts filled.
+
+    A rim whose shading fades in places still encloses its hole: the enclosure is sought in the
+    detection joined by the ``weak`` pixels (bool, above a lower threshold) connected to it, with gaps of
+    up to ``bridge`` pixels closed (the outside, kept ``bridge / 2`` away from that rim, grown back by as
+    much). Added are the enclosed regions that reach deeper than ``bridge / 4`` from the rim (a press's
+    inside, not the corner of a bend), with the weak rim pixels next to them.
+    """
+    n, labels = cv2.connectedComponents((weak | (m > 0)).astype(np.uint8), connectivity=8)
+    joined = np.zeros(n, bool)
+    joined[labels[m > 0]] = True
+    joined[0] = False
+    rim = joined[labels].astype(np.uint8)
+    h, w = m.shape
+    disc = _disc(_odd(bridge))
+    far = np.zeros((h + 2, w + 2), np.uint8)
+    far[1:-1, 1:-1] = cv2.dilate(rim, disc)
+    cv2.floodFill(far, np.zeros((h + 4, w + 4), np.uint8), (0, 0), 2)
+    outside = cv2.dilate((far == 2).astype(np.uint8), disc)[1:-1, 1:-1]
+    inner = ((outside == 0) & (rim == 0)).astype(np.uint8)
+    n, labels = cv2.connectedComponents(inner, connectivity=4)
+    deep = np.zeros(n, bool)
+    deep[labels[cv2.distanceTransform(inner, cv2.DIST_L2, 3) > bridge / 4]] = True
+    deep[0] = False
+    holes = _holes(m) | deep[labels].astype(np.uint8)
+    return m | holes | (rim & cv2.dilate(holes, np.ones((3, 3), np.uint8)))
 
 
 def _drift(d: np.ndarray, ref: np.ndarray, floor: float, roi: np.ndarray | None, signed: bool) -> np.ndarray:
     """Smooth lighting drift in the ``(H, W, C)`` difference ``d``: per channel ``a ref + b + c x + d y``,
     fitted by least squares on the sampled pixels that stay below half the ``floor`` once the drift is out
-    (trimming rounds from the lower half of the change, which keep the contact and its halo out); ``ref``
-    is left out for difference images. Zero unless the fit's median reaches ``_DRIFT_GATE * floor``."""
+    (trimming rounds from the pixels below the floor, which keep the contact and its halo out); ``ref`` is
+    left out for difference images. Zero unless the fit's median reaches ``_DRIFT_GATE * floor``."""
     h, w, nc = d.shape
     k = _DRIFT_STRIDE
     y, x = np.mgrid[0:h, 0:w].astype(np.float32)
@@ -196,15 +219,15 @@ def _drift(d: np.ndarray, ref: np.ndarray, floor: float, roi: np.ndarray | None,
         sample &= roi
     ds = d[sample]
     s = np.sqrt(np.einsum("ic,ic->i", ds, ds))
-    keep = s <= np.median(s)
+    keep = s < floor
     designs = [np.stack([*(b[sample] for b in base), *([] if signed else [ref[sample][:, c]])], 1) for c in range(nc)]
     for _ in range(3):
+        if keep.sum() < 16:
+            return np.zeros_like(d)
         coef = [np.linalg.lstsq(a[keep], ds[keep, c], rcond=None)[0] for c, a in enumerate(designs)]
         fit = np.stack([a @ co for a, co in zip(designs, coef, strict=True)], 1)
         r = ds - fit
         keep = np.sqrt(np.einsum("ic,ic->i", r, r)) < 0.5 * floor
-        if keep.sum() < 16:
-            return np.zeros_like(d)
     if np.median(np.sqrt(np.einsum("ic,ic->i", fit, fit))) <= _DRIFT_GATE * floor:
         return np.zeros_like(d)
     return np.stack(
@@ -230,7 +253,6 @@ def reconstruct_mask(
     vote: float = 0.7,
     min_area: float = 0.5,
     fill_holes: bool = True,
-    weak_rims: bool = False,
 ) -> np.ndarray:
     """Contact mask from tactile frame(s) and the no-contact reference (see the module docstring).
 
@@ -254,9 +276,6 @@ def reconstruct_mask(
         vote: fraction of a mask pixel's area that must be contact.
         min_area: smallest connected contact region kept (mm^2).
         fill_holes: fill holes enclosed by contact (off for an object face with a real hole).
-        weak_rims: for flat-topped presses whose rim fades in places (real GelSight frames): hysteresis
-            (pixels above half the threshold that join contact count) and holes enclosed up to rim gaps of
-            2 mm filled. Off by default: on the simulated sensor it spreads masks over the gel's halo.
 
     Returns:
         bool masks ``(rows, cols)``, or ``(N, rows, cols)`` for batched input.
@@ -300,7 +319,7 @@ def reconstruct_mask(
     sigma0 = smooth / px
     closing = _disc(_odd(marker_size / px)) if marker_size > 0 else None
     shrink = round(edge_shrink / px)
-    bridge = _disc(_odd(_BRIDGE_MM / px))
+    bridge = round(_BRIDGE_MM / px)
     min_pixels = min_area / ((sensor.pad_width / cols) * (sensor.pad_height / rows))
 
     def prepare(img: np.ndarray) -> np.ndarray:
@@ -366,19 +385,10 @@ def reconstruct_mask(
         otsu, _ = cv2.threshold(s8 if roi is None else s8[roi][None], 0, 255, cv2.THRESH_BINARY + cv2.THRESH_OTSU)
         thr = max(otsu * top / 255.0, floor)
         m = (s > thr).astype(np.uint8)
-        if weak_rims:
-            # Hysteresis: the weaker parts of a contact's rim that join its stronger parts count too.
-            n_weak, weak = cv2.connectedComponents((s > max(floor, _WEAK * thr)).astype(np.uint8), connectivity=8)
-            strong = np.zeros(n_weak, bool)
-            strong[weak[m > 0]] = True
-            strong[0] = False
-            m = strong[weak].astype(np.uint8)
         m = cv2.morphologyEx(m, cv2.MORPH_OPEN, np.ones((3, 3), np.uint8))
         m = cv2.morphologyEx(m, cv2.MORPH_CLOSE, np.ones((3, 3), np.uint8))
         if fill_holes:
-            m = m | _holes(m)
-        if weak_rims:
-            m = _bridged_holes(m, bridge)
+            m = _fill_holes(m, s > max(floor, _WEAK * thr), bridge)
         if shrink > 0:
             m = cv2.erode(m, _disc(2 * shrink + 1))
         if exact:
