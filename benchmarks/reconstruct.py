@@ -2,7 +2,7 @@
 
     python benchmarks/reconstruct.py [--quick] [--out benchmarks/results/reconstruct.json]
 
-Per artefact class of ``texterity_jax.sensing.artefacts`` (default and ``weak_rims=True``): mean and min
+Per artefact class of ``texterity_jax.sensing.artefacts`` (default and ``fill_holes=False``): mean and min
 IoU against the true mask, the largest mask area on contact-free frames (share of the pad), the largest
 false blob (mask pixels outside the dilated truth); the simulated sensor's IoU (box and cylinder of the
 tests) at noise 0.01 / 0.04 / 0.08; frames per second at 320 x 427 (median of repeats after warm-up, on the
@@ -42,7 +42,7 @@ def artefact_rows(num: int) -> dict:
     rows = {}
     for kind in tqdm(ARTEFACTS, desc="artefact classes"):
         s = artefact_set(kind, num, seed=100)
-        for mode, kwargs in (("default", {}), ("weak_rims", {"weak_rims": True})):
+        for mode, kwargs in (("default", {}), ("no_fill", {"fill_holes": False})):
             rec = reconstruct_mask(s.frames, s.reference, s.description, **kwargs)
             scores = [iou(r, m) for r, m in zip(rec, s.masks, strict=True)]
             rows[f"{kind}/{mode}"] = {

@@ -185,33 +185,29 @@ def test_importing_the_reconstruction_loads_no_jax():
 
 @pytest.fixture(scope="module")
 def artefact_results():
-    """Per artefact class: the set and its reconstruction, default and with weak_rims."""
+    """Per artefact class: the set and its reconstruction."""
     out = {}
     for kind in ARTEFACTS:
         s = artefact_set(kind, 8, seed=11)
         out[kind] = s, reconstruct_mask(s.frames, s.reference, s.description)
-        out[kind, "weak_rims"] = s, reconstruct_mask(s.frames, s.reference, s.description, weak_rims=True)
     return out
 
 
-def test_ball_presses_and_lighting_drift_are_recovered(artefact_results):
-    # A ball's flat centre leaves the shading unchanged: only the hole filling recovers it.
-    for key, least in (("ball", 0.88), ("drift", 0.6)):
-        s, rec = artefact_results[key]
-        assert np.mean([iou(r, m) for r, m in zip(rec, s.masks, strict=True)]) > least, key
-    s = artefact_set("ball", 4, seed=11)
-    unfilled = reconstruct_mask(s.frames, s.reference, s.description, fill_holes=False)
-    filled = artefact_results["ball"][1][:4]
-    assert (filled.sum() - unfilled.sum()) > 0.05 * filled.sum()
-
-
-def test_weak_rims_help_flat_presses(artefact_results):
-    for kind in ("flat_press", "shear", "dark_corners", "size_280x387", "size_320x427"):
+def test_every_artefact_class_is_recovered(artefact_results):
+    # Measured on these 8 frames per class: mean IoU 0.93-0.94 (ball, drift, shear 0.92-0.93).
+    for kind in ARTEFACTS[:-1]:
         s, rec = artefact_results[kind]
-        _, weak = artefact_results[kind, "weak_rims"]
-        plain = np.mean([iou(r, m) for r, m in zip(rec, s.masks, strict=True)])
-        better = np.mean([iou(r, m) for r, m in zip(weak, s.masks, strict=True)])
-        assert better > plain and better > 0.7, (kind, plain, better)
+        scores = [iou(r, m) for r, m in zip(rec, s.masks, strict=True)]
+        assert np.mean(scores) > 0.9 and np.min(scores) > 0.8, (kind, np.mean(scores), np.min(scores))
+
+
+def test_hole_filling_recovers_flat_tops(artefact_results):
+    # A press's flat centre leaves the shading unchanged: only its rim shows without the filling.
+    for kind in ("ball", "flat_press"):
+        s, rec = artefact_results[kind]
+        unfilled = reconstruct_mask(s.frames[:4], s.reference, s.description, fill_holes=False)
+        assert rec[:4].sum() > 1.1 * unfilled.sum(), kind
+        assert np.mean([iou(r, m) for r, m in zip(unfilled, s.masks[:4], strict=True)]) < 0.85, kind
 
 
 def test_no_contact_and_sheared_markers_give_no_false_contact(artefact_results):
@@ -231,7 +227,6 @@ def test_odd_frame_sizes_and_region_of_interest(artefact_results):
     for kind, shape in (("size_280x387", (35, 48)), ("size_320x427", (40, 53)), ("dark_corners", (36, 48))):
         s, rec = artefact_results[kind]
         assert rec.shape[1:] == shape and s.masks.shape[1:] == shape
-        assert np.mean([iou(r, m) for r, m in zip(rec, s.masks, strict=True)]) > 0.6, kind
     s, _ = artefact_results["dark_corners"]
     with pytest.raises(InputError, match="'roi'"):
         reconstruct_mask(s.frames[:, :-1], s.reference[:-1], s.description)

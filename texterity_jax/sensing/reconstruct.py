@@ -206,8 +206,9 @@ def _fill_holes(m: np.ndarray, weak: np.ndarray, bridge: int) -> np.ndarray:
 def _drift(d: np.ndarray, ref: np.ndarray, floor: float, roi: np.ndarray | None, signed: bool) -> np.ndarray:
     """Smooth lighting drift in the ``(H, W, C)`` difference ``d``: per channel ``a ref + b + c x + d y``,
     fitted by least squares on the sampled pixels that stay below half the ``floor`` once the drift is out
-    (trimming rounds from the pixels below the floor, which keep the contact and its halo out); ``ref`` is
-    left out for difference images. Zero unless the fit's median reaches ``_DRIFT_GATE * floor``."""
+    (trimming rounds from the pixels below the floor, or the quarter of least change if more, which keep
+    the contact and its halo out); ``ref`` is left out for difference images. Zero unless the fit's median
+    reaches ``_DRIFT_GATE * floor`` and the fit explains at least half of the pixels."""
     h, w, nc = d.shape
     k = _DRIFT_STRIDE
     y, x = np.mgrid[0:h, 0:w].astype(np.float32)
@@ -219,7 +220,7 @@ def _drift(d: np.ndarray, ref: np.ndarray, floor: float, roi: np.ndarray | None,
         sample &= roi
     ds = d[sample]
     s = np.sqrt(np.einsum("ic,ic->i", ds, ds))
-    keep = s < floor
+    keep = s < max(floor, np.quantile(s, 0.25))
     designs = [np.stack([*(b[sample] for b in base), *([] if signed else [ref[sample][:, c]])], 1) for c in range(nc)]
     for _ in range(3):
         if keep.sum() < 16:
@@ -228,7 +229,8 @@ def _drift(d: np.ndarray, ref: np.ndarray, floor: float, roi: np.ndarray | None,
         fit = np.stack([a @ co for a, co in zip(designs, coef, strict=True)], 1)
         r = ds - fit
         keep = np.sqrt(np.einsum("ic,ic->i", r, r)) < 0.5 * floor
-    if np.median(np.sqrt(np.einsum("ic,ic->i", fit, fit))) <= _DRIFT_GATE * floor:
+    # A drift explains most of the pad once removed; a contact over most of it is no drift.
+    if keep.mean() < 0.5 or np.median(np.sqrt(np.einsum("ic,ic->i", fit, fit))) <= _DRIFT_GATE * floor:
         return np.zeros_like(d)
     return np.stack(
         [
