@@ -233,8 +233,8 @@ def test_odd_frame_sizes_and_region_of_interest(artefact_results):
 
 
 def test_output_resolution_leaves_the_result_alone(objects):
-    """The same camera frames reconstructed at 2, 4 and 8 camera pixels per mask pixel, each against the
-    mask rendered at that resolution."""
+    """The same camera frames reconstructed at 1, 2, 4 and 8 camera pixels per mask pixel, each against
+    the mask rendered at that resolution."""
     sensor = SensorModel.create(noise_std=0.01)
     description = SensorDescription.from_model(sensor)
     frames, poses = [], []
@@ -248,15 +248,14 @@ def test_output_resolution_leaves_the_result_alone(objects):
             poses.append((obj, X))
     ref = np.asarray(reference_image(sensor))
     scores = {}
-    for u in (2, 4, 8):
+    for u in (1, 2, 4, 8):
         coarse = SensorModel.create(shape=(144 // u, 192 // u))
         rec = reconstruct_mask(np.stack(frames), ref, description, rgb_upsample=u)
         scores[u] = np.mean(
             [iou(r, np.asarray(render_mask(coarse, o, X))) for r, (o, X) in zip(rec, poses, strict=True)]
         )
-    # Measured: 0.91 / 0.95 / 0.96 at 72x96 / 36x48 / 18x24 masks.
-    assert max(scores.values()) - min(scores.values()) < 0.08, scores
-    assert scores[8] >= scores[4] >= scores[2] > 0.85, scores
+    assert max(scores.values()) - min(scores.values()) < 0.02, scores
+    assert min(scores.values()) > 0.9, scores
 
 
 def test_frame_types_agree(objects, reference):

@@ -34,7 +34,10 @@ and the frame's size), so the camera and the mask resolution are free:
    press has no holes. A rim whose shading fades in places still counts as enclosing: the enclosure is
    sought with the weaker pixels (above half the threshold) that join the detection and across gaps of
    up to 2 mm, but only the hole is added, so no outline grows. The gel deformation and the optics spread the
-   visible change slightly beyond the contact, so the detection is eroded by ``edge_shrink`` mm.
+   visible change slightly beyond the contact, so the contact is shrunk by ``edge_shrink`` mm: a vote
+   above one half (step 6) shrinks it by about ``(vote - 1/2)`` of a mask pixel less the camera pixel
+   it resolves, and an erosion at the camera resolution makes up the rest, so that the outline does not
+   depend on the output resolution.
 6. **Down to the mask grid.** A mask pixel is contact when at least ``vote`` of its area is (camera
    pixels averaged over it; any ratio of frame to mask size); regions smaller than ``min_area`` mm^2 are
    dropped.
@@ -251,7 +254,7 @@ def reconstruct_mask(
     min_change: float | None = None,
     smooth: float = 0.125,
     marker_size: float | None = None,
-    edge_shrink: float = 0.125,
+    edge_shrink: float = 0.25,
     vote: float = 0.7,
     min_area: float = 0.5,
     fill_holes: bool = True,
@@ -274,7 +277,8 @@ def reconstruct_mask(
         smooth: Gaussian smoothing of both images (mm, standard deviation); more for noisy frames.
         marker_size: diameter of the grey closing that removes marker dots (mm, larger than a blurred
             dot); default 2.29 marker diameters; ``0`` turns marker removal off.
-        edge_shrink: erosion of the detection to undo the gel's and the optics' spread (mm).
+        edge_shrink: how far the contact is shrunk to undo the gel's and the optics' spread (mm), by the
+            vote and an erosion together.
         vote: fraction of a mask pixel's area that must be contact.
         min_area: smallest connected contact region kept (mm^2).
         fill_holes: fill holes enclosed by contact (off for an object face with a real hole).
@@ -320,7 +324,9 @@ def reconstruct_mask(
     px = sensor.camera_pixel((h, w))
     sigma0 = smooth / px
     closing = _disc(_odd(marker_size / px)) if marker_size > 0 else None
-    shrink = round(edge_shrink / px)
+    mask_px = 0.5 * (sensor.pad_width / cols + sensor.pad_height / rows)
+    by_vote = max(vote - 0.5, 0.0) * max(mask_px - px, 0.0)
+    shrink = round(max(edge_shrink - by_vote, 0.0) / px)
     bridge = round(_BRIDGE_MM / px)
     min_pixels = min_area / ((sensor.pad_width / cols) * (sensor.pad_height / rows))
 
