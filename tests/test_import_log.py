@@ -10,7 +10,7 @@ import pytest
 from sensing_helpers import box_object
 
 from texterity_jax import logs
-from texterity_jax.apps.import_log import export_log, import_log, read_poses
+from texterity_jax.apps.import_log import export_log, import_log, read_frames, read_poses
 from texterity_jax.errors import InputError
 from texterity_jax.sensing.sensor import SensorModel
 from texterity_jax.sim.kinematic import observe
@@ -70,30 +70,25 @@ def _cli(*args, cwd):
     )
 
 
-def test_calibrate_sensor_cli_measures_markers_and_floor(simulated_log, tmp_path):
-    files = export_log(simulated_log, tmp_path)
-    ref = str(files["reference"])
-    r = _cli(
-        "calibrate-sensor",
-        ref,
-        "--reference",
-        ref,
-        "--shape",
-        "36",
-        "48",
-        "--pad-mm",
-        "24",
-        "18",
-        "--out",
-        str(tmp_path / "s.json"),
-        cwd=tmp_path,
-    )
+def test_calibrate_sensor_cli_measures_markers_and_floor(tmp_path):
+    from texterity_jax.outputs import write_png
+    from texterity_jax.sensing.artefacts import artefact_set
+    from texterity_jax.sensing.description import SensorDescription
+    from texterity_jax.sensing.reconstruct import reconstruct_mask
+
+    drifted = artefact_set("no_contact", 4, seed=5)
+    write_png(tmp_path / "ref.png", drifted.reference)
+    names = [str(write_png(tmp_path / f"f{i}.png", f)) for i, f in enumerate(drifted.frames[:2])]
+    args = ["--reference", str(tmp_path / "ref.png"), "--shape", "36", "48", "--pad-mm", "24", "18"]
+    r = _cli("calibrate-sensor", *names, *args, "--out", str(tmp_path / "s.json"), cwd=tmp_path)
     assert r.returncode == 0, r.stderr
-    got = json.loads((tmp_path / "s.json").read_text())
-    # The default sensor: dots of 0.6 mm diameter at a 2.5 mm pitch.
-    assert got["marker_pitch_mm"] == pytest.approx(2.5, rel=0.03)
-    assert got["marker_diameter_mm"] == pytest.approx(0.6, rel=0.2)
-    assert 0.0 < got["min_change"] < 0.05
+    got = SensorDescription.load(tmp_path / "s.json")
+    # The sensor model's default dots: 0.6 mm diameter at a 2.5 mm pitch.
+    assert got.marker_pitch == pytest.approx(2.5, rel=0.03)
+    assert got.marker_diameter == pytest.approx(0.6, rel=0.2)
+    assert 0.0 < got.min_change < 0.1
+    # The frames it did not see give empty masks too.
+    assert not reconstruct_mask(drifted.frames[2:], drifted.reference, got).any()
 
 
 def test_import_cli_rejects_mismatched_poses(simulated_log, tmp_path):
@@ -161,3 +156,17 @@ def test_simulated_log_round_trip_gives_the_same_estimates(tmp_path):
     ea, eb = a["logs"][0], b["logs"][0]
     for key in ("single_shot", "discrete"):
         np.testing.assert_array_equal(np.asarray(ea[key]), np.asarray(eb[key]))
+
+
+def test_frames_from_a_video_file(tmp_path):
+    import cv2
+
+    writer = cv2.VideoWriter(str(tmp_path / "v.avi"), cv2.VideoWriter_fourcc(*"MJPG"), 10, (64, 48))
+    for i in range(5):
+        writer.write(np.full((48, 64, 3), 40 * i, np.uint8))
+    writer.release()
+    frames = read_frames(tmp_path / "v.avi")
+    assert frames.shape == (5, 48, 64, 3) and frames.dtype == np.uint8
+    np.testing.assert_allclose(frames[:, 10, 10, 0], 40 * np.arange(5), atol=4)  # MJPG is lossy
+    with pytest.raises(InputError, match="does not exist"):
+        read_frames(tmp_path / "missing")
