@@ -5,8 +5,8 @@
 Per artefact class of ``texterity_jax.sensing.artefacts`` (default and ``fill_holes=False``): mean and min
 IoU against the true mask, the largest mask area on contact-free frames (share of the pad), the largest
 false blob (mask pixels outside the dilated truth); the simulated sensor's IoU (box and cylinder of the
-tests) at noise 0.01 / 0.04 / 0.08; frames per second at 320 x 427 (median of repeats after warm-up, on the
-host CPU: the reconstruction is NumPy + OpenCV).
+tests) at noise 0.01 / 0.04 / 0.08; frames per second at 320 x 427, one frame per call and in batches of
+16 (median of repeats after warm-up, on the host CPU: the reconstruction is NumPy + OpenCV).
 """
 
 from __future__ import annotations
@@ -85,9 +85,21 @@ def simulated_rows(num: int) -> dict:
 
 
 def speed(repeats: int) -> dict:
-    s = artefact_set("size_320x427", 1, seed=0)
-    times = sample_times(lambda: reconstruct_mask(s.frames[0], s.reference, s.description), repeats=repeats)
-    return {"frame_shape": [320, 427], "median_s": float(np.median(times)), "fps": float(1.0 / np.median(times))}
+    """Frames/s at 320 x 427: one frame per call (each call calibrates its noise model first) and a batch
+    of 16 frames per call (one calibration for all)."""
+    s = artefact_set("size_320x427", 16, seed=0)
+    one = np.median(sample_times(lambda: reconstruct_mask(s.frames[0], s.reference, s.description), repeats=repeats))
+    batch = np.median(
+        sample_times(lambda: reconstruct_mask(s.frames, s.reference, s.description), repeats=max(repeats // 4, 2))
+    )
+    return {
+        "frame_shape": [320, 427],
+        "single_frame_s": float(one),
+        "single_frame_fps": float(1.0 / one),
+        "batch": 16,
+        "batch_s": float(batch),
+        "batch_fps": float(16 / batch),
+    }
 
 
 def main() -> None:
@@ -111,7 +123,10 @@ def main() -> None:
         )
     for k, v in result["simulated_iou"].items():
         print(f"simulated {k:18s} {v:9.3f}")
-    print(f"320 x 427: {result['speed_320x427']['fps']:.1f} frames/s -> {args.out}")
+    sp = result["speed_320x427"]
+    print(
+        f"320 x 427: {sp['single_frame_fps']:.1f} frames/s one per call, {sp['batch_fps']:.1f} in batches -> {args.out}"
+    )
 
 
 if __name__ == "__main__":

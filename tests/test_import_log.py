@@ -170,3 +170,24 @@ def test_frames_from_a_video_file(tmp_path):
     np.testing.assert_allclose(frames[:, 10, 10, 0], 40 * np.arange(5), atol=4)  # MJPG is lossy
     with pytest.raises(InputError, match="does not exist"):
         read_frames(tmp_path / "missing")
+
+
+def test_sensor_description_json_round_trip_and_errors(tmp_path):
+    from texterity_jax.sensing.description import SensorDescription
+
+    roi = np.zeros((40, 60), bool)
+    roi[5:35, 10:50] = True
+    d = SensorDescription(shape=(10, 15), pad_width=15.0, pad_height=10.0, min_change=0.02, roi=roi, model={"a": 1})
+    back = SensorDescription.load(d.save(tmp_path / "s.json"))
+    np.testing.assert_array_equal(back.roi, roi)
+    assert (back.shape, back.pad_width, back.min_change, back.model) == ((10, 15), 15.0, 0.02, {"a": 1})
+    raw = json.loads((tmp_path / "s.json").read_text())
+    for change, match in (
+        ({"marker_diameter_mm": 3.0}, "'marker_diameter'"),
+        ({"shape": [0, 4]}, "'shape'"),
+        ({"pad_width_mm": -1}, "'pad_width'"),
+        ({"colour": 1}, "unknown field"),
+    ):
+        (tmp_path / "bad.json").write_text(json.dumps({**raw, **change}))
+        with pytest.raises(InputError, match=match):
+            SensorDescription.load(tmp_path / "bad.json")

@@ -254,7 +254,7 @@ def reconstruct_mask(
     min_change: float | None = None,
     smooth: float = 0.125,
     marker_size: float | None = None,
-    edge_shrink: float = 0.25,
+    edge_shrink: float = 0.24,
     vote: float = 0.7,
     min_area: float = 0.5,
     fill_holes: bool = True,
