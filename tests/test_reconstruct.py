@@ -223,6 +223,15 @@ def test_no_contact_and_sheared_markers_give_no_false_contact(artefact_results):
         assert all(a <= marker_px for a in stats[1:, cv2.CC_STAT_AREA])
 
 
+def test_marker_removal_matters_for_sheared_markers(artefact_results):
+    # Markers displaced by shear, left in, read as contact all over the pad.
+    s, _ = artefact_results["no_contact"]
+    assert reconstruct_mask(s.frames[:2], s.reference, s.description, marker_size=0.0).mean() > 0.1
+    s, rec = artefact_results["shear"]
+    kept = reconstruct_mask(s.frames[:2], s.reference, s.description, marker_size=0.0)
+    assert np.mean([iou(r, m) for r, m in zip(kept, s.masks[:2], strict=True)]) < 0.5
+
+
 def test_odd_frame_sizes_and_region_of_interest(artefact_results):
     for kind, shape in (("size_280x387", (35, 48)), ("size_320x427", (40, 53)), ("dark_corners", (36, 48))):
         s, rec = artefact_results[kind]
