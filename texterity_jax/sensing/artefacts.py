@@ -28,6 +28,7 @@ from typing import NamedTuple
 import jax.numpy as jnp
 import numpy as np
 
+from texterity_jax.errors import InputError
 from texterity_jax.sensing.description import SensorDescription
 from texterity_jax.sensing.sensor import SensorModel, render_rgb
 
@@ -131,7 +132,7 @@ def artefact_set(kind: str, num: int, seed: int = 0, noise: float = 0.01) -> Art
     """``num`` frames of the artefact class ``kind`` (one of :data:`ARTEFACTS`) with pixel noise std
     ``noise`` (intensity), reproducible from ``seed``."""
     if kind not in ARTEFACTS:
-        raise ValueError(f"argument 'kind' must be one of {ARTEFACTS}, got {kind!r}")
+        raise InputError(f"argument 'kind' must be one of {ARTEFACTS}, got {kind!r}")
     rng = np.random.default_rng(seed)
     if kind in _ODD_SIZES:
         (h, w), mask_shape = _ODD_SIZES[kind]
@@ -164,11 +165,8 @@ def artefact_set(kind: str, num: int, seed: int = 0, noise: float = 0.01) -> Art
         if kind == "no_contact":
             depth_fn = lambda x, y: np.zeros_like(x)  # noqa: E731
         else:
-            depth_fn = _press(
-                rng,
-                "ball" if kind == "ball" else "flat" if kind == "flat_press" else rng.choice(["ball", "flat"]),
-                reach,
-            )
+            shape = {"ball": "ball", "flat_press": "flat"}.get(kind) or rng.choice(["ball", "flat"])
+            depth_fn = _press(rng, shape, reach)
         if kind in ("drift", "no_contact"):
             shown = _drifted(sensor, rng)
         if kind in ("shear", "no_contact"):
