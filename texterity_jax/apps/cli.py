@@ -7,6 +7,8 @@ texterity validate --object NAME|MESH --episodes N --out DIR [--steps T] [--clos
 texterity estimate LOG... [--stage discrete|continuous] [--backend native|pgmax] --out FILE.json [--devices N]
 texterity fit-friction LOG... --out FILE.json [--prior-ratio R --prior-mu MU] [--noise SIGMA]
 texterity control --object NAME|MESH --goal CATEGORY|INDEX --out DIR [--steps T] [--spread F] [--seed S]
+texterity import FRAMES_DIR --poses POSES.csv --reference REF.png --sensor SENSOR.json --object NAME|MESH --out LOG.npz
+texterity calibrate-sensor FRAME... --reference REF.png --shape ROWS COLS --pad-mm W H [--roi ROI.png] --out SENSOR.json
 
 Every command also takes ``--cache-dir DIR`` / ``--no-cache`` (``texterity_jax.cache``: JAX's compilation cache
 and the prepared per-object models, on by default in the user's cache folder) and, where it takes
@@ -254,6 +256,36 @@ def _cmd_demo(args) -> int:
     return 0
 
 
+def _cmd_import(args) -> int:
+    from texterity_jax.apps.import_log import import_log
+
+    _object(args)
+    log = import_log(args.frames, args.poses, args.reference, args.sensor, _object_ref(args), args.out, args.floor)
+    print(f"wrote {args.out}: {log.num_steps} steps, contact in {int(log.masks.any(axis=(1, 2)).sum())} frames")
+    return 0
+
+
+def _cmd_calibrate_sensor(args) -> int:
+    from texterity_jax.apps.import_log import read_frames
+    from texterity_jax.sensing.calibrate import calibrate_sensor
+
+    roi = None
+    if args.roi is not None:
+        roi = read_frames(args.roi)[0]
+        roi = (roi if roi.ndim == 2 else roi.mean(axis=-1)) > 127
+    if min(args.shape) < 1 or min(args.pad_mm) <= 0:
+        raise ArgumentError(f"--shape must be >= 1 and --pad-mm > 0, got {args.shape}, {args.pad_mm}")
+    frames = np.concatenate([read_frames(f) for f in args.frames])
+    reference = read_frames(args.reference)[0]
+    description = calibrate_sensor(reference, frames, tuple(args.shape), tuple(args.pad_mm), roi)
+    description.save(args.out)
+    print(
+        f"markers {description.marker_diameter:.3f} mm at {description.marker_pitch:.3f} mm pitch, noise floor"
+        f" {description.min_change:.4f} -> {args.out}"
+    )
+    return 0
+
+
 DEVICES_HELP = "split the batch over the first N local devices (default: all of them)"
 FRICTION_HELP = "the estimator's friction prior from a texterity fit-friction JSON (default: the library's prior)"
 
@@ -371,6 +403,32 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--friction", default=None, metavar="FILE.json", help=FRICTION_HELP)
     add_out(p, "folder", "output folder")
     p.set_defaults(func=_cmd_control)
+
+    p = sub.add_parser("import", help="a recorded experiment (frames, poses CSV, reference, sensor) -> a log")
+    p.add_argument("frames", metavar="FRAMES_DIR", help="folder of PNG / JPG frames (name order) or a video file")
+    p.add_argument("--poses", required=True, help="CSV with header t_s|t_ms, x_m|x_mm, y_m|y_mm, theta_rad|theta_deg")
+    p.add_argument("--reference", required=True, help="the no-contact reference frame (image)")
+    p.add_argument("--sensor", required=True, help="sensor description SENSOR.json (texterity calibrate-sensor)")
+    add_object(p)
+    p.add_argument(
+        "--floor",
+        nargs=2,
+        type=float,
+        default=(0.0, float(np.pi / 2)),
+        metavar=("HEIGHT", "ANGLE"),
+        help="floor height (m) and normal angle (rad) in W (default 0 and pi/2: horizontal, at y = 0)",
+    )
+    add_out(p, "file", "output log file (.npz)")
+    p.set_defaults(func=_cmd_import)
+
+    p = sub.add_parser("calibrate-sensor", help="marker size and pitch, noise floor -> SENSOR.json")
+    p.add_argument("frames", nargs="+", metavar="FRAME", help="contact-free frames: image files, folders or videos")
+    p.add_argument("--reference", required=True, help="the no-contact reference frame (image)")
+    p.add_argument("--shape", nargs=2, type=int, required=True, metavar=("ROWS", "COLS"), help="contact mask size")
+    p.add_argument("--pad-mm", nargs=2, type=float, required=True, metavar=("W", "H"), help="area the frames cover")
+    p.add_argument("--roi", default=None, help="optional image of the pixels that see gel (white)")
+    add_out(p, "file", "output SENSOR.json")
+    p.set_defaults(func=_cmd_calibrate_sensor)
 
     for p in {id(p): p for p in sub.choices.values()}.values():  # once per parser, aliases included
         _add_cache_flags(p)
