@@ -328,6 +328,16 @@ def friction_rows(res: Results) -> list[tuple[str, Callable[[dict], str | None],
     if fr.get("fit"):
         f0 = fr["fit"][0]
         rows.append((f"friction fit, {f0['logs']} logs x {f0['steps_per_log']} steps, per object", fit, "friction"))
+    ident = res.get("friction_identification") or res.get("friction_identification", gpu=True)
+    if ident is not None:
+        sp = ident["fit_speed"]
+
+        def per_log(d):
+            s = d["fit_speed"]
+            return f"{fmt_time(s['run_s'])} (compilation {fmt_time(s['compile_s'])} apart)"
+
+        label = f"friction fit per log, {fmt_int(sp['logs'])} logs x {sp['steps']} steps in one vmapped solve"
+        rows.append((label, per_log, "friction_identification"))
     return rows
 
 
