@@ -104,14 +104,6 @@ class Log:
                 f"{where}: field 'object' must be {{'name': builtin}} or {{'mesh': path, 'scale': s}}, "
                 f"got {self.object!r}"
             )
-        if "name" in self.object:
-            from texterity_jax.objects import BUILTIN_OBJECTS
-
-            if str(self.object["name"]).lower() not in BUILTIN_OBJECTS:
-                raise LogError(
-                    f"{where}: field 'object.name' {self.object['name']!r} is not a built-in object "
-                    f"({', '.join(BUILTIN_OBJECTS)})"
-                )
         for key in ("height", "normal_angle"):
             value = self.floor.get(key) if isinstance(self.floor, dict) else None
             if not isinstance(value, int | float) or not np.isfinite(value):
@@ -133,11 +125,19 @@ class Log:
         return ref | ({"allow_open": True} if self.object.get("allow_open") else {})
 
     def object_model(self, log_dir: str | Path | None = None):
-        """The ``ObjectModel`` this log refers to (mesh paths resolved relative to ``log_dir``)."""
+        """The ``ObjectModel`` this log refers to (mesh paths resolved relative to ``log_dir``); ``LogError`` for a
+        name that is not a built-in object."""
         from texterity_jax.objects import ObjectModel
 
         ref = self.object_ref(log_dir)
         if "name" in ref:
+            from texterity_jax.objects import BUILTIN_OBJECTS
+
+            if ref["name"] not in BUILTIN_OBJECTS:
+                raise LogError(
+                    f"log field 'object.name' {ref['name']!r} is not a built-in object ({', '.join(BUILTIN_OBJECTS)}); "
+                    "a log of another object names its mesh: {'mesh': path, 'scale': s}"
+                )
             return ObjectModel.builtin(ref["name"])
         return ObjectModel.from_mesh(ref["mesh"], scale=ref["scale"], allow_open=ref.get("allow_open", False))
 

@@ -12,7 +12,7 @@ from tqdm import tqdm
 from texterity_jax.apps.pipeline import estimate_continuous, estimate_discrete, log_masks
 from texterity_jax.errors import InputError
 from texterity_jax.geometry import relative
-from texterity_jax.logs import load
+from texterity_jax.logs import LogError, load
 from texterity_jax.metrics import error_summary
 from texterity_jax.outputs import write_json
 from texterity_jax.perception.prepare import prepare
@@ -22,6 +22,14 @@ __all__ = ["STAGES", "estimate_files"]
 
 def _group_key(path: Path, log) -> str:
     return json.dumps([log.object_ref(path.parent), log.sensor, log.floor], sort_keys=True)
+
+
+def _models(path: Path, log):
+    """The log's object, sensor and floor models; ``LogError`` naming the file for one that cannot be built."""
+    try:
+        return log.object_model(path.parent), log.sensor_model(), log.floor_model()
+    except InputError as exc:
+        raise LogError(f"log file {str(path)!r}: {exc}") from exc
 
 
 STAGES = ("discrete", "continuous")
@@ -51,9 +59,7 @@ def estimate_files(paths, *, stage: str = "discrete", backend: str = "native", o
     groups: dict[str, list] = {}
     for path, log in logs:
         groups.setdefault(_group_key(path, log), []).append((path, log))
-    models = [
-        (log.object_model(path.parent), log.sensor_model(), log.floor_model()) for (path, log), *_ in groups.values()
-    ]
+    models = [_models(path, log) for (path, log), *_ in groups.values()]
     masks = {path: log_masks(log) for path, log in logs}
     for path, log in logs:
         if not masks[path].any(axis=(1, 2)).all():
