@@ -43,18 +43,6 @@ class Excitation(NamedTuple):
     """``(D,)`` the same for the start motion (a press): what the design gained."""
 
 
-def _theta(params: FrictionParams) -> jax.Array:
-    theta = jnp.log(jnp.stack([jnp.asarray(params.ratio), jnp.asarray(params.mu)]))
-    if params.exponent is not None:
-        theta = jnp.concatenate([theta, jnp.log(jnp.asarray(params.exponent) - 1.0)[None]])
-    return theta
-
-
-def _params(theta: jax.Array) -> FrictionParams:
-    exponent = None if theta.shape[0] == 2 else 1.0 + jnp.exp(theta[2])
-    return FrictionParams(ratio=jnp.exp(theta[0]), mu=jnp.exp(theta[1]), exponent=exponent)
-
-
 def fisher_information(gripper, o0, c0, theta, hull, floor: Floor, noise, length_scale) -> jax.Array:
     """``(D, D)`` Fisher information of ``theta`` (log parameters) in the rolled-out relative poses.
 
@@ -68,7 +56,7 @@ def fisher_information(gripper, o0, c0, theta, hull, floor: Floor, noise, length
     """
 
     def poses(th):
-        out = rollout(gripper, o0, c0, _params(th), hull, floor)
+        out = rollout(gripper, o0, c0, FrictionParams.from_log(th), hull, floor)
         rel = jax.vmap(relative)(gripper[1:], out.object[1:])
         return (rel * jnp.stack([1.0 / length_scale, 1.0 / length_scale, 1.0])).reshape(-1)
 
@@ -105,7 +93,7 @@ def _design(g0, o0, c0, draws, prior_info, hull, floor, bounds, noise, length_sc
 
         def one(theta):
             info = fisher_information(traj, o0, c0, theta, hull, floor, noise, length_scale) + prior_info
-            out = rollout(traj, o0, c0, _params(theta), hull, floor)
+            out = rollout(traj, o0, c0, FrictionParams.from_log(theta), hull, floor)
             slip = jax.vmap(relative)(traj, out.object) - X0
             over = jnp.maximum(jnp.abs(slip[:, :2]).max() - max_slip, 0.0) / max_slip
             opened = jnp.mean(out.mode[1:] == Mode.SEPARATE)
@@ -191,7 +179,7 @@ def excite(
         raise InputError("excite: max_step, max_slip, noise and prior_log_std must be positive, spread >= 0")
     floor = Floor() if floor is None else floor
     hull = jnp.asarray(hull, jnp.float32)
-    theta = _theta(prior).astype(jnp.float32)
+    theta = prior.to_log().astype(jnp.float32)
     if not bool(jnp.all(jnp.isfinite(theta))):
         raise InputError(f"excite: prior must have positive finite ratio and mu and an exponent above 1, got {prior}")
     offsets = spread * jnp.eye(theta.shape[0])

@@ -192,19 +192,12 @@ def _on_face(obj: jax.Array, hull: jax.Array, floor: Floor, face_tol, face_len) 
     return jnp.any(far & near, axis=-1)
 
 
-def _params(theta: jax.Array) -> FrictionParams:
-    """``(2,)`` ``[log ratio, log mu]`` (the ellipsoid) or ``(3,)`` with ``log(p - 1)`` (the p-norm surface)."""
-    if theta.shape[-1] == 2:
-        return FrictionParams.from_log(theta)
-    return FrictionParams(ratio=jnp.exp(theta[0]), mu=jnp.exp(theta[1]), exponent=1.0 + jnp.exp(theta[2]))
-
-
 def _prediction(theta, g_prev, o_prev, c_prev, g_next, o_next, hull, floor) -> jax.Array:
     """One-step-prediction residual ``(3,)``: ``log(o_pred^-1 o_next)`` (jaxlie order ``[vx, vy, omega]``),
     ``o_pred = step(g_prev, o_prev, c_prev, g_next, V(theta)).o_next`` from the contact lifted onto the floor
     (:func:`lift_onto_floor`); ``floor`` is ``[height, normal_angle]``."""
     floor = Floor(height=floor[0], normal_angle=floor[1])
-    pred = step(g_prev, o_prev, lift_onto_floor(c_prev, floor), g_next, _params(theta), hull, floor)
+    pred = step(g_prev, o_prev, lift_onto_floor(c_prev, floor), g_next, FrictionParams.from_log(theta), hull, floor)
     return between(pred.o_next, o_next)
 
 
@@ -303,7 +296,7 @@ def _fit(theta_prior, data, counted, noise, prior_log_std, length_scale, xtol, r
 
     rise = jax.vmap(cost)(theta + _probe_offsets(hess)) - status.final_cost
     std_log = _one_sided_std(hess, rise)
-    params = _params(theta)
+    params = FrictionParams.from_log(theta)
     value = jnp.exp(theta)
     std = FrictionParams(ratio=value[0] * std_log[0], mu=value[1] * std_log[1])
     if params.exponent is not None:  # p - 1 = exp(theta_2)
@@ -420,8 +413,6 @@ def fit_friction(
         )
     dtype = data.object.dtype
     theta_prior = prior.to_log()
-    if prior.exponent is not None:
-        theta_prior = jnp.concatenate([theta_prior, jnp.log(jnp.asarray(prior.exponent) - 1.0)[None]])
     settings = (
         jnp.asarray(noise, dtype),
         jnp.asarray(prior_log_std, dtype),
@@ -435,8 +426,6 @@ def fit_friction(
         return _fit(theta_prior, data, counted, *settings)
     if pooled_log_std is not None:
         pooled = _fit(theta_prior, data, counted, *settings)
-        theta_prior = jnp.log(jnp.stack(jax.tree.leaves(pooled.params)))
-        if prior.exponent is not None:
-            theta_prior = theta_prior.at[2].set(jnp.log(pooled.params.exponent - 1.0))
+        theta_prior = pooled.params.to_log()
         settings = (settings[0], jnp.asarray(pooled_log_std, dtype), *settings[2:])
     return _fit_per_log(theta_prior, data, counted, *settings)

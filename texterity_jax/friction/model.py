@@ -156,12 +156,17 @@ class FrictionParams:
 
     @staticmethod
     def from_log(log_params: jax.Array) -> FrictionParams:
-        """``(2,)`` ``[log ratio, log mu]`` -> parameters (the fit's positive parametrisation)."""
-        return FrictionParams(ratio=jnp.exp(log_params[0]), mu=jnp.exp(log_params[1]))
+        """``(2,)`` ``[log ratio, log mu]`` (the ellipsoid), or ``(3,)`` with ``log(p - 1)`` (the p-norm
+        surface) -> parameters: the fit's unconstrained parametrisation."""
+        exponent = None if log_params.shape[-1] == 2 else 1.0 + jnp.exp(log_params[2])
+        return FrictionParams(ratio=jnp.exp(log_params[0]), mu=jnp.exp(log_params[1]), exponent=exponent)
 
     def to_log(self) -> jax.Array:
-        """``(2,)`` ``[log ratio, log mu]``."""
-        return jnp.log(jnp.stack([jnp.asarray(self.ratio), jnp.asarray(self.mu)]))
+        """``(2,)`` ``[log ratio, log mu]``, with ``log(p - 1)`` appended for a p-norm surface: ``(3,)``."""
+        log = jnp.log(jnp.stack([jnp.asarray(self.ratio), jnp.asarray(self.mu)]))
+        if self.exponent is None:
+            return log
+        return jnp.concatenate([log, jnp.log(jnp.asarray(self.exponent) - 1.0)[None]])
 
 
 PRIOR = FrictionParams(ratio=100.0, mu=0.5)
