@@ -53,6 +53,7 @@ import jax_dataclasses as jdc
 import numpy as np
 from jax.scipy.linalg import cho_factor, cho_solve
 
+from texterity_jax.errors import InputError
 from texterity_jax.geometry import between, retract, transform_points
 
 __all__ = [
@@ -348,6 +349,11 @@ class LMConfig:
         lambda_min: floor of the damping.
         lambda_max: failure when the damping grows past this (no step lowers the cost).
         min_diagonal: floor of the Marquardt scaling ``diag(H)`` (keeps unconstrained directions damped).
+        backward: static, how :func:`solve` is differentiated (the forward result is the same either way):
+            ``"implicit"``, by the implicit function theorem at the returned values (see :func:`solve`), or
+            ``"unrolled"``, by reverse mode through ``unrolled_iterations`` iterations of the same loop.
+        unrolled_iterations: static trip count of the unrolled loop (iterations past a stop leave the state
+            unchanged, so at least ``max_iterations`` gives the results of the implicit mode's loop).
     """
 
     max_iterations: int | jax.Array = 50
@@ -360,6 +366,8 @@ class LMConfig:
     lambda_min: float | jax.Array = 1e-12
     lambda_max: float | jax.Array = 1e10
     min_diagonal: float | jax.Array = 1e-6
+    backward: jdc.Static[str] = "implicit"
+    unrolled_iterations: jdc.Static[int] = 50
 
 
 @jdc.pytree_dataclass
@@ -409,6 +417,44 @@ def _robust(loss: str | None, k: jax.Array, s: jax.Array) -> tuple[jax.Array, ja
     return 0.5 * k2 * jnp.log1p(s / k2), 1.0 / (1.0 + s / k2)
 
 
+def _whiten(fg: FactorGroup, r: jax.Array) -> tuple[jax.Array, jax.Array, jax.Array, jax.Array]:
+    """``(on, rw, cost_m, w)`` of a group's ``(M, r)`` residuals: the on mask ``(M, r)`` or ``(M, 1)``, the
+    whitened residuals, the ``(M,)`` cost per instance and the IRLS weights times ``active``."""
+    rows = fg.active if fg.active.ndim == 2 else fg.active[:, None]  # (M, r) or (M, 1)
+    on = rows != 0
+    rw = jnp.where(on, r / fg.sigma, 0.0)
+    if fg.active.ndim == 2:  # least squares, each row weighted
+        cost_m = 0.5 * jnp.sum(rows * rw * rw, axis=-1)
+        w = rows
+    else:
+        rho, w = _robust(fg.loss, fg.loss_scale, jnp.sum(rw * rw, axis=-1))
+        cost_m = jnp.where(on[:, 0], fg.active * rho, 0.0)
+        w = jnp.where(on, (fg.active * w)[:, None], 0.0)
+    return on, rw, cost_m, w
+
+
+def _moved(values: Values, delta: jax.Array) -> Values:
+    """``values`` moved by the ``(D,)`` tangent ``delta`` with :func:`_retract_first_order` (the solver's
+    Jacobians' retraction: the same first derivative as :meth:`Values.retract`)."""
+    arrays = {}
+    for name, (offset, _) in values.layout().items():
+        x = values[name]
+        arrays[name] = _retract_first_order(values.kind(name), x, delta[offset : offset + x.size].reshape(x.shape))
+    return Values(arrays=arrays, kinds=values.kinds)
+
+
+def _cost_at(problem: Problem, values: Values, delta: jax.Array) -> jax.Array:
+    """``()`` the problem's cost at ``values`` moved by the tangent ``delta`` (:func:`_moved`): the function
+    whose tangent gradient and Hessian the implicit backward pass of :func:`solve` takes."""
+    moved = _moved(values, delta)
+    total = jnp.zeros((), delta.dtype)
+    for fg in problem.factors:
+        xs = tuple(moved[name][idx] for name, idx in zip(fg.variables, fg.indices, strict=True))
+        r = jax.vmap(lambda x_args, data, fg=fg: fg.residual(*x_args, *data))(xs, fg.data)
+        total = total + jnp.sum(_whiten(fg, r)[2])
+    return total
+
+
 def _group_terms(fg: FactorGroup, values: Values) -> tuple[jax.Array, ...]:
     """Linearise one factor group at ``values``.
 
@@ -436,30 +482,57 @@ def _group_terms(fg: FactorGroup, values: Values) -> tuple[jax.Array, ...]:
         return r, jac
 
     r, jac = jax.vmap(one)(xs, fg.data)
-    rows = fg.active if fg.active.ndim == 2 else fg.active[:, None]  # (M, r) or (M, 1)
-    on = rows != 0
-    rw = jnp.where(on, r / fg.sigma, 0.0)
+    on, rw, cost_m, w = _whiten(fg, r)
     jw = jnp.where(on[..., None], jac / fg.sigma[..., None], 0.0)
-    if fg.active.ndim == 2:  # least squares, each row weighted
-        cost_m = 0.5 * jnp.sum(rows * rw * rw, axis=-1)
-        w = rows
-    else:
-        rho, w = _robust(fg.loss, fg.loss_scale, jnp.sum(rw * rw, axis=-1))
-        cost_m = jnp.where(on[:, 0], fg.active * rho, 0.0)
-        w = jnp.where(on, (fg.active * w)[:, None], 0.0)
     jw_weighted = jw * w[..., None]
     # Products and sums rather than batched ``dot`` ops: with a few residuals per instance they are tiny, and
     # XLA fuses these with the weighting (on a CPU each unfused kernel costs microseconds of overhead).
     blocks = jnp.sum(jw_weighted[:, :, :, None] * jw[:, :, None, :], axis=1)
     grads = jnp.sum(jw_weighted * rw[:, :, None], axis=1)
-    cols = jnp.concatenate(
+    return jnp.sum(cost_m), cost_m, _columns(fg, layout), blocks, grads
+
+
+def _columns(fg: FactorGroup, layout: dict[str, tuple[int, int]]) -> jax.Array:
+    """``(M, Dk)`` tangent indices of each instance's variables (:meth:`Values.layout`'s ``layout``)."""
+    return jnp.concatenate(
         [
-            layout[name][0] + idx[:, None] * d + jnp.arange(d)
-            for name, idx, d in zip(fg.variables, fg.indices, dims, strict=True)
+            layout[name][0] + idx[:, None] * layout[name][1] + jnp.arange(layout[name][1])
+            for name, idx in zip(fg.variables, fg.indices, strict=True)
         ],
         axis=1,
     )
-    return jnp.sum(cost_m), cost_m, cols, blocks, grads
+
+
+def _hessian(problem: Problem, values: Values) -> jax.Array:
+    """``(D, D)`` the exact tangent Hessian of the cost at ``values`` (Gauss-Newton's ``J^T W J`` plus the
+    residuals' and robust losses' curvature), assembled from each instance's ``(Dk, Dk)`` block: each group's
+    cost is a sum over instances, so ``Dk`` forward-over-reverse passes, one per local tangent direction of
+    every instance at once, give all its blocks."""
+    layout, dim = values.layout(), values.tangent_dim
+    index, entries = [], []
+    for fg in problem.factors:
+        kinds = [values.kind(name) for name in fg.variables]
+        dims = [layout[name][1] for name in fg.variables]
+        xs = tuple(values[name][idx] for name, idx in zip(fg.variables, fg.indices, strict=True))
+        splits = list(np.cumsum(dims)[:-1])
+
+        def cost(delta, fg=fg, kinds=kinds, xs=xs, splits=splits):
+            moved = [
+                _retract_first_order(k, x, p)
+                for k, x, p in zip(kinds, xs, jnp.split(delta, splits, axis=1), strict=True)
+            ]
+            r = jax.vmap(lambda *args, fg=fg: fg.residual(*args))(*moved, *fg.data)
+            return jnp.sum(_whiten(fg, r)[2])
+
+        zero = jnp.zeros((fg.num_factors, sum(dims)), xs[0].dtype)
+        columns = jax.vmap(
+            lambda e, cost=cost, zero=zero: jax.jvp(jax.grad(cost), (zero,), (jnp.broadcast_to(e, zero.shape),))[1]
+        )(jnp.eye(zero.shape[1], dtype=zero.dtype))  # (Dk, M, Dk): [k, m, i] = d^2 cost_m / d delta_i d delta_k
+        cols = _columns(fg, layout)
+        index.append((cols[:, :, None] * dim + cols[:, None, :]).reshape(-1))
+        entries.append(jnp.moveaxis(columns, 0, -1).reshape(-1))
+    flat = jnp.zeros(dim * dim, values.flat().dtype).at[jnp.concatenate(index)].add(jnp.concatenate(entries))
+    return flat.reshape(dim, dim)
 
 
 class Linearization(NamedTuple):
@@ -595,8 +668,34 @@ def _solve(
     select: tuple[jax.Array, ...] | None,
     free: jax.Array | None,
 ):
-    """The LM loop of :func:`solve` and :func:`solve_and_linearize`; returns ``(values, status, lin)``."""
+    """:func:`solve` and :func:`solve_and_linearize`, differentiated as ``config.backward`` says; returns
+    ``(values, status, lin)``."""
     config = LMConfig() if config is None else config
+    if config.backward not in _BACKWARDS:
+        raise InputError(f"LMConfig.backward: expected one of {_BACKWARDS}, got {config.backward!r}")
+    if config.backward == "unrolled":
+        x, status, lin = _outputs(_lm(problem, init, config, select, free, unrolled=True), select)
+    else:
+        x, status, lin = _implicit_lm(problem, init, config, select, free)
+    return init.from_flat(x), status, lin
+
+
+def _outputs(state: _LMState, select) -> tuple[jax.Array, SolveStatus, Linearization]:
+    """``(flat values, status, linearisation)`` of a final LM state."""
+    lin = Linearization(state.cost, state.g, state.h) if select is None else state.selected
+    return state.values, _summary(state), lin
+
+
+def _lm(
+    problem: Problem,
+    init: Values,
+    config: LMConfig,
+    select: tuple[jax.Array, ...] | None,
+    free: jax.Array | None,
+    unrolled: bool,
+) -> _LMState:
+    """The LM loop: ``lax.while_loop`` until a stop, or (``unrolled``) ``lax.scan`` over a static number of
+    iterations whose stopped ones keep the state, so that reverse mode can pass it."""
     dtype = jnp.result_type(float)
     dim = init.tangent_dim
     sqrt_eps = float(np.sqrt(np.finfo(dtype).eps))
@@ -701,9 +800,74 @@ def _solve(
         if select is None
         else Linearization(jnp.zeros((), dtype), jnp.zeros(dim, dtype), jnp.zeros((dim, dim), dtype)),
     )
-    state = jax.lax.while_loop(cond, body, state)
-    lin = Linearization(state.cost, state.g, state.h) if select is None else state.selected
-    return init.from_flat(state.values), _summary(state), lin
+    if not unrolled:
+        return jax.lax.while_loop(cond, body, state)
+
+    def step(s: _LMState, _) -> tuple[_LMState, None]:
+        return jax.tree.map(lambda a, b: jnp.where(cond(s), a, b), body(s), s), None
+
+    return jax.lax.scan(step, state, None, length=config.unrolled_iterations + 1)[0]
+
+
+_BACKWARDS = ("implicit", "unrolled")
+
+
+def _zero_cotangent(tree):
+    """Zero cotangents of a pytree's leaves (``float0`` for integer and bool leaves)."""
+
+    def zero(x):
+        x = jnp.asarray(x)
+        return jnp.zeros_like(x) if jnp.issubdtype(x.dtype, jnp.inexact) else np.zeros(x.shape, jax.dtypes.float0)
+
+    return jax.tree.map(zero, tree)
+
+
+@jax.custom_vjp
+def _implicit_lm(problem, init, config, select, free):
+    return _outputs(_lm(problem, init, config, select, free, unrolled=False), select)
+
+
+def _implicit_fwd(problem, init, config, select, free):
+    state = _lm(problem, init, config, select, free, unrolled=False)
+    out = _outputs(state, select)
+    return out, (problem, init, config, select, free, state.values, out[1].status)
+
+
+@full_precision
+def _implicit_bwd(res, cts):
+    """The implicit backward pass of :func:`solve` (its docstring states the rule)."""
+    problem, init, config, select, free, x, status = res
+    ct_x, _, ct_lin = cts
+    zero = jnp.zeros(x.shape[0], x.dtype)
+    mask = jnp.ones(x.shape[0], bool) if free is None else free
+    # The returned linearisation depends on the problem directly and through the values.
+    _, lin_vjp = jax.vjp(lambda p, xf: _normal_equations(p, init.from_flat(xf), select)[select is not None], problem, x)
+    ct_p_lin, ct_x_lin = lin_vjp(Linearization(*ct_lin))
+    ct_x = ct_x + ct_x_lin
+    base = init.from_flat(x)
+    ct_d = jnp.where(mask, jax.vjp(lambda d: _moved(base, d).flat(), zero)[1](ct_x)[0], 0.0)
+    # u = H^-1 ct_d on the free entries (the held ones: identity rows).
+    both = mask[:, None] & mask[None, :]
+    h = jnp.where(both, _hessian(problem, base), 0.0) + jnp.diag(jnp.where(mask, 0.0, 1.0))
+    u = jnp.where(mask, cho_solve(cho_factor(h, lower=True), ct_d), 0.0)
+
+    def stationarity(p: Problem, xf: jax.Array) -> jax.Array:
+        return jnp.dot(jax.grad(_cost_at, argnums=2)(p, init.from_flat(xf), zero), u)
+
+    # The free values move by -H^-1 d(gradient)/d(input): the inputs' cotangent is -d(u . gradient)/d(input).
+    _, stationary_vjp = jax.vjp(stationarity, problem, x)
+    ct_p_imp, ct_x_imp = stationary_vjp(jnp.ones((), x.dtype))
+    ct_problem = jax.tree.map(lambda a, b: a if a.dtype == jax.dtypes.float0 else a - b, ct_p_lin, ct_p_imp)
+    ct_init = init.from_flat(jnp.where(mask, 0.0, ct_x - ct_x_imp))  # held entries pass their values through
+    floats = [a for a in jax.tree.leaves((ct_problem, ct_init)) if a.dtype != jax.dtypes.float0]
+    valid = (status == Status.CONVERGED) & jnp.all(jnp.stack([jnp.all(jnp.isfinite(a)) for a in floats]))
+    ct_problem, ct_init = jax.tree.map(
+        lambda a: a if a.dtype == jax.dtypes.float0 else jnp.where(valid, a, 0.0), (ct_problem, ct_init)
+    )
+    return ct_problem, ct_init, _zero_cotangent(config), _zero_cotangent(select), _zero_cotangent(free)
+
+
+_implicit_lm.defvjp(_implicit_fwd, _implicit_bwd)
 
 
 def _summary(state: _LMState) -> SolveStatus:
