@@ -1,4 +1,5 @@
-"""Discrete pose estimator: grid-cell model and native JAX Viterbi (online filter, offline exact MAP).
+"""Discrete pose estimator: grid-cell model, native JAX Viterbi (online filter, offline exact MAP) and its
+temperature-smoothed, differentiable forward-backward (``smoothed``).
 
 The same model on PGMax, for comparison, is ``texterity_jax.discrete.pgmax_backend`` (not imported here:
 it imports PGMax and carries its compatibility shim).
@@ -14,6 +15,7 @@ from texterity_jax.discrete.model import (
     log_transition,
     path_log_prob,
 )
+from texterity_jax.discrete.smoothed import SmoothedResult, smoothed
 from texterity_jax.discrete.viterbi import DecodeResult, FilterState, decode, decode_batch, filter_step, init
 
 __all__ = [
@@ -25,6 +27,8 @@ __all__ = [
     "log_prior",
     "log_transition",
     "path_log_prob",
+    "SmoothedResult",
+    "smoothed",
     "DecodeResult",
     "FilterState",
     "decode",

@@ -1034,17 +1034,60 @@ def marginalize_linearized(
     g, h = lin.g, lin.h
     di, ki = values.slot_indices(drop), values.slot_indices(keep)
     h_dd, h_dk, h_kk = h[np.ix_(di, di)], h[np.ix_(di, ki)], h[np.ix_(ki, ki)]
-    evals, evecs, s, ok = _psd_eigen(h_dd)
-    inv_evals = jnp.where(ok, 1.0 / jnp.where(ok, evals, 1.0), 0.0)
-    h_dd_pinv = s[:, None] * ((evecs * inv_evals) @ evecs.T) * s[None, :]
+    h_dd_pinv = _psd_pinv(h_dd)
     h_marg = h_kk - h_dk.T @ h_dd_pinv @ h_dk
     g_marg = g[ki] - h_dk.T @ h_dd_pinv @ g[di]
-    evals, evecs, s, ok = _psd_eigen(h_marg)
-    root = jnp.sqrt(jnp.where(ok, evals, 1.0))
-    sqrt_info = jnp.where(ok[:, None], root[:, None] * evecs.T / s[None, :], 0.0)
-    offset = jnp.where(ok, (evecs.T @ (s * g_marg)) / root, 0.0)
+    sqrt_info, offset = _square_root(h_marg, g_marg)
     prior = DensePrior.create(values, keep)
     return dataclasses.replace(prior, sqrt_info=sqrt_info, offset=offset)
+
+
+# The eigen-decompositions of the Schur step are differentiated by custom rules: an eigenvector's derivative
+# is unbounded where eigenvalues repeat (they do: x and y of a pose often carry the same information),
+# while the quantities the next window uses are smooth.
+@jax.custom_jvp
+def _psd_pinv(a: jax.Array) -> jax.Array:
+    """The pseudo-inverse of a symmetric PSD matrix (:func:`_psd_eigen`), differentiated at constant rank:
+    ``-a^+ da a^+ + a^+^2 da (I - P) + (I - P) da a^+^2`` with ``P = a^+ a`` (Golub and Pereyra, 1973)."""
+    evals, evecs, s, ok = _psd_eigen(a)
+    inv_evals = jnp.where(ok, 1.0 / jnp.where(ok, evals, 1.0), 0.0)
+    return s[:, None] * ((evecs * inv_evals) @ evecs.T) * s[None, :]
+
+
+@_psd_pinv.defjvp
+def _psd_pinv_jvp(primals, tangents):
+    (a,), (da,) = primals, tangents
+    pinv = _psd_pinv(a)
+    null = jnp.eye(a.shape[0], dtype=a.dtype) - pinv @ a
+    square = pinv @ pinv
+    return pinv, -pinv @ da @ pinv + square @ da @ null + null @ da @ square
+
+
+def _root(h: jax.Array, g: jax.Array) -> tuple[jax.Array, jax.Array, jax.Array]:
+    """``(R, b, W)``: a prior's ``R``, ``b`` with ``R^T R = h``, ``R^T b = g`` (:func:`marginalize_linearized`)
+    and ``W = R^+T``."""
+    evals, evecs, s, ok = _psd_eigen(h)
+    root = jnp.sqrt(jnp.where(ok, evals, 1.0))
+    sqrt_info = jnp.where(ok[:, None], root[:, None] * evecs.T / s[None, :], 0.0)
+    offset = jnp.where(ok, (evecs.T @ (s * g)) / root, 0.0)
+    return sqrt_info, offset, jnp.where(ok[:, None], evecs.T * s[None, :] / root[:, None], 0.0)
+
+
+@jax.custom_jvp
+def _square_root(h: jax.Array, g: jax.Array) -> tuple[jax.Array, jax.Array]:
+    """``(R, b)`` of :func:`_root`. ``R`` is unique only up to a rotation, and what a prior does depends only
+    on ``R^T R``, ``R^T b`` and ``|b|``: the derivative is the one with ``dR = W dh (I - P / 2)``,
+    ``db = W (dg - dR^T b)`` (``P = W^T R`` the projector on the range of ``h``), which moves those exactly
+    while ``h`` keeps its rank and ``g`` its range (as a marginal of fewer residual rows than slots does)."""
+    return _root(h, g)[:2]
+
+
+@_square_root.defjvp
+def _square_root_jvp(primals, tangents):
+    (h, g), (dh, dg) = primals, tangents
+    sqrt_info, offset, w = _root(h, g)
+    d_sqrt_info = w @ dh - 0.5 * (w @ dh @ w.T) @ sqrt_info
+    return (sqrt_info, offset), (d_sqrt_info, w @ (dg - d_sqrt_info.T @ offset))
 
 
 @functools.partial(jax.jit, static_argnames=("slots",))
