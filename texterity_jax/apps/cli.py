@@ -7,6 +7,7 @@ texterity validate --object NAME|MESH --episodes N --out DIR [--steps T] [--clos
 texterity estimate LOG... [--stage discrete|continuous] [--backend native|pgmax] --out FILE.json [--devices N]
 texterity fit-friction LOG... --out FILE.json [--prior-ratio R --prior-mu MU] [--noise SIGMA]
 texterity control --object NAME|MESH --goal CATEGORY|INDEX --out DIR [--steps T] [--spread F] [--seed S]
+texterity tune LOG... --held-out LOG... --out FILE.json [--steps N] [--learning-rate LR]
 """
 
 from __future__ import annotations
@@ -211,6 +212,14 @@ def _cmd_demo(args) -> int:
     return 0
 
 
+def _cmd_tune(args) -> int:
+    from texterity_jax.apps.tune import tune_files
+
+    report = tune_files(args.logs, args.held_out, args.out, args.steps, args.learning_rate)
+    print(f"held-out normalized error: {report.held_out_before:.4f} hand-set, {report.held_out_after:.4f} tuned")
+    return 0
+
+
 DEVICES_HELP = "split the batch over the first N local devices (default: all of them)"
 
 
@@ -292,6 +301,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", required=True, help="output folder")
     p.set_defaults(func=_cmd_control)
+
+    p = sub.add_parser("tune", help="fit the estimator's noise levels, friction prior and single-shot temperature")
+    p.add_argument("logs", nargs="+", help="training log files (.npz) with object poses, one object")
+    p.add_argument("--held-out", nargs="+", required=True, help="held-out log files the tuned values are judged on")
+    p.add_argument("--steps", type=int, default=20, help="Adam steps (default 20)")
+    p.add_argument("--learning-rate", type=float, default=0.05, help="Adam step size in log space (default 0.05)")
+    p.add_argument("--out", required=True, help="output JSON file")
+    p.set_defaults(func=_cmd_tune)
     return parser
 
 

@@ -41,8 +41,12 @@ class SmoothedResult(NamedTuple):
     log_partition: jax.Array
 
 
-def _soft_max(x: jax.Array, tau: jax.Array, axis: int) -> jax.Array:
-    return tau * jax.nn.logsumexp(x / tau, axis=axis)
+def _soft_max(x: jax.Array, tau: jax.Array, axis: int, where: jax.Array | None = None) -> jax.Array:
+    """``tau logsumexp(x / tau)`` over ``axis``, of the entries ``where`` holds (weights, not ``-inf``
+    entries, so that the temperature's gradient stays finite)."""
+    if where is None:
+        return tau * jax.nn.logsumexp(x / tau, axis=axis)
+    return tau * jax.nn.logsumexp(jnp.where(where, x, 0.0) / tau, axis=axis, b=where.astype(x.dtype))
 
 
 def _distinct(table: jax.Array) -> jax.Array:
@@ -56,7 +60,7 @@ def _neighbour_sum(model, values, g_here, g_there, table, distinct, tau):
     """``out[c] = tau logsumexp_{n in table[c]} (values[n] + log N(d_here(c) - d_there(n)) / tau)``."""
     d_here, d_there = cell_heights(model, g_here), cell_heights(model, g_there)
     terms = values[table] + log_transition(model, d_there[table], d_here[:, None])
-    return _soft_max(jnp.where(distinct, terms, -jnp.inf), tau, axis=1)
+    return _soft_max(terms, tau, axis=1, where=distinct)
 
 
 @jax.jit
