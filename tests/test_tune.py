@@ -1,0 +1,50 @@
+"""``apps.tune`` and ``texterity tune``: bad input named before any compilation; a short fit on kinematic
+logs moves every parameter with a finite gradient and reports held-out errors."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from texterity_jax.apps.cli import main
+from texterity_jax.apps.tune import tune
+from texterity_jax.errors import InputError
+from texterity_jax.logs import Log
+
+
+def _log(object_poses=None) -> Log:
+    return Log(
+        timestamps=np.arange(3.0),
+        gripper_poses=np.zeros((3, 3)),
+        object={"name": "aux"},
+        sensor={},
+        floor={},
+        masks=np.zeros((3, 4, 4), bool),
+        object_poses=object_poses,
+    )
+
+
+def test_bad_input_is_named():
+    with pytest.raises(InputError, match="training and held-out logs"):
+        tune(None, [_log(np.zeros((3, 3)))], [])
+    with pytest.raises(InputError, match="steps >= 0 and learning_rate > 0"):
+        tune(None, [_log(np.zeros((3, 3)))], [_log(np.zeros((3, 3)))], learning_rate=0.0)
+    with pytest.raises(InputError, match="held out.*no object poses"):
+        tune(None, [_log(np.zeros((3, 3)))], [_log()])
+
+
+@pytest.mark.slow
+def test_tune_command_fits_and_reports(tmp_path):
+    logs = tmp_path / "logs"
+    args = ["simulate", "--kinematic", "--object", "aux", "--episodes", "3", "--steps", "8", "--out", str(logs)]
+    assert main(args) == 0
+    files = sorted(str(p) for p in logs.glob("*.npz"))
+    out = tmp_path / "tune.json"
+    assert main(["tune", *files[:2], "--held-out", files[2], "--steps", "2", "--out", str(out)]) == 0
+    report = json.loads(out.read_text())
+    assert len(report["loss"]) == 2 and np.all(np.isfinite(report["loss"]))
+    assert np.isfinite(report["held_out_before"]) and np.isfinite(report["held_out_after"])
+    for name, value in report["hand_set"].items():
+        assert np.all(np.asarray(report["tuned"][name]) != np.asarray(value)), name  # every parameter moved
