@@ -8,6 +8,7 @@ import dataclasses
 import jax
 import jax.numpy as jnp
 import numpy as np
+import pytest
 from estimation_helpers import HULL, PRIOR, TRUTH, noisy_measurements, tactile_measurement
 
 from texterity_jax import friction as fr
@@ -41,6 +42,7 @@ def _run(params, ctrl: EstimatorController, g_measured, X_map):
     return jax.lax.scan(body, empty, (g_measured, X_map))[1]
 
 
+@pytest.mark.slow
 def test_step_gradients_match_finite_differences():
     with jax.enable_x64(True):
         g_measured, X_map, truth = _log()
