@@ -23,6 +23,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from texterity_jax.control.contact import ContactKeeping
+from texterity_jax.control.hypotheses import MultiHypothesis
 from texterity_jax.control.loop import Episode, run_episodes
 from texterity_jax.control.plants import FrictionPlant, PlantNoise, perturbed_params, resting_start
 from texterity_jax.estimation.estimator import EstimatorConfig, EstimatorController, Goal
@@ -192,6 +194,8 @@ def run_goals(
     timed: bool = False,
     nominal: FrictionParams = PLANT_NOMINAL,
     frontend: FrontendConfig | None = None,
+    hypotheses: MultiHypothesis | None = None,
+    keeping: ContactKeeping | None = None,
 ) -> GoalRun:
     """Closed-loop episodes of ``configs`` x ``seeds`` on ``prep.obj`` on the friction-model plant, as one
     vmapped batch (``loop.run_episodes``: one compilation per object, batch size and ``steps``).
@@ -199,7 +203,7 @@ def run_goals(
     Episode ``(configs[i], seed)`` draws its plant parameters around ``nominal`` (``plants.perturbed_params``;
     ``spread=0``: ``nominal`` itself) and its measurement noise from ``fold_in(fold_in(key, i), seed)``; the
     estimator starts from ``prior``. ``timed``: run the batch twice, so that ``compile_s`` is the first
-    run's extra time and ``run_s`` the second's.
+    run's extra time and ``run_s`` the second's. ``hypotheses``, ``keeping``: ``loop.run_episodes``'.
     """
     floor = prep.floor
     ctrl = EstimatorController.create(prep.obj.hull, floor, prior, config, prep.obj.symmetries)
@@ -224,6 +228,8 @@ def run_goals(
                 jnp.asarray([gc.start for gc, _ in cases], jnp.float32),
                 steps,
                 k_noise,
+                hypotheses=hypotheses,
+                keeping=keeping,
             )
         )
 

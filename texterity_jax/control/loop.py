@@ -19,6 +19,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from texterity_jax.control.contact import ContactKeeping, floor_clearance
+from texterity_jax.control.hypotheses import HypothesesState, MultiHypothesis
 from texterity_jax.control.plants import Plant
 from texterity_jax.estimation.estimator import Estimate, EstimatorController, EstimatorState, Goal, goal_twin
 from texterity_jax.estimation.solver import SolveStatus
@@ -31,6 +33,7 @@ from texterity_jax.sharding import Devices, batch_mesh, padded_size, replicate, 
 
 __all__ = [
     "Episode",
+    "empty_state",
     "update",
     "online_update",
     "control_step",
@@ -54,7 +57,10 @@ class Episode(NamedTuple):
     ``(T,)`` the object touches the floor; estimate: ``(T, 3)`` continuous relative-pose estimate;
     discrete: ``(T, 3)`` discrete MAP; single_shot: ``(T, 3)`` single-shot MAP cell; estimate_object:
     ``(T, 3)`` estimated object pose in W; params: ``(T, 2)`` estimated ``[F_max/M_max, mu]``; status /
-    plan_status: the estimation and planning solves' statuses (``(T,)`` leaves).
+    plan_status: the estimation and planning solves' statuses (``(T,)`` leaves); pressing: ``(T,)`` the
+    command pressed back onto the floor instead of the plan's (``contact.ContactKeeping``); leader: ``(T,)``
+    int32 the hypothesis planned on (``hypotheses.MultiHypothesis``; 0 without). Both ``None`` in records
+    built by hand.
     """
 
     gripper: jax.Array
@@ -68,6 +74,13 @@ class Episode(NamedTuple):
     params: jax.Array
     status: SolveStatus
     plan_status: SolveStatus
+    pressing: jax.Array | None = None
+    leader: jax.Array | None = None
+
+
+def empty_state(ctrl: EstimatorController, hypotheses: MultiHypothesis | None = None):
+    """The estimator's state before an episode: ``ctrl.empty_state()``, or the tracker's of ``hypotheses``."""
+    return ctrl.empty_state() if hypotheses is None else hypotheses.empty_state(ctrl)
 
 
 def update(
@@ -80,25 +93,32 @@ def update(
     goal: Goal,
     mask: jax.Array | None = None,
     plan: bool = True,
-) -> tuple[FrontendState, EstimatorState, TactileMeasurement, Estimate]:
+    hypotheses: MultiHypothesis | None = None,
+) -> tuple[FrontendState, EstimatorState | HypothesesState, TactileMeasurement, Estimate]:
     """One online update: the front-end measures the frame (``(S,)`` evidence, optional ``(rows, cols)``
     mask) with the estimator's prediction for the measured ``(3,)`` gripper pose, then the estimator
-    absorbs the measurement and re-plans toward ``goal`` (``plan``: static bool)."""
+    absorbs the measurement and re-plans toward ``goal`` (``plan``: static bool). With ``hypotheses``,
+    ``state`` is its tracker's (:func:`empty_state`) and the update is ``MultiHypothesis.update``: the
+    measurement and estimate returned are the leader's."""
+    if hypotheses is not None:
+        return hypotheses.update(frontend, ctrl, fstate, state, gripper_pose, evidence, goal, mask, plan)
     predicted = ctrl.predict(state, gripper_pose)
     fstate, measurement = frontend.step(fstate, gripper_pose, evidence, mask, predicted)
     state, estimate = ctrl.step(state, gripper_pose, measurement, goal, plan)
     return fstate, state, measurement, estimate
 
 
-def online_update(frontend: TactileFrontend, ctrl: EstimatorController, plan: bool = True):
-    """:func:`update` jitted with the front-end and the controller compiled in (behind an optimization
-    barrier, so it computes exactly as with them as arguments): a
+def online_update(
+    frontend: TactileFrontend, ctrl: EstimatorController, plan: bool = True, hypotheses: MultiHypothesis | None = None
+):
+    """:func:`update` jitted with the front-end, the controller and ``hypotheses`` compiled in (behind an
+    optimization barrier, so it computes exactly as with them as arguments): a
     ``(fstate, state, gripper_pose, evidence, goal, mask=None) -> (fstate, state, measurement, estimate)``
     for an online loop, where each call then passes only what changes. Build it once and reuse it."""
 
     def bound(fstate, state, gripper_pose, evidence, goal, mask=None):
-        fe, c = jax.lax.optimization_barrier((frontend, ctrl))
-        return update(fe, c, fstate, state, gripper_pose, evidence, goal, mask, plan)
+        fe, c, h = jax.lax.optimization_barrier((frontend, ctrl, hypotheses))
+        return update(fe, c, fstate, state, gripper_pose, evidence, goal, mask, plan, h)
 
     return jax.jit(bound)
 
@@ -115,15 +135,25 @@ def control_step(
     key: jax.Array,
     max_trn,
     max_rot,
-) -> tuple[FrontendState, EstimatorState, Episode, jax.Array]:
+    hypotheses: MultiHypothesis | None = None,
+    keeping: ContactKeeping | None = None,
+) -> tuple[FrontendState, EstimatorState | HypothesesState, Episode, jax.Array]:
     """Sense, estimate and command for one episode: ``(front-end state, estimator state, this step's
-    record (an :class:`Episode` of scalars), (3,) gripper command)``."""
+    record (an :class:`Episode` of scalars), (3,) gripper command)``. ``hypotheses``: track several
+    (:func:`update`); ``keeping``: press back onto the floor where the contact opened
+    (``contact.ContactKeeping``) instead of the plan's step."""
     truth = plant.truth(conditions, plant_state)
     obs = plant.observe(conditions, plant_state, key)
     evidence = frontend.raw_evidence(obs.mask)
-    fstate, state, meas, est = update(frontend, ctrl, fstate, state, obs.gripper, evidence, goal, obs.mask)
+    fstate, state, meas, est = update(
+        frontend, ctrl, fstate, state, obs.gripper, evidence, goal, obs.mask, hypotheses=hypotheses
+    )
     hold = estimate_at_goal(est, goal, ctrl.floor, ctrl.symmetries)
     g_cmd = next_command(truth.gripper, est, max_trn, max_rot, hold)
+    pressing = jnp.asarray(False)
+    if keeping is not None:
+        clearance = floor_clearance(ctrl.hull, ctrl.floor, obs.gripper, meas)
+        g_cmd, pressing = keeping.command(truth.gripper, g_cmd, clearance, ctrl.floor, max_trn)
     record = Episode(
         gripper=truth.gripper,
         object=truth.object,
@@ -136,6 +166,8 @@ def control_step(
         params=jnp.stack([est.params.ratio, est.params.mu]),
         status=est.status,
         plan_status=est.plan_status,
+        pressing=pressing,
+        leader=jnp.int32(0) if hypotheses is None else state.leader,
     )
     return fstate, state, record, g_cmd
 
@@ -246,26 +278,28 @@ def episode_summary(ep: Episode, goal: Goal, obj: ObjectModel, floor: Floor) -> 
     }
 
 
-def _episode_scan(plant, frontend, ctrl, goal, conditions, g0, X0, key, max_trn, max_rot, *, steps: int) -> Episode:
+def _episode_scan(
+    plant, frontend, ctrl, goal, conditions, g0, X0, key, max_trn, max_rot, hypotheses, keeping, *, steps: int
+) -> Episode:
     """One whole episode as a ``lax.scan`` (plants with ``scan``)."""
 
     def body(carry, k):
         plant_state, fstate, state = carry
-        fstate, state, record, g_cmd = control_step(
-            plant, frontend, ctrl, goal, conditions, plant_state, fstate, state, k, max_trn, max_rot
-        )
+        args = (plant, frontend, ctrl, goal, conditions, plant_state, fstate, state, k, max_trn, max_rot)
+        fstate, state, record, g_cmd = control_step(*args, hypotheses, keeping)
         return (plant.advance(conditions, plant_state, g_cmd), fstate, state), record
 
-    init = (plant.start(conditions, g0, X0), frontend.empty_state(), ctrl.empty_state())
+    init = (plant.start(conditions, g0, X0), frontend.empty_state(), empty_state(ctrl, hypotheses))
     _, records = jax.lax.scan(body, init, jax.random.split(key, steps))
     return records
 
 
 @functools.partial(jax.jit, static_argnames=("steps",))
-def _scan_batch(plant, frontend, ctrl, goals, conditions, g0s, X0s, keys, max_trn, max_rot, *, steps):
+def _scan_batch(plant, frontend, ctrl, goals, conditions, g0s, X0s, keys, max_trn, max_rot, hyp, keeping, *, steps):
     one = functools.partial(_episode_scan, steps=steps)
-    axes = (None, None, None, 0, 0, 0, 0, 0, None, None)
-    return jax.vmap(one, in_axes=axes)(plant, frontend, ctrl, goals, conditions, g0s, X0s, keys, max_trn, max_rot)
+    axes = (None, None, None, 0, 0, 0, 0, 0, None, None, None, None)
+    args = (plant, frontend, ctrl, goals, conditions, g0s, X0s, keys, max_trn, max_rot, hyp, keeping)
+    return jax.vmap(one, in_axes=axes)(*args)
 
 
 @jax.jit
@@ -274,10 +308,10 @@ def _start_batch(plant, conditions, g0s, X0s):
 
 
 @jax.jit
-def _step_batch(plant, frontend, ctrl, goals, conditions, plant_state, fstate, state, keys, max_trn, max_rot):
-    axes = (None, None, None, 0, 0, 0, 0, 0, 0, None, None)
+def _step_batch(plant, frontend, ctrl, goals, conditions, plant_state, fstate, state, keys, max_trn, max_rot, hyp, kp):
+    axes = (None, None, None, 0, 0, 0, 0, 0, 0, None, None, None, None)
     return jax.vmap(control_step, in_axes=axes)(
-        plant, frontend, ctrl, goals, conditions, plant_state, fstate, state, keys, max_trn, max_rot
+        plant, frontend, ctrl, goals, conditions, plant_state, fstate, state, keys, max_trn, max_rot, hyp, kp
     )
 
 
@@ -301,6 +335,8 @@ def run_episodes(
     max_rot: float = 0.035,
     batch_size: int | None = None,
     devices: Devices = None,
+    hypotheses: MultiHypothesis | None = None,
+    keeping: ContactKeeping | None = None,
 ) -> Episode:
     """Run ``B`` closed-loop episodes on ``plant``, vmapped over episodes.
 
@@ -319,6 +355,9 @@ def run_episodes(
         batch_size: episodes vmapped together (default all ``B``); the rest run chunk after chunk, each
             padded to the same size (no recompilation).
         devices: each chunk is split over these (``sharding.Devices``; default every local device).
+        hypotheses: track several hypotheses (``hypotheses.MultiHypothesis``; default one window).
+        keeping: press back onto the floor where the contact opened (``contact.ContactKeeping``; default
+            off).
 
     Returns:
         An :class:`Episode` with ``(B, T, ...)`` leaves.
@@ -334,7 +373,8 @@ def run_episodes(
     mesh = batch_mesh(devices)
     size = padded_size(B if batch_size is None else max(1, min(int(batch_size), B)), mesh.size)
     limits = (jnp.float32(max_trn), jnp.float32(max_rot))
-    plant, frontend, ctrl = replicate((plant, frontend, ctrl), mesh)
+    plant, frontend, ctrl, hypotheses, keeping = replicate((plant, frontend, ctrl, hypotheses, keeping), mesh)
+    options = (hypotheses, keeping)
     chunks = []
     for lo in range(0, B, size):
         # the last chunk is padded with copies of its last episode (same shapes: no recompilation)
@@ -344,25 +384,28 @@ def run_episodes(
             tuple(jax.tree.map(take, t) for t in (goals, conditions, keys, g0s, X0s)), mesh
         )
         if plant.scan:
-            records = _scan_batch(plant, frontend, ctrl, goal_c, cond_c, g0_c, X0_c, key_c, *limits, steps=steps)
+            args = (plant, frontend, ctrl, goal_c, cond_c, g0_c, X0_c, key_c, *limits, *options)
+            records = _scan_batch(*args, steps=steps)
         else:
-            records = _host_loop(plant, frontend, ctrl, goal_c, cond_c, g0_c, X0_c, key_c, limits, steps, size, mesh)
+            args = (plant, frontend, ctrl, goal_c, cond_c, g0_c, X0_c, key_c, limits, options, steps, size, mesh)
+            records = _host_loop(*args)
         keep = min(size, B - lo)
         chunks.append(jax.tree.map(lambda a, keep=keep: a[:keep], records))
     return jax.tree.map(lambda *a: jnp.concatenate(a), *chunks)
 
 
-def _host_loop(plant, frontend, ctrl, goals, conditions, g0s, X0s, keys, limits, steps, size, mesh) -> Episode:
+def _host_loop(plant, frontend, ctrl, goals, conditions, g0s, X0s, keys, limits, options, steps, size, mesh) -> Episode:
     """A chunk of episodes stepped from the host: per control step one jitted sense + estimate + plan and
     one jitted plant advance (compiled apart, a new ``steps`` costs no compilation)."""
     batched = lambda tree: jax.tree.map(lambda a: jnp.broadcast_to(a, (size, *a.shape)), tree)  # noqa: E731
-    (fstate, state), _ = shard_batch((batched(frontend.empty_state()), batched(ctrl.empty_state())), mesh)
+    empty = (batched(frontend.empty_state()), batched(empty_state(ctrl, options[0])))
+    (fstate, state), _ = shard_batch(empty, mesh)
     plant_state = _start_batch(plant, conditions, g0s, X0s)
     step_keys = jax.vmap(lambda k: jax.random.split(k, steps), out_axes=1)(keys)  # (T, size, 2)
     records = []
     for t in range(steps):
         fstate, state, record, g_cmd = _step_batch(
-            plant, frontend, ctrl, goals, conditions, plant_state, fstate, state, step_keys[t], *limits
+            plant, frontend, ctrl, goals, conditions, plant_state, fstate, state, step_keys[t], *limits, *options
         )
         plant_state = _advance_batch(plant, conditions, plant_state, g_cmd)
         records.append(record)

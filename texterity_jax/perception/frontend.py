@@ -21,7 +21,7 @@ from texterity_jax.discrete.model import DiscreteModel
 from texterity_jax.discrete.viterbi import FilterState
 from texterity_jax.discrete.viterbi import filter_step as discrete_step
 from texterity_jax.discrete.viterbi import init as discrete_init
-from texterity_jax.geometry import pose_offset
+from texterity_jax.geometry import pose_offset, wrap_angle
 from texterity_jax.metrics import nearest_twin
 from texterity_jax.perception import mode_check
 from texterity_jax.perception.measurement import TWIN_LENGTH, TactileMeasurement
@@ -179,6 +179,27 @@ class TactileFrontend:
         hyps = jnp.broadcast_to(X, (self.config.hypotheses, 3))
         measurement = self._measure(X, confidence, (hyps, scores), mask, predicted, state.count)
         return state._replace(count=state.count + 1), measurement
+
+    def measure_cell(
+        self,
+        state: FrontendState,
+        cell: jax.Array,
+        mask: jax.Array | None = None,
+        predicted: jax.Array | None = None,
+    ) -> TactileMeasurement:
+        """The measurement of this step had the filter's ``()`` ``cell`` been its MAP: the cell refined,
+        its symmetric twin nearest ``predicted``, the mask registered from it, and its confidence within
+        its half of the grid (the cells within a quarter turn of its angle), so that a mode and its
+        half-turn twin are each measured as if the other were ruled out. ``state``: the front-end state
+        after :meth:`step` (its filter holds this step's message); the hypothesis fields are the cell's
+        alone. One hypothesis of a multi-hypothesis tracker (``control.hypotheses``)."""
+        log_msg = state.filter.log_msg
+        theta = self.discrete.poses[:, 2]
+        half = jnp.abs(wrap_angle(theta - theta[cell])) <= jnp.pi / 2
+        confidence = 1.0 / jnp.sum(jnp.where(half, jnp.exp(log_msg - log_msg[cell]), 0.0))
+        hypotheses = (self.discrete.poses[cell][None], jnp.zeros(1))
+        X_ref = self._refined_map(log_msg, cell)
+        return self._measure(X_ref, confidence, hypotheses, mask, predicted, state.count - 1)
 
     def _refined_map(self, log_msg: jax.Array, best: jax.Array) -> jax.Array:
         """``(3,)`` the MAP cell moved to the mean of its one-step neighbourhood (``DiscreteModel.successors``,
