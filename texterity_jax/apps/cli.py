@@ -4,9 +4,11 @@ texterity demo [--out DIR]
 texterity tactile --object NAME|MESH --pose X Y THETA --out DIR
 texterity simulate [--kinematic] --object NAME|MESH --episodes N --steps T --out DIR
 texterity validate --object NAME|MESH --episodes N --out DIR [--steps T] [--closed-loop-steps T] [--devices N]
+    [--hypotheses K] [--keep-contact]
 texterity estimate LOG... [--stage discrete|continuous] [--backend native|pgmax] --out FILE.json [--devices N]
 texterity fit-friction LOG... --out FILE.json [--prior-ratio R --prior-mu MU] [--noise SIGMA]
 texterity control --object NAME|MESH --goal CATEGORY|INDEX --out DIR [--steps T] [--spread F] [--seed S]
+    [--hypotheses K] [--keep-contact]
 """
 
 from __future__ import annotations
@@ -144,6 +146,24 @@ def _devices(args):
     return args.devices
 
 
+def _closed_loop_options(args):
+    """``(hypotheses, keeping)`` of ``run_episodes`` from ``--hypotheses K`` and ``--keep-contact``."""
+    from texterity_jax.control.contact import ContactKeeping
+    from texterity_jax.control.hypotheses import MultiHypothesis
+
+    if args.hypotheses < 1:
+        raise SystemExit(f"{args.command}: --hypotheses must be >= 1, got {args.hypotheses}")
+    hypotheses = MultiHypothesis(count=args.hypotheses) if args.hypotheses > 1 else None
+    return hypotheses, ContactKeeping() if args.keep_contact else None
+
+
+def _add_closed_loop_options(p) -> None:
+    p.add_argument(
+        "--hypotheses", type=int, default=1, help="closed-loop pose hypotheses tracked at once (default 1; 2: twins)"
+    )
+    p.add_argument("--keep-contact", action="store_true", help="press back onto the floor where the contact opened")
+
+
 def _cmd_validate(args) -> int:
     import jax
 
@@ -154,6 +174,7 @@ def _cmd_validate(args) -> int:
             f"validate: --episodes must be >= 1, --steps >= 3, --closed-loop-steps >= 1, got {args.episodes}, "
             f"{args.steps}, {args.closed_loop_steps}"
         )
+    hypotheses, keeping = _closed_loop_options(args)
     summary = validate(
         resolve_object(args.object, args.scale),
         Path(args.out),
@@ -163,6 +184,8 @@ def _cmd_validate(args) -> int:
         key=jax.random.PRNGKey(args.seed),
         object_ref=_object_ref(args.object, args.scale),
         devices=_devices(args),
+        hypotheses=hypotheses,
+        keeping=keeping,
     )
     print_summary(summary)
     print(f"wrote {args.out}/summary.json")
@@ -198,7 +221,11 @@ def _cmd_fit_friction(args) -> int:
 def _cmd_control(args) -> int:
     from texterity_jax.apps.control_run import run_control
 
-    run_control(resolve_object(args.object, args.scale), args.goal, Path(args.out), args.steps, args.seed, args.spread)
+    hypotheses, keeping = _closed_loop_options(args)
+    obj = resolve_object(args.object, args.scale)
+    run_control(
+        obj, args.goal, Path(args.out), args.steps, args.seed, args.spread, hypotheses=hypotheses, keeping=keeping
+    )
     return 0
 
 
@@ -259,6 +286,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--closed-loop-steps", type=int, default=80, help="steps per closed-loop episode (default 80)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--devices", type=int, default=None, help=DEVICES_HELP)
+    _add_closed_loop_options(p)
     p.add_argument("--out", required=True, help="output folder")
     p.set_defaults(func=_cmd_validate)
 
@@ -290,6 +318,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--steps", type=int, default=80, help="closed-loop steps (default 80)")
     p.add_argument("--spread", type=float, default=0.3, help="plant parameters off the prior by up to this fraction")
     p.add_argument("--seed", type=int, default=0)
+    _add_closed_loop_options(p)
     p.add_argument("--out", required=True, help="output folder")
     p.set_defaults(func=_cmd_control)
     return parser

@@ -15,7 +15,9 @@ import jax
 import numpy as np
 
 from texterity_jax.apps.plots import animate_silhouettes, plot_error_series, plot_silhouettes
+from texterity_jax.control.contact import ContactKeeping
 from texterity_jax.control.goals import run_goals, select
+from texterity_jax.control.hypotheses import MultiHypothesis
 from texterity_jax.control.loop import episode_summary
 from texterity_jax.friction.model import PRIOR, FrictionParams
 from texterity_jax.geometry import Floor, compose, relative
@@ -37,11 +39,14 @@ def run_control(
     spread: float = 0.3,
     gif: bool = False,
     prior: FrictionParams = PRIOR,
+    hypotheses: MultiHypothesis | None = None,
+    keeping: ContactKeeping | None = None,
 ) -> dict:
     """Run one episode of goal ``goal`` (category name or index) on ``obj``; write ``silhouettes.png``
     (gripper pad, true and estimated object, goal, in W), ``errors.png`` (normalized error per step of the
     continuous, discrete and single-shot estimates), with ``gif`` also ``silhouettes.gif`` (the same over
-    time), and ``summary.json`` under ``out``; print a table and return the summary."""
+    time), and ``summary.json`` under ``out``; print a table and return the summary. ``hypotheses``,
+    ``keeping``: the closed loop's multi-hypothesis tracker and contact keeping (``control.loop.run_episodes``)."""
     if steps < 2:
         raise SystemExit(f"control: --steps must be >= 2, got {steps}")
     try:
@@ -57,7 +62,9 @@ def run_control(
     t0 = time.perf_counter()
     prep = prepare(obj, sensor, floor, key=jax.random.fold_in(key, 0))
     prepare_s = time.perf_counter() - t0
-    run = run_goals(prep, prior, [gc], 1, steps, jax.random.fold_in(key, 1), spread=spread)
+    run = run_goals(
+        prep, prior, [gc], 1, steps, jax.random.fold_in(key, 1), spread=spread, hypotheses=hypotheses, keeping=keeping
+    )
     ep = jax.tree.map(lambda a: a[0], run.episodes)
     target = run.goals[0]
     summary = {
@@ -66,6 +73,9 @@ def run_control(
         "category": gc.category.value,
         "plant": {"ratio": float(run.plants.ratio[0]), "mu": float(run.plants.mu[0])},
         "prior": {"ratio": float(prior.ratio), "mu": float(prior.mu)},
+        "hypotheses": 1 if hypotheses is None else hypotheses.count,
+        "keep_contact": keeping is not None,
+        "pressing_steps": int(np.sum(ep.pressing)),
         **episode_summary(ep, target, obj, floor),
         "final_params": {"ratio": float(ep.params[-1, 0]), "mu": float(ep.params[-1, 1])},
         "timings": {"prepare_s": prepare_s, "episode_s": run.run_s},

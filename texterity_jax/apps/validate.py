@@ -28,6 +28,8 @@ import jax.numpy as jnp
 import numpy as np
 
 from texterity_jax.apps.pipeline import estimate_continuous, estimate_discrete, log_masks
+from texterity_jax.control.contact import ContactKeeping
+from texterity_jax.control.hypotheses import MultiHypothesis
 from texterity_jax.control.loop import Episode, goal_reached, run_episodes
 from texterity_jax.estimation.estimator import EstimatorController, Goal
 from texterity_jax.friction import PRIOR, FrictionData, FrictionParams, fit_friction
@@ -182,6 +184,8 @@ def closed_loop_report(
     prior: FrictionParams = PRIOR,
     batch_size: int | None = 1,
     devices: Devices = None,
+    hypotheses: MultiHypothesis | None = None,
+    keeping: ContactKeeping | None = None,
 ) -> tuple[dict, Episode, Goal]:
     """Closed-loop regrasp episodes on the MJX plant (``sim.plant.MjxPlant`` in ``control.loop``), scored.
 
@@ -190,7 +194,8 @@ def closed_loop_report(
     the friction ``prior``, the nominal floor and the object's symmetries, ``steps`` control steps. Then an
     insertion planned from the final continuous estimate (``sim.tasks.insertion_errors``) at each of
     ``task.clearances``. Episodes run ``batch_size`` at a time (rounded up to a multiple of the number of
-    ``devices``), each chunk split over ``devices`` (``control.loop.run_episodes``).
+    ``devices``), each chunk split over ``devices`` (``control.loop.run_episodes``, with its
+    ``hypotheses`` and ``keeping``).
 
     Returns:
         ``(report, episodes, goals)``: ``report`` with ``goal_success_rate`` (``control.loop.goal_reached``:
@@ -218,6 +223,8 @@ def closed_loop_report(
             jax.random.split(k_run, episodes),
             batch_size=batch_size,
             devices=devices,
+            hypotheses=hypotheses,
+            keeping=keeping,
         )
     )
     seconds = time.perf_counter() - t0
@@ -231,6 +238,8 @@ def closed_loop_report(
         est = {"single_shot": ep.single_shot, "discrete": ep.discrete, "continuous": ep.estimate}
         err = _stage_errors({k: np.asarray(v) for k, v in est.items()}, truth[b], obj)
         errors.append(err["summary"])
+        # the final estimate over a quarter turn from the truth's nearest symmetric twin: a half-turn flip
+        final = error_summary(np.asarray(ep.estimate[-1:]), truth[b, -1:], float(obj.l_obj), symmetries=obj.symmetries)
         rows.append(
             {
                 "start": np.asarray(X0s[b]).tolist(),
@@ -243,6 +252,9 @@ def closed_loop_report(
                 "inserted": {k: bool(v[b]) for k, v in inserted.items()},
                 "conditions": {k: np.asarray(v[b]).tolist() for k, v in params._asdict().items()},
                 "in_contact_share": float(np.mean(ep.in_contact)),
+                "wrong_twin": bool(final["rotation_error_deg"] > 90.0),
+                "pressing_steps": int(np.sum(ep.pressing)),
+                "leader_switches": int(np.sum(np.diff(np.asarray(ep.leader)) != 0)),
                 "finite": bool(np.all(np.isfinite(np.asarray(ep.estimate)))),
                 "errors": err["summary"],
             }
@@ -251,6 +263,9 @@ def closed_loop_report(
         "episodes": episodes,
         "steps": steps,
         "goal_success_rate": float(np.mean([r["goal_reached"] for r in rows])),
+        "hypotheses": 1 if hypotheses is None else hypotheses.count,
+        "keep_contact": keeping is not None,
+        "wrong_twin_share": float(np.mean([r["wrong_twin"] for r in rows])),
         "insertion_success": {k: float(np.mean(v)) for k, v in inserted.items()},
         "insertion": {
             "depth_mm": 1e3 * task.depth,
@@ -388,6 +403,8 @@ def validate(
     batch_size: int | None = 1,
     progress: bool = True,
     devices: Devices = None,
+    hypotheses: MultiHypothesis | None = None,
+    keeping: ContactKeeping | None = None,
 ) -> dict:
     """Simulate, estimate and control in MJX; write ``out/summary.json``, PNGs and the open-loop logs.
 
@@ -407,6 +424,8 @@ def validate(
         progress: progress bars.
         devices: the batches of episodes and logs are split over these (``sharding.Devices``; default every
             local device); the closed loop's ``batch_size`` is rounded up to a multiple of their number.
+        hypotheses, keeping: the closed loop's multi-hypothesis tracker and contact keeping
+            (:func:`closed_loop_report`; default neither).
 
     Returns:
         The summary: ``object``, ``episodes``, ``normalized_error`` / ``translation_error_mm`` /
@@ -444,7 +463,15 @@ def validate(
     seconds["estimate"] = time.perf_counter() - t0
     t0 = time.perf_counter()
     closed, sim, goals = closed_loop_report(
-        scene, prep, episodes, closed_loop_steps, k_loop, batch_size=batch_size, devices=devices
+        scene,
+        prep,
+        episodes,
+        closed_loop_steps,
+        k_loop,
+        batch_size=batch_size,
+        devices=devices,
+        hypotheses=hypotheses,
+        keeping=keeping,
     )
     seconds["closed_loop"] = time.perf_counter() - t0
     _plots(out, prep, logs, per_log, report, sim, goals)
