@@ -9,6 +9,10 @@ where the goal has them). Estimation: mean normalized error of the continuous, d
 estimates over each episode (paper: 0.10 / 0.20 / 1.52).
 
     python -m benchmarks.closed_loop [--quick] [--seeds N] [--steps T] [--objects NAME ...] [--jobs J]
+        [--hypotheses K] [--keep-contact] [--out FILE]
+
+``--hypotheses 2`` runs the multi-hypothesis tracker (``control.hypotheses``), ``--keep-contact`` contact keeping
+(``control.contact``); a wrong-twin episode ends with its continuous estimate over 90 deg from the truth.
 """
 
 from __future__ import annotations
@@ -17,16 +21,20 @@ import argparse
 import multiprocessing
 import time
 from concurrent.futures import ProcessPoolExecutor
+from pathlib import Path
 
 import jax
 import numpy as np
 from tqdm import tqdm
 
-from benchmarks.common import write_result
+from benchmarks.common import machine_info, write_result
+from texterity_jax.control.contact import ContactKeeping
 from texterity_jax.control.goals import GOALS, PLANT_NOMINAL, GoalConfig, run_goals
+from texterity_jax.control.hypotheses import MultiHypothesis
 from texterity_jax.control.loop import episode_summary
 from texterity_jax.geometry import Floor
 from texterity_jax.objects import BUILTIN_OBJECTS, ObjectModel
+from texterity_jax.outputs import write_json
 from texterity_jax.perception.prepare import prepare
 from texterity_jax.sensing.sensor import SensorModel
 
@@ -34,15 +42,26 @@ PAPER = {"continuous": 0.10, "discrete": 0.20, "single_shot": 1.52}
 
 
 def evaluate_object(
-    name: str, configs: list[tuple[int, GoalConfig]], seeds: int, steps: int, key: jax.Array
+    name: str,
+    configs: list[tuple[int, GoalConfig]],
+    seeds: int,
+    steps: int,
+    key: jax.Array,
+    hypotheses: int = 1,
+    keep_contact: bool = False,
 ) -> tuple[list[dict], dict]:
-    """Run every (goal, seed) episode of one object as one batch; returns per-episode rows and timings."""
+    """Run every (goal, seed) episode of one object as one batch (``hypotheses`` tracked, contact kept or
+    not); returns per-episode rows and timings."""
     obj, sensor, floor = ObjectModel.builtin(name), SensorModel.create(), Floor()
     t0 = time.perf_counter()
     k_prep, k_run = jax.random.split(key)
     prep = prepare(obj, sensor, floor, key=k_prep)
     prepare_s = time.perf_counter() - t0
-    run = run_goals(prep, PLANT_NOMINAL, [gc for _, gc in configs], seeds, steps, k_run, timed=True)
+    options = {
+        "hypotheses": MultiHypothesis(count=hypotheses) if hypotheses > 1 else None,
+        "keeping": ContactKeeping() if keep_contact else None,
+    }
+    run = run_goals(prep, PLANT_NOMINAL, [gc for _, gc in configs], seeds, steps, k_run, timed=True, **options)
     index = {gc: i for i, gc in configs}
     rows = []
     for b, (gc, seed) in enumerate(run.cases):
@@ -50,17 +69,20 @@ def evaluate_object(
         row = {"goal_index": index[gc], "goal": gc.name, "object": name, "category": gc.category.value, "seed": seed}
         row["plant"] = {"ratio": float(run.plants.ratio[b]), "mu": float(run.plants.mu[b])}
         row.update(episode_summary(ep, run.goals[b], obj, floor))
+        row["wrong_twin"] = row["final_estimate_error"]["rotation_error_deg"] > 90.0
+        row["pressing_steps"] = int(np.sum(ep.pressing))
+        row["leader_switches"] = int(np.sum(np.diff(np.asarray(ep.leader)) != 0))
         row["time_s"] = run.run_s / len(run.cases)
         rows.append(row)
     timing = {"prepare_s": prepare_s, "compile_s": run.compile_s, "run_s": run.run_s, "episodes": len(run.cases)}
     return rows, timing
 
 
-def _object_job(job: tuple[str, int, int, int]) -> tuple[list[dict], dict]:
-    name, seeds, steps, seed = job
+def _object_job(job: tuple[str, int, int, int, int, bool]) -> tuple[list[dict], dict]:
+    name, seeds, steps, seed, hypotheses, keep_contact = job
     configs = [(i, gc) for i, gc in enumerate(GOALS) if gc.object == name]
     key = jax.random.fold_in(jax.random.PRNGKey(seed), BUILTIN_OBJECTS.index(name))
-    return evaluate_object(name, configs, seeds, steps, key)
+    return evaluate_object(name, configs, seeds, steps, key, hypotheses, keep_contact)
 
 
 def _overall(rows: list[dict]) -> dict:
@@ -74,6 +96,8 @@ def _overall(rows: list[dict]) -> dict:
         "final_relative_trn_mm": float(np.mean([r["final_relative_trn_mm"] for r in rows])),
         "final_relative_rot_deg": float(np.mean([r["final_relative_rot_deg"] for r in rows])),
         "non_finite_episodes": int(sum(not r["finite"] for r in rows)),
+        "wrong_twin_episodes": int(sum(r["wrong_twin"] for r in rows)),
+        "pressing_steps": int(sum(r["pressing_steps"] for r in rows)),
     }
 
 
@@ -109,10 +133,13 @@ def main() -> None:
     parser.add_argument("--objects", nargs="*", default=list(BUILTIN_OBJECTS))
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--jobs", type=int, default=1, help="objects run in parallel processes (default 1)")
+    parser.add_argument("--hypotheses", type=int, default=1, help="hypotheses tracked (default 1)")
+    parser.add_argument("--keep-contact", action="store_true", help="press back onto the floor where contact opened")
+    parser.add_argument("--out", type=Path, help="write the record here instead of benchmarks/results/")
     args = parser.parse_args()
     seeds = args.seeds or (1 if args.quick else 3)
     steps = args.steps or (40 if args.quick else 80)
-    jobs = [(name, seeds, steps, args.seed) for name in args.objects]
+    jobs = [(name, seeds, steps, args.seed, args.hypotheses, args.keep_contact) for name in args.objects]
     if args.jobs > 1:
         with ProcessPoolExecutor(args.jobs, mp_context=multiprocessing.get_context("spawn")) as pool:
             results = list(tqdm(pool.map(_object_job, jobs), total=len(jobs), desc="objects"))
@@ -121,18 +148,21 @@ def main() -> None:
     rows = [row for obj_rows, _ in results for row in obj_rows]
     timings = {name: timing for (name, *_), (_, timing) in zip(jobs, results, strict=True)}
     print_table(rows)
-    write_result(
-        "closed_loop",
-        {
-            "seeds": seeds,
-            "steps": steps,
-            "prior": {"ratio": float(PLANT_NOMINAL.ratio), "mu": float(PLANT_NOMINAL.mu)},
-            "plant_spread": 0.3,
-            "overall": _overall(rows),
-            "timings": timings,
-            "episodes": rows,
-        },
-    )
+    record = {
+        "seeds": seeds,
+        "steps": steps,
+        "hypotheses": args.hypotheses,
+        "keep_contact": args.keep_contact,
+        "prior": {"ratio": float(PLANT_NOMINAL.ratio), "mu": float(PLANT_NOMINAL.mu)},
+        "plant_spread": 0.3,
+        "overall": _overall(rows),
+        "timings": timings,
+        "episodes": rows,
+    }
+    if args.out is None:
+        write_result("closed_loop", record)
+    else:
+        write_json(args.out, {"machine": machine_info(), **record})
 
 
 if __name__ == "__main__":

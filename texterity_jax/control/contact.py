@@ -4,10 +4,12 @@ Every plan assumes the object rests on the floor; once it is off (a plan that li
 than the prior), the pushes it commands move the object rigidly with the gripper and achieve nothing. The
 estimator cannot see it: its contact factors pull the estimated contact onto the floor. Touch and
 proprioception can: the object pose they give together, the measured gripper pose composed with the
-tactile measurement's relative pose (registered where the mask registered), has its lowest point above
-the floor by its clearance. Over ``lift_threshold`` (above the floor's, the gripper's and the
-registration's errors) the contact counts as open, and the gripper, instead of the plan's step, moves
-back toward the floor by the clearance (at most the per-step limit), keeping its angle.
+tactile measurement's relative pose, has its lowest point above the floor by its clearance
+(:func:`floor_clearance`). That clearance carries the tactile pose's error along the grasp (an elongated
+imprint fixes its position along itself poorly) and the floor prior's, both steady over an episode, so
+it is taken against its lowest value so far (the episode starts resting on the floor): over
+``lift_threshold`` above it the object has risen off the floor, and the gripper, instead of the plan's
+step, moves back toward the floor by that rise (at most the per-step limit), keeping its angle.
 
 Poses ``[x, y, theta]`` in W (m, rad).
 """
@@ -36,22 +38,29 @@ class ContactKeeping:
     """Settings of contact keeping (traced).
 
     Attributes:
-        lift_threshold: the contact counts as open when the floor clearance exceeds this (m): above the
-            MJX floor's randomised offset (0.5 mm) plus the registration's and proprioception's errors.
+        lift_threshold: the contact counts as open when the floor clearance exceeds its lowest value so far
+            by this (m): above the frame-to-frame error of the tactile pose along the grasp and of
+            proprioception.
     """
 
-    lift_threshold: jax.Array | float = 1e-3
+    lift_threshold: jax.Array | float = 1.5e-3
 
-    def lost(self, clearance: jax.Array) -> jax.Array:
-        """``()`` bool: the floor contact is open at a step of :func:`floor_clearance` ``clearance`` (m)."""
-        return clearance > self.lift_threshold
+    @staticmethod
+    def empty_state() -> jax.Array:
+        """The lowest clearance seen before an episode: none (``inf``)."""
+        return jnp.float32(jnp.inf)
+
+    def lost(self, lowest: jax.Array, clearance: jax.Array) -> tuple[jax.Array, jax.Array, jax.Array]:
+        """``(lowest clearance so far, () bool lost, () rise above it)`` at a step of :func:`floor_clearance`
+        ``clearance`` (m), ``lowest`` the lowest before it."""
+        lowest = jnp.minimum(lowest, clearance)
+        rise = clearance - lowest
+        return lowest, rise > self.lift_threshold, rise
 
     def command(
-        self, g: jax.Array, g_plan: jax.Array, clearance: jax.Array, floor: Floor, max_trn: jax.Array | float
-    ) -> tuple[jax.Array, jax.Array]:
-        """``((3,) command, () bool lost)``: the plan's command ``g_plan`` while the contact holds, else the
-        gripper pose ``g`` moved back along the floor normal by ``clearance`` (m), at most ``max_trn``, its
-        angle held."""
-        lost = self.lost(clearance)
-        down = jnp.minimum(clearance, max_trn) * floor.normal()
-        return jnp.where(lost, g - jnp.concatenate([down, jnp.zeros(1)]), g_plan), lost
+        self, g: jax.Array, g_plan: jax.Array, lost: jax.Array, rise: jax.Array, floor: Floor, max_trn
+    ) -> jax.Array:
+        """``(3,)`` the plan's command ``g_plan`` unless ``lost``, else the gripper pose ``g`` moved back along
+        the floor normal by ``rise`` (m), at most ``max_trn``, its angle held."""
+        down = jnp.minimum(rise, max_trn) * floor.normal()
+        return jnp.where(lost, g - jnp.concatenate([down, jnp.zeros(1)]), g_plan)

@@ -78,9 +78,13 @@ class Episode(NamedTuple):
     leader: jax.Array | None = None
 
 
-def empty_state(ctrl: EstimatorController, hypotheses: MultiHypothesis | None = None):
-    """The estimator's state before an episode: ``ctrl.empty_state()``, or the tracker's of ``hypotheses``."""
-    return ctrl.empty_state() if hypotheses is None else hypotheses.empty_state(ctrl)
+def empty_state(
+    ctrl: EstimatorController, hypotheses: MultiHypothesis | None = None, keeping: ContactKeeping | None = None
+):
+    """The estimator's state before an episode: ``ctrl.empty_state()``, or the tracker's of ``hypotheses``;
+    with ``keeping`` paired with contact keeping's (``(state, lowest clearance)``, :func:`control_step`'s)."""
+    state = ctrl.empty_state() if hypotheses is None else hypotheses.empty_state(ctrl)
+    return state if keeping is None else (state, keeping.empty_state())
 
 
 def update(
@@ -141,19 +145,23 @@ def control_step(
     """Sense, estimate and command for one episode: ``(front-end state, estimator state, this step's
     record (an :class:`Episode` of scalars), (3,) gripper command)``. ``hypotheses``: track several
     (:func:`update`); ``keeping``: press back onto the floor where the contact opened
-    (``contact.ContactKeeping``) instead of the plan's step."""
+    (``contact.ContactKeeping``) instead of the plan's step (``state`` then :func:`empty_state`'s pair)."""
     truth = plant.truth(conditions, plant_state)
     obs = plant.observe(conditions, plant_state, key)
     evidence = frontend.raw_evidence(obs.mask)
+    if keeping is not None:
+        state, lowest = state
     fstate, state, meas, est = update(
         frontend, ctrl, fstate, state, obs.gripper, evidence, goal, obs.mask, hypotheses=hypotheses
     )
     hold = estimate_at_goal(est, goal, ctrl.floor, ctrl.symmetries)
     g_cmd = next_command(truth.gripper, est, max_trn, max_rot, hold)
+    leader = jnp.int32(0) if hypotheses is None else state.leader
     pressing = jnp.asarray(False)
     if keeping is not None:
-        clearance = floor_clearance(ctrl.hull, ctrl.floor, obs.gripper, meas)
-        g_cmd, pressing = keeping.command(truth.gripper, g_cmd, clearance, ctrl.floor, max_trn)
+        lowest, pressing, rise = keeping.lost(lowest, floor_clearance(ctrl.hull, ctrl.floor, obs.gripper, meas))
+        g_cmd = keeping.command(truth.gripper, g_cmd, pressing, rise, ctrl.floor, max_trn)
+        state = (state, lowest)
     record = Episode(
         gripper=truth.gripper,
         object=truth.object,
@@ -167,7 +175,7 @@ def control_step(
         status=est.status,
         plan_status=est.plan_status,
         pressing=pressing,
-        leader=jnp.int32(0) if hypotheses is None else state.leader,
+        leader=leader,
     )
     return fstate, state, record, g_cmd
 
@@ -289,7 +297,7 @@ def _episode_scan(
         fstate, state, record, g_cmd = control_step(*args, hypotheses, keeping)
         return (plant.advance(conditions, plant_state, g_cmd), fstate, state), record
 
-    init = (plant.start(conditions, g0, X0), frontend.empty_state(), empty_state(ctrl, hypotheses))
+    init = (plant.start(conditions, g0, X0), frontend.empty_state(), empty_state(ctrl, hypotheses, keeping))
     _, records = jax.lax.scan(body, init, jax.random.split(key, steps))
     return records
 
@@ -398,7 +406,7 @@ def _host_loop(plant, frontend, ctrl, goals, conditions, g0s, X0s, keys, limits,
     """A chunk of episodes stepped from the host: per control step one jitted sense + estimate + plan and
     one jitted plant advance (compiled apart, a new ``steps`` costs no compilation)."""
     batched = lambda tree: jax.tree.map(lambda a: jnp.broadcast_to(a, (size, *a.shape)), tree)  # noqa: E731
-    empty = (batched(frontend.empty_state()), batched(empty_state(ctrl, options[0])))
+    empty = (batched(frontend.empty_state()), batched(empty_state(ctrl, *options)))
     (fstate, state), _ = shard_batch(empty, mesh)
     plant_state = _start_batch(plant, conditions, g0s, X0s)
     step_keys = jax.vmap(lambda k: jax.random.split(k, steps), out_axes=1)(keys)  # (T, size, 2)
