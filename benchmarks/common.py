@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 import os
 import platform
 import statistics
@@ -62,6 +63,18 @@ def sample_times(fn: Callable[[], object], repeats: int = 20, warmup: int = 3) -
 def median_time(fn: Callable[[], object], repeats: int = 20, warmup: int = 3) -> float:
     """Median wall time (s) of ``fn()`` after ``warmup`` calls."""
     return statistics.median(sample_times(fn, repeats, warmup))
+
+
+def wilson_interval(successes: int, n: int, z: float = 1.959964) -> tuple[float, float]:
+    """Wilson score interval of a success rate (``z``: 95 % by default), ``(lower, upper)``; ``(0, 1)`` for
+    ``n = 0``. Unlike the normal approximation it stays inside [0, 1] and is not empty at 0 or n successes."""
+    if n == 0:
+        return 0.0, 1.0
+    p = successes / n
+    denom = 1.0 + z * z / n
+    centre = (p + z * z / (2 * n)) / denom
+    half = z * math.sqrt(p * (1.0 - p) / n + z * z / (4.0 * n * n)) / denom
+    return max(0.0, centre - half), min(1.0, centre + half)
 
 
 def write_result(name: str, payload: dict) -> Path:

@@ -23,6 +23,14 @@ Overall = mean over objects (as the paper's), also over the paper's four objects
     python benchmarks/mjx_validation.py --closed-loop-episodes 0                 # Table I + friction only
     python benchmarks/mjx_validation.py --episodes 0 --objects aux pin --merge   # Table II of two objects,
                                                                                  # kept with the rest
+    python benchmarks/mjx_validation.py --episodes 0 --friction-episodes 0 --closed-loop-episodes 50 \
+        --hypotheses 2 --keep-contact --batch-size 0 --out results/mjx_table_ii_k2_gpu.json  # Table II at scale
+
+Table II rows carry 95 % Wilson intervals of goal success and insertion, the episodes whose final estimate
+is a half-turn flip (``wrong_twin``), the steps spent per class (pressing back onto the floor, off the floor,
+hypothesis hand-overs) and the closed loop's wall time including compilation (``seconds``).
+``--hypotheses K`` tracks K hypotheses (``control.hypotheses``), ``--keep-contact`` keeps the floor contact
+(``control.contact``), ``--batch-size 0`` vmaps every closed-loop episode of an object together (one GPU).
 """
 
 from __future__ import annotations
@@ -39,7 +47,7 @@ import numpy as np
 import trimesh
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from common import RESULTS_DIR, write_result  # noqa: E402
+from common import RESULTS_DIR, machine_info, wilson_interval, write_result  # noqa: E402
 
 from texterity_jax.apps.validate import (  # noqa: E402
     STAGES,
@@ -48,7 +56,10 @@ from texterity_jax.apps.validate import (  # noqa: E402
     friction_report,
     simulate_mjx,
 )
+from texterity_jax.control.contact import ContactKeeping  # noqa: E402
+from texterity_jax.control.hypotheses import MultiHypothesis  # noqa: E402
 from texterity_jax.objects import BUILTIN_OBJECTS, ObjectModel  # noqa: E402
+from texterity_jax.outputs import write_json  # noqa: E402
 from texterity_jax.perception.prepare import prepare  # noqa: E402
 from texterity_jax.sensing.sensor import SensorModel  # noqa: E402
 from texterity_jax.sim.scene import build_scene  # noqa: E402
@@ -110,10 +121,39 @@ def evaluate(obj: ObjectModel, args, key: jax.Array) -> dict:
         timings["friction_s"] = time.perf_counter() - t0
     if args.closed_loop_episodes > 0:
         t0 = time.perf_counter()
-        closed, _, _ = closed_loop_report(scene, prep, args.closed_loop_episodes, args.closed_loop_steps, k_loop)
+        options = {
+            "batch_size": args.batch_size or None,
+            "hypotheses": MultiHypothesis(count=args.hypotheses) if args.hypotheses > 1 else None,
+            "keeping": ContactKeeping() if args.keep_contact else None,
+        }
+        closed, _, _ = closed_loop_report(
+            scene, prep, args.closed_loop_episodes, args.closed_loop_steps, k_loop, **options
+        )
         timings["closed_loop_s"] = time.perf_counter() - t0
-        row["table_ii"] = closed
+        row["table_ii"] = {**closed, **table_ii_extras(closed)}
     return row
+
+
+def table_ii_extras(closed: dict) -> dict:
+    """95 % Wilson intervals of goal success and of insertion at each clearance, the wrong-twin episodes and
+    the steps spent per class, from a ``closed_loop_report``."""
+    rows, n = closed["rows"], closed["episodes"]
+    count = lambda flags: int(sum(flags))  # noqa: E731
+    wilson = {"goal": wilson_interval(count(r["goal_reached"] for r in rows), n)}
+    for k in closed["insertion_success"]:
+        wilson[k] = wilson_interval(count(r["inserted"][k] for r in rows), n)
+    steps = closed["steps"]
+    return {
+        "wilson_95": wilson,
+        "wrong_twin_episodes": count(r["wrong_twin"] for r in rows),
+        "steps_per_class": {
+            "pressing_back": count(r["pressing_steps"] for r in rows),
+            "off_floor": int(round(sum((1.0 - r["in_contact_share"]) * steps for r in rows))),
+            "leader_switches": count(r["leader_switches"] for r in rows),
+            "all": n * steps,
+        },
+        "episodes_off_floor_over_10pct": count(r["in_contact_share"] < 0.9 for r in rows),
+    }
 
 
 def _merge(rows: list[dict], row: dict) -> list[dict]:
@@ -189,6 +229,14 @@ def print_tables(rows: list[dict], overall: dict) -> None:
                 for i, k in enumerate(("1mm", "0.5mm"))
             ]
             print(f"{r['object']:20s} {round(c['goal_success_rate'] * n):4d}/{n:<3d} {cells[0]:>12s} {cells[1]:>12s}")
+            if "wilson_95" in c:
+                lo, hi = c["wilson_95"]["goal"]
+                cls = c["steps_per_class"]
+                print(
+                    f"{'':20s} goal 95 % [{lo:.0%}, {hi:.0%}], wrong twin {c['wrong_twin_episodes']}, steps pressing "
+                    f"back {cls['pressing_back']}, off the floor {cls['off_floor']} of {cls['all']}, "
+                    f"{c['seconds']:.0f} s incl. compilation"
+                )
 
 
 def main() -> None:
@@ -206,6 +254,12 @@ def main() -> None:
     parser.add_argument(
         "--merge", action="store_true", help="update the objects' parts in the existing results file, keep the rest"
     )
+    parser.add_argument("--hypotheses", type=int, default=1, help="closed-loop hypotheses tracked (default 1)")
+    parser.add_argument("--keep-contact", action="store_true", help="press back onto the floor where contact opened")
+    parser.add_argument(
+        "--batch-size", type=int, default=1, help="closed-loop episodes vmapped together (default 1; 0: all)"
+    )
+    parser.add_argument("--out", type=Path, help="write the record here instead of benchmarks/results/")
     args = parser.parse_args()
     defaults = (3, 30, 4, 2, 30) if args.quick else (8, 60, 32, 10, 60)
     fields = ("episodes", "steps", "friction_episodes", "closed_loop_episodes", "closed_loop_steps")
@@ -214,9 +268,12 @@ def main() -> None:
             setattr(args, name, value)
     names = args.objects or (["aux", "user"] if args.quick else [*BUILTIN_OBJECTS, "user"])
     key = jax.random.PRNGKey(args.seed)
-    previous = RESULTS_DIR / ("mjx_validation_gpu.json" if jax.default_backend() == "gpu" else "mjx_validation.json")
+    default = RESULTS_DIR / ("mjx_validation_gpu.json" if jax.default_backend() == "gpu" else "mjx_validation.json")
+    previous = args.out or default
     rows = json.loads(previous.read_text())["objects"] if args.merge and previous.exists() else []
     payload = {
+        "hypotheses": args.hypotheses,
+        "keep_contact": args.keep_contact,
         "insertion_depth_mm": 10.0,
         "paper": {"table_i": PAPER_TABLE_I, "table_ii": PAPER_TABLE_II},
     }
@@ -231,7 +288,11 @@ def main() -> None:
             index = all_names.index(obj.name)
             rows = _merge(rows, evaluate(obj, args, jax.random.fold_in(key, index)))
             overall = {"all": _overall(rows, all_names), "paper_objects": _overall(rows, PAPER_TABLE_II)}
-            write_result("mjx_validation", {**payload, "objects": rows, "overall": overall})
+            record = {**payload, "objects": rows, "overall": overall}
+            if args.out is None:
+                write_result("mjx_validation", record)
+            else:
+                write_json(args.out, {"machine": machine_info(), **record})
     print_tables(rows, overall)
 
 
