@@ -15,7 +15,7 @@ from estimation_helpers import GRIPPER_NOISE, HULL, TRUTH, tactile_measurement
 from texterity_jax.control.contact import ContactKeeping, floor_clearance
 from texterity_jax.control.goals import PLANT_NOMINAL, goals_for
 from texterity_jax.control.loop import run_episodes
-from texterity_jax.control.plants import FrictionPlant, FrictionState
+from texterity_jax.control.plants import FrictionPlant, FrictionState, noisy_observation
 from texterity_jax.estimation.estimator import EstimatorController
 from texterity_jax.friction.model import Mode, rollout
 from texterity_jax.geometry import Floor, compose, lowest_point, relative
@@ -101,8 +101,9 @@ class _LiftedOnce(FrictionPlant):
     def truth(self, conditions, state):
         return super().truth(conditions, state[0])
 
-    def observe(self, conditions, state, key):
-        return super().observe(conditions, state[0], key)
+    def observe(self, conditions, state, key):  # FrictionPlant.observe would call this class's truth
+        truth = super().truth(conditions, state[0])
+        return noisy_observation(self.sensor, self.obj, truth, key, self.noise.gripper, self.noise.flip)
 
     def advance(self, conditions, state, g_cmd):
         s, t = state
