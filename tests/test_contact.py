@@ -60,9 +60,9 @@ def test_the_detector_flags_the_steps_off_the_floor_and_only_those(lift):
         jax.vmap(lambda gp, m: floor_clearance(jnp.asarray(HULL, jnp.float32), FLOOR, gp, m))(g_meas, meas)
     )
     assert np.all(np.abs(measured - clearance) > 1e-3)  # the tactile pose's steady error: no absolute test
-    lowest, lost, rise = keeping.empty_state(), [], []
+    state, lost, rise = keeping.empty_state(), [], []
     for c in measured:
-        lowest, lost_t, rise_t = keeping.lost(lowest, jnp.float32(c))
+        state, lost_t, rise_t = keeping.lost(state, jnp.float32(c))
         lost.append(bool(lost_t))
         rise.append(float(rise_t))
     lost, true_rise = np.asarray(lost), clearance - np.minimum.accumulate(clearance)
@@ -138,4 +138,4 @@ def test_a_closed_loop_lifted_off_the_floor_presses_back_onto_it():
     in_contact, pressing = np.asarray(ep.in_contact[0]), np.asarray(ep.pressing[0])
     assert not in_contact[3] and not pressing[:3].any(), (in_contact, pressing)
     assert pressing[3:5].all(), pressing  # 3 mm up: pressed back at most 1 mm per step
-    assert in_contact[7:].all() and not pressing[8:].any(), (in_contact, pressing)
+    assert in_contact[7:].all() and not pressing[9:].any(), (in_contact, pressing)

@@ -9,7 +9,8 @@ tactile measurement's relative pose, has its lowest point above the floor by its
 imprint fixes its position along itself poorly) and the floor prior's, both steady over an episode, so
 it is taken against its lowest value so far (the episode starts resting on the floor): over
 ``lift_threshold`` above it the object has risen off the floor, and the gripper, instead of the plan's
-step, moves back toward the floor by that rise (at most the per-step limit), keeping its angle.
+step, moves back toward the floor by that rise (at most the per-step limit), keeping its angle, until the
+rise is within ``release`` (hysteresis: a rise just under the threshold is not left open).
 
 Poses ``[x, y, theta]`` in W (m, rad).
 """
@@ -41,21 +42,25 @@ class ContactKeeping:
         lift_threshold: the contact counts as open when the floor clearance exceeds its lowest value so far
             by this (m): above the frame-to-frame error of the tactile pose along the grasp and of
             proprioception.
+        release: once open, the contact counts as open until the rise is within this (m).
     """
 
     lift_threshold: jax.Array | float = 1.5e-3
+    release: jax.Array | float = 3e-4
 
     @staticmethod
-    def empty_state() -> jax.Array:
-        """The lowest clearance seen before an episode: none (``inf``)."""
-        return jnp.float32(jnp.inf)
+    def empty_state() -> tuple[jax.Array, jax.Array]:
+        """Before an episode: the lowest clearance seen (none, ``inf``) and whether the contact is open."""
+        return jnp.float32(jnp.inf), jnp.asarray(False)
 
-    def lost(self, lowest: jax.Array, clearance: jax.Array) -> tuple[jax.Array, jax.Array, jax.Array]:
-        """``(lowest clearance so far, () bool lost, () rise above it)`` at a step of :func:`floor_clearance`
-        ``clearance`` (m), ``lowest`` the lowest before it."""
+    def lost(self, state: tuple[jax.Array, jax.Array], clearance: jax.Array):
+        """``(state, () bool lost, () rise)`` at a step of :func:`floor_clearance` ``clearance`` (m): the rise
+        above the lowest clearance so far; lost over ``lift_threshold``, or over ``release`` while lost."""
+        lowest, was_lost = state
         lowest = jnp.minimum(lowest, clearance)
         rise = clearance - lowest
-        return lowest, rise > self.lift_threshold, rise
+        lost = (rise > self.lift_threshold) | (was_lost & (rise > self.release))
+        return (lowest, lost), lost, rise
 
     def command(
         self, g: jax.Array, g_plan: jax.Array, lost: jax.Array, rise: jax.Array, floor: Floor, max_trn

@@ -82,7 +82,8 @@ def empty_state(
     ctrl: EstimatorController, hypotheses: MultiHypothesis | None = None, keeping: ContactKeeping | None = None
 ):
     """The estimator's state before an episode: ``ctrl.empty_state()``, or the tracker's of ``hypotheses``;
-    with ``keeping`` paired with contact keeping's (``(state, lowest clearance)``, :func:`control_step`'s)."""
+    with ``keeping`` paired with contact keeping's (``ContactKeeping.empty_state``), as :func:`control_step`
+    takes it."""
     state = ctrl.empty_state() if hypotheses is None else hypotheses.empty_state(ctrl)
     return state if keeping is None else (state, keeping.empty_state())
 
@@ -150,7 +151,7 @@ def control_step(
     obs = plant.observe(conditions, plant_state, key)
     evidence = frontend.raw_evidence(obs.mask)
     if keeping is not None:
-        state, lowest = state
+        state, kept = state
     fstate, state, meas, est = update(
         frontend, ctrl, fstate, state, obs.gripper, evidence, goal, obs.mask, hypotheses=hypotheses
     )
@@ -159,9 +160,9 @@ def control_step(
     leader = jnp.int32(0) if hypotheses is None else state.leader
     pressing = jnp.asarray(False)
     if keeping is not None:
-        lowest, pressing, rise = keeping.lost(lowest, floor_clearance(ctrl.hull, ctrl.floor, obs.gripper, meas))
+        kept, pressing, rise = keeping.lost(kept, floor_clearance(ctrl.hull, ctrl.floor, obs.gripper, meas))
         g_cmd = keeping.command(truth.gripper, g_cmd, pressing, rise, ctrl.floor, max_trn)
-        state = (state, lowest)
+        state = (state, kept)
     record = Episode(
         gripper=truth.gripper,
         object=truth.object,
