@@ -189,7 +189,8 @@ def _overall(rows: list[dict], names) -> dict:
 def print_tables(rows: list[dict], overall: dict) -> None:
     print("\nTable I analogue (MJX): normalized error (mm / deg); paper in brackets")
     print(f"{'object':20s}" + "".join(f" {s:>26s}" for s in STAGES))
-    for r in [r for r in rows if "table_i" in r] + [{"object": "overall", "table_i": overall["all"]}]:
+    table_i = [r for r in rows if "table_i" in r]
+    for r in table_i + ([{"object": "overall", "table_i": overall["all"]}] if table_i else []):
         t = r["table_i"]
         paper = PAPER_TABLE_I.get(r["object"], {})
         cells = []
