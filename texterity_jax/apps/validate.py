@@ -68,8 +68,8 @@ STAGES = ("single_shot", "discrete", "continuous")
 
 MJX_ONE_STEP_NOISE = 3e-4
 """Std of one scaled one-step residual component of the friction model on MJX logs (its mismatch to the
-physics, at the true parameters): the fit's ``noise`` for them. The library default (0.02) is for estimated
-poses, and on MJX's ground truth it let the prior outweigh every log."""
+physics, at the true parameters): the fit's ``noise`` for them (the library default, 0.02, is for estimated
+poses)."""
 
 
 def clearance_label(clearance: float) -> str:

@@ -206,8 +206,7 @@ def lift_onto_floor(contact: jax.Array, floor: Floor) -> jax.Array:
 
     A logged contact below the floor is a compliant floor's penetration (in MuJoCo a loaded contact sinks by
     a fraction of a millimetre), not a gap the next step should close; one-step predictions of logs start
-    from the lifted contact (closing the penetration each step was a larger error than the friction
-    parameters' effect)."""
+    from the lifted contact."""
     return contact - jnp.minimum(floor.signed_distance(contact), 0.0)[..., None] * floor.normal()
 
 

@@ -275,6 +275,35 @@ class _Load(NamedTuple):
     """``(2,)`` unit floor-force direction (zeros without force)."""
 
 
+def _choose_mode(un, tol, stick_ok, neg, pos):
+    """The step's mode (module doc, "Mode choice") and ``pick(on_stick, on_neg, on_pos, otherwise)``, which
+    selects the value of that mode: the same for every limit surface.
+
+    ``stick_ok(slack)``: the stick solution lies in the friction cone up to ``slack``; ``neg`` and ``pos``:
+    ``(kappa, s, solvable)`` of the sliding edges ``beta = +mu`` (toward -t) and ``beta = -mu``.
+    """
+    (kappa_neg, s_neg, neg_solvable), (kappa_pos, s_pos, pos_solvable) = neg, pos
+
+    def loaded_mode(slack, otherwise):
+        """The first loaded mode consistent up to ``slack`` (stick, slide toward -t, toward +t), else ``otherwise``."""
+        stick = stick_ok(slack)
+        neg_ok = neg_solvable & (kappa_neg >= -slack) & (s_neg <= slack)
+        pos_ok = pos_solvable & (kappa_pos >= -slack) & (-s_pos <= slack)
+        return jnp.where(
+            stick, Mode.STICK, jnp.where(neg_ok, Mode.SLIDE_NEG, jnp.where(pos_ok, Mode.SLIDE_POS, otherwise))
+        )
+
+    # The exactly consistent mode where there is one (the slack would accept a neighbouring mode up to ``tol``
+    # outside its cone, whose solution differs in proportion), the slack for rounding on the boundaries.
+    mode = jnp.where(un < 0, Mode.SEPARATE, loaded_mode(0.0, loaded_mode(tol, Mode.INCONSISTENT))).astype(jnp.int32)
+    stick, neg_mode, pos_mode = mode == Mode.STICK, mode == Mode.SLIDE_NEG, mode == Mode.SLIDE_POS
+
+    def pick(on_stick, on_neg, on_pos, otherwise):
+        return jnp.where(stick, on_stick, jnp.where(neg_mode, on_neg, jnp.where(pos_mode, on_pos, otherwise)))
+
+    return mode, pick
+
+
 def _ellipsoid_load(ut, un, mt, mn, params: FrictionParams, tol, dtype) -> _Load:
     """The ellipsoid's modes in closed form (module doc): Sherman-Morrison for stick, a division per edge."""
     ratio_sq = jnp.asarray(params.ratio, dtype) ** 2
@@ -296,22 +325,13 @@ def _ellipsoid_load(ut, un, mt, mn, params: FrictionParams, tol, dtype) -> _Load
     kappa_neg, s_neg, neg_solvable = edge(1.0)  # F_T = +mu F_N: the contact slides toward -t
     kappa_pos, s_pos, pos_solvable = edge(-1.0)
 
-    def loaded_mode(slack, otherwise):
-        """The first loaded mode consistent up to ``slack`` (stick, slide toward -t, toward +t), else ``otherwise``."""
-        stick_ok = jnp.abs(pt_stick) <= mu * pn_stick + slack
-        neg_ok = neg_solvable & (kappa_neg >= -slack) & (s_neg <= slack)
-        pos_ok = pos_solvable & (kappa_pos >= -slack) & (-s_pos <= slack)
-        return jnp.where(
-            stick_ok, Mode.STICK, jnp.where(neg_ok, Mode.SLIDE_NEG, jnp.where(pos_ok, Mode.SLIDE_POS, otherwise))
-        )
-
-    # The exactly consistent mode where there is one (the slack would accept a neighbouring mode up to ``tol``
-    # outside its cone, whose solution differs in proportion), the slack for rounding on the boundaries.
-    mode = jnp.where(un < 0, Mode.SEPARATE, loaded_mode(0.0, loaded_mode(tol, Mode.INCONSISTENT))).astype(jnp.int32)
-    stick, neg, pos = mode == Mode.STICK, mode == Mode.SLIDE_NEG, mode == Mode.SLIDE_POS
-
-    def pick(on_stick, on_neg, on_pos, otherwise):
-        return jnp.where(stick, on_stick, jnp.where(neg, on_neg, jnp.where(pos, on_pos, otherwise)))
+    mode, pick = _choose_mode(
+        un,
+        tol,
+        lambda slack: jnp.abs(pt_stick) <= mu * pn_stick + slack,  # inside the cone |F_T| <= mu F_N
+        (kappa_neg, s_neg, neg_solvable),
+        (kappa_pos, s_pos, pos_solvable),
+    )
 
     pt = pick(pt_stick, kappa_neg * mu, -kappa_pos * mu, 0.0)  # scaled floor force p = kappa F
     pn = pick(pn_stick, kappa_neg, kappa_pos, 0.0)
@@ -404,20 +424,11 @@ def _pnorm_load(ut, un, mt, mn, params: FrictionParams, axes, tol, dtype) -> _Lo
     kappa_pos, s_pos, pos_solvable, v_pos, w_pos = edge(-1.0)
     u_norm = jnp.sqrt(u @ u)
 
-    def loaded_mode(slack, otherwise):
+    def stick_ok(slack):
         angle_slack = slack / jnp.maximum(u_norm, jnp.finfo(dtype).tiny)
-        stick_ok = (target <= sweep + angle_slack) | (2 * jnp.pi - target <= angle_slack) | ~moving
-        neg_ok = neg_solvable & (kappa_neg >= -slack) & (s_neg <= slack)
-        pos_ok = pos_solvable & (kappa_pos >= -slack) & (-s_pos <= slack)
-        return jnp.where(
-            stick_ok, Mode.STICK, jnp.where(neg_ok, Mode.SLIDE_NEG, jnp.where(pos_ok, Mode.SLIDE_POS, otherwise))
-        )
+        return (target <= sweep + angle_slack) | (2 * jnp.pi - target <= angle_slack) | ~moving
 
-    mode = jnp.where(un < 0, Mode.SEPARATE, loaded_mode(0.0, loaded_mode(tol, Mode.INCONSISTENT))).astype(jnp.int32)
-    stick, neg, pos = mode == Mode.STICK, mode == Mode.SLIDE_NEG, mode == Mode.SLIDE_POS
-
-    def pick(on_stick, on_neg, on_pos, otherwise):
-        return jnp.where(stick, on_stick, jnp.where(neg, on_neg, jnp.where(pos, on_pos, otherwise)))
+    mode, pick = _choose_mode(un, tol, stick_ok, (kappa_neg, s_neg, neg_solvable), (kappa_pos, s_pos, pos_solvable))
 
     slip = pick(kappa_stick * v_stick, v_neg, v_pos, jnp.zeros(2, dtype))
     slip_omega = pick(kappa_stick * w_stick, w_neg, w_pos, 0.0)
