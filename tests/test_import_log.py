@@ -91,24 +91,16 @@ def test_calibrate_sensor_cli_measures_markers_and_floor(tmp_path):
     assert not reconstruct_mask(drifted.frames[2:], drifted.reference, got).any()
 
 
+def _import(files: dict, out, cwd):
+    """``texterity import`` of ``export_log``'s ``files`` (object pin) into ``out``, in a subprocess."""
+    args = ["--poses", str(files["poses"]), "--reference", str(files["reference"]), "--sensor", str(files["sensor"])]
+    return _cli("import", str(files["frames"]), *args, "--object", "pin", "--out", str(out), cwd=cwd)
+
+
 def test_import_cli_rejects_mismatched_poses(simulated_log, tmp_path):
     files = export_log(simulated_log, tmp_path)
     files["poses"].write_text("t_s,x_m,y_m,theta_rad\n0,0,0,0\n")
-    r = _cli(
-        "import",
-        str(files["frames"]),
-        "--poses",
-        str(files["poses"]),
-        "--reference",
-        str(files["reference"]),
-        "--sensor",
-        str(files["sensor"]),
-        "--object",
-        "pin",
-        "--out",
-        str(tmp_path / "l.npz"),
-        cwd=tmp_path,
-    )
+    r = _import(files, tmp_path / "l.npz", tmp_path)
     assert r.returncode != 0 and "1 rows" in r.stderr and not (tmp_path / "l.npz").exists()
 
 
@@ -132,21 +124,7 @@ def test_simulated_log_round_trip_gives_the_same_estimates(tmp_path):
     )
     original = tmp_path / "sim" / "episode_0000.npz"
     files = export_log(logs.load(original), tmp_path / "rec")
-    r = _cli(
-        "import",
-        str(files["frames"]),
-        "--poses",
-        str(files["poses"]),
-        "--reference",
-        str(files["reference"]),
-        "--sensor",
-        str(files["sensor"]),
-        "--object",
-        "pin",
-        "--out",
-        str(tmp_path / "imported.npz"),
-        cwd=tmp_path,
-    )
+    r = _import(files, tmp_path / "imported.npz", tmp_path)
     assert r.returncode == 0, r.stderr
     for name in ("original", "imported"):
         log = original if name == "original" else tmp_path / "imported.npz"
