@@ -503,38 +503,6 @@ def _columns(fg: FactorGroup, layout: dict[str, tuple[int, int]]) -> jax.Array:
     )
 
 
-def _hessian(problem: Problem, values: Values) -> jax.Array:
-    """``(D, D)`` the exact tangent Hessian of the cost at ``values`` (Gauss-Newton's ``J^T W J`` plus the
-    residuals' and robust losses' curvature), assembled from each instance's ``(Dk, Dk)`` block: each group's
-    cost is a sum over instances, so ``Dk`` forward-over-reverse passes, one per local tangent direction of
-    every instance at once, give all its blocks."""
-    layout, dim = values.layout(), values.tangent_dim
-    index, entries = [], []
-    for fg in problem.factors:
-        kinds = [values.kind(name) for name in fg.variables]
-        dims = [layout[name][1] for name in fg.variables]
-        xs = tuple(values[name][idx] for name, idx in zip(fg.variables, fg.indices, strict=True))
-        splits = list(np.cumsum(dims)[:-1])
-
-        def cost(delta, fg=fg, kinds=kinds, xs=xs, splits=splits):
-            moved = [
-                _retract_first_order(k, x, p)
-                for k, x, p in zip(kinds, xs, jnp.split(delta, splits, axis=1), strict=True)
-            ]
-            r = jax.vmap(lambda *args, fg=fg: fg.residual(*args))(*moved, *fg.data)
-            return jnp.sum(_whiten(fg, r)[2])
-
-        zero = jnp.zeros((fg.num_factors, sum(dims)), xs[0].dtype)
-        columns = jax.vmap(
-            lambda e, cost=cost, zero=zero: jax.jvp(jax.grad(cost), (zero,), (jnp.broadcast_to(e, zero.shape),))[1]
-        )(jnp.eye(zero.shape[1], dtype=zero.dtype))  # (Dk, M, Dk): [k, m, i] = d^2 cost_m / d delta_i d delta_k
-        cols = _columns(fg, layout)
-        index.append((cols[:, :, None] * dim + cols[:, None, :]).reshape(-1))
-        entries.append(jnp.moveaxis(columns, 0, -1).reshape(-1))
-    flat = jnp.zeros(dim * dim, values.flat().dtype).at[jnp.concatenate(index)].add(jnp.concatenate(entries))
-    return flat.reshape(dim, dim)
-
-
 class Linearization(NamedTuple):
     """Gauss-Newton normal equations of (a selection of) a problem's factors at some values."""
 
@@ -629,6 +597,16 @@ def solve(problem: Problem, init: Values, config: LMConfig | None = None) -> tup
         ``(values, status)``. A non-finite initial cost or linearisation gives ``Status.FAILED`` after 0
         iterations with the values of ``init``. Under ``vmap`` every problem of the batch keeps its own
         status and stops changing once it has stopped.
+
+    Gradients (``config.backward == "implicit"``, the default): by the implicit function theorem at the
+    returned values ``x*``, where the tangent gradient of the cost vanishes. A cotangent ``b`` on ``x*`` is
+    mapped to ``u = H^-1 b`` (``H`` the exact tangent Hessian, by conjugate gradients on Hessian-vector
+    products preconditioned by the last Gauss-Newton matrix) and the problem's inputs (measurements,
+    sigmas, factor data, priors) receive ``-d(u . grad cost)/d(input)``; ``init`` receives nothing on the
+    free entries. The gradient is zero where it would not be valid: a solve that did not converge
+    (``Status.MAX_ITERATIONS`` or ``FAILED``), a Hessian that is not positive definite at ``x*``, or a
+    non-finite result. A solve stopped on a fixed iteration budget (a real-time plan) is differentiated
+    with ``backward="unrolled"`` instead.
     """
     values, status, _ = _solve(problem, init, config, None, None)
     return values, status
@@ -830,39 +808,96 @@ def _implicit_lm(problem, init, config, select, free):
 def _implicit_fwd(problem, init, config, select, free):
     state = _lm(problem, init, config, select, free, unrolled=False)
     out = _outputs(state, select)
-    return out, (problem, init, config, select, free, state.values, out[1].status)
+    return out, (problem, init, config, select, free, state.values, state.h, out[1].status)
+
+
+def _solve_hessian(
+    problem: Problem, base: Values, h_gn: jax.Array, mask: jax.Array, b: jax.Array
+) -> tuple[jax.Array, jax.Array]:
+    """``u = H^-1 b`` on the free entries of ``mask`` (zero on the held ones), ``H`` the exact tangent Hessian
+    of the cost at ``base``, by conjugate gradients on Hessian-vector products (one forward-over-reverse pass
+    each) preconditioned by the Cholesky factor of the forward pass's Gauss-Newton matrix ``h_gn``. Where the
+    residuals are small ``H`` is close to ``h_gn`` and a few products suffice: the ``(D, D)`` Hessian (one
+    pass per tangent direction of a factor) is never formed.
+
+    Returns:
+        ``(u, ok)``: ``(D,)`` and ``()`` bool, False where CG met non-positive curvature (``H`` not positive
+        definite: a saddle or a flat direction) or did not reach ``sqrt(eps)`` relative residual in ``D``
+        iterations.
+    """
+    dim, dtype = b.shape[0], b.dtype
+    zero = jnp.zeros(dim, dtype)
+    both = mask[:, None] & mask[None, :]
+    # A relative jitter keeps the preconditioner's factor finite where Gauss-Newton alone is singular.
+    jitter = jnp.finfo(dtype).eps * jnp.maximum(jnp.max(jnp.abs(jnp.diag(h_gn))), 1.0)
+    factor = cho_factor(jnp.where(both, h_gn, 0.0) + jnp.diag(jnp.where(mask, jitter, 1.0)), lower=True)
+
+    def hvp(v: jax.Array) -> jax.Array:
+        hv = jax.jvp(lambda d: jax.grad(_cost_at, argnums=2)(problem, base, d), (zero,), (jnp.where(mask, v, 0.0),))
+        return jnp.where(mask, hv[1], 0.0)
+
+    def precondition(r: jax.Array) -> jax.Array:
+        return jnp.where(mask, cho_solve(factor, r), 0.0)
+
+    b = jnp.where(mask, b, 0.0)
+    target = jnp.sqrt(jnp.finfo(dtype).eps) * jnp.linalg.norm(b)
+    z = precondition(b)
+
+    def running(state):
+        _, r, _, _, k, curved = state
+        return (k < dim) & curved & (jnp.linalg.norm(r) > target)
+
+    def iteration(state):
+        u, r, p, rz, k, _ = state
+        hp = hvp(p)
+        curvature = jnp.dot(p, hp)
+        alpha = rz / jnp.where(curvature > 0, curvature, 1.0)
+        u, r = u + alpha * p, r - alpha * hp
+        z = precondition(r)
+        rz_next = jnp.dot(r, z)
+        return u, r, z + rz_next / rz * p, rz_next, k + 1, curvature > 0
+
+    u, r, _, _, _, curved = jax.lax.while_loop(running, iteration, (zero, b, z, jnp.dot(b, z), 0, jnp.bool_(True)))
+    return u, curved & (jnp.linalg.norm(r) <= target)
 
 
 @full_precision
 def _implicit_bwd(res, cts):
     """The implicit backward pass of :func:`solve` (its docstring states the rule)."""
-    problem, init, config, select, free, x, status = res
+    problem, init, config, select, free, x, h_gn, status = res
     ct_x, _, ct_lin = cts
     zero = jnp.zeros(x.shape[0], x.dtype)
     mask = jnp.ones(x.shape[0], bool) if free is None else free
-    # The returned linearisation depends on the problem directly and through the values.
-    _, lin_vjp = jax.vjp(lambda p, xf: _normal_equations(p, init.from_flat(xf), select)[select is not None], problem, x)
-    ct_p_lin, ct_x_lin = lin_vjp(Linearization(*ct_lin))
-    ct_x = ct_x + ct_x_lin
-    base = init.from_flat(x)
-    ct_d = jnp.where(mask, jax.vjp(lambda d: _moved(base, d).flat(), zero)[1](ct_x)[0], 0.0)
-    # u = H^-1 ct_d on the free entries (the held ones: identity rows).
-    both = mask[:, None] & mask[None, :]
-    h = jnp.where(both, _hessian(problem, base), 0.0) + jnp.diag(jnp.where(mask, 0.0, 1.0))
-    u = jnp.where(mask, cho_solve(cho_factor(h, lower=True), ct_d), 0.0)
 
-    def stationarity(p: Problem, xf: jax.Array) -> jax.Array:
-        return jnp.dot(jax.grad(_cost_at, argnums=2)(p, init.from_flat(xf), zero), u)
+    def lin_vjp(_):
+        """The returned linearisation depends on the problem directly and through the values."""
+        _, vjp = jax.vjp(lambda p, xf: _normal_equations(p, init.from_flat(xf), select)[select is not None], problem, x)
+        return vjp(Linearization(*ct_lin))
 
-    # The free values move by -H^-1 d(gradient)/d(input): the inputs' cotangent is -d(u . gradient)/d(input).
-    _, stationary_vjp = jax.vjp(stationarity, problem, x)
-    ct_p_imp, ct_x_imp = stationary_vjp(jnp.ones((), x.dtype))
-    ct_problem = jax.tree.map(lambda a, b: a if a.dtype == jax.dtypes.float0 else a - b, ct_p_lin, ct_p_imp)
-    ct_init = init.from_flat(jnp.where(mask, 0.0, ct_x - ct_x_imp))  # held entries pass their values through
-    floats = [a for a in jax.tree.leaves((ct_problem, ct_init)) if a.dtype != jax.dtypes.float0]
-    valid = (status == Status.CONVERGED) & jnp.all(jnp.stack([jnp.all(jnp.isfinite(a)) for a in floats]))
-    ct_problem, ct_init = jax.tree.map(
-        lambda a: a if a.dtype == jax.dtypes.float0 else jnp.where(valid, a, 0.0), (ct_problem, ct_init)
+    def implicit(_):
+        # Most callers discard the linearisation (a plan's, the last update's): its VJP runs only when used.
+        used = jnp.any(jnp.stack([jnp.any(a != 0) for a in ct_lin]))
+        ct_p_lin, ct_x_lin = jax.lax.cond(used, lin_vjp, lambda _: (_zero_cotangent(problem), zero), None)
+        base = init.from_flat(x)
+        ct_d = jnp.where(mask, jax.vjp(lambda d: _moved(base, d).flat(), zero)[1](ct_x + ct_x_lin)[0], 0.0)
+        u, ok = _solve_hessian(problem, base, h_gn, mask, ct_d)
+
+        def stationarity(p: Problem, xf: jax.Array) -> jax.Array:
+            """``u . gradient`` of the cost at ``xf``: a directional derivative (one forward pass)."""
+            return jax.jvp(lambda d: _cost_at(p, init.from_flat(xf), d), (zero,), (u,))[1]
+
+        # The free values move by -H^-1 d(gradient)/d(input): the inputs' cotangent is -d(u . gradient)/d(input).
+        ct_p_imp, ct_x_imp = jax.vjp(stationarity, problem, x)[1](jnp.ones((), x.dtype))
+        ct_problem = jax.tree.map(lambda a, b: a if a.dtype == jax.dtypes.float0 else a - b, ct_p_lin, ct_p_imp)
+        ct_init = init.from_flat(jnp.where(mask, 0.0, ct_x + ct_x_lin - ct_x_imp))  # held entries pass through
+        floats = [a for a in jax.tree.leaves((ct_problem, ct_init)) if a.dtype != jax.dtypes.float0]
+        valid = ok & jnp.all(jnp.stack([jnp.all(jnp.isfinite(a)) for a in floats]))
+        return jax.tree.map(
+            lambda a: a if a.dtype == jax.dtypes.float0 else jnp.where(valid, a, 0.0), (ct_problem, ct_init)
+        )
+
+    ct_problem, ct_init = jax.lax.cond(
+        status == Status.CONVERGED, implicit, lambda _: _zero_cotangent((problem, init)), None
     )
     return ct_problem, ct_init, _zero_cotangent(config), _zero_cotangent(select), _zero_cotangent(free)
 
