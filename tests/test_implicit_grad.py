@@ -204,3 +204,25 @@ def test_unknown_backward_is_rejected():
     theta, init = _window(0)
     with pytest.raises(InputError, match="LMConfig.backward"):
         solve(_problem(theta, init), init, LMConfig(backward="adjoint"))
+
+
+def _square_minus(x, target):
+    return x * x - target
+
+
+def test_saddle_has_zero_gradient():
+    """The rule: where the Hessian at the returned values is not positive definite the solution is no smooth
+    function of the inputs, and the gradient is zero. ``r(x) = x^2 - t`` started at ``x = 0``: the gradient
+    ``2 x r`` vanishes (converged at once), the Hessian ``-2 t`` does not, and is negative for ``t > 0``."""
+
+    def estimate(target, start):
+        group = FactorGroup.create(_square_minus, [("x", jnp.zeros(1))], [target.reshape(1, 1)], sigma=(1.0,))
+        values, status = solve(Problem((group,)), Values.create(euclidean={"x": jnp.full((1, 1), start)}), LMConfig())
+        return values["x"][0, 0], status
+
+    _, status = estimate(jnp.asarray(1.0), 0.0)
+    assert int(status.status) == Status.CONVERGED and int(status.iterations) == 0
+    assert float(jax.grad(lambda t: estimate(t, 0.0)[0])(jnp.asarray(1.0))) == 0.0
+    # Started off the saddle, the solve reaches the minimum x = sqrt(t): dx/dt = 1 / (2 sqrt(t)).
+    with jax.enable_x64(True):
+        assert abs(float(jax.grad(lambda t: estimate(t, 0.5)[0])(jnp.asarray(4.0))) - 0.25) < 1e-6
