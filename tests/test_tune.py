@@ -48,3 +48,20 @@ def test_tune_command_fits_and_reports(tmp_path):
     assert np.isfinite(report["held_out_before"]) and np.isfinite(report["held_out_after"])
     for name, value in report["hand_set"].items():
         assert np.all(np.asarray(report["tuned"][name]) != np.asarray(value)), name  # every parameter moved
+
+
+def test_error_is_taken_against_the_nearest_twin():
+    """A symmetric object's estimate that is the truth's twin has no error (as Table I scores it)."""
+    import jax.numpy as jnp
+
+    from texterity_jax.apps.tune import _smooth_error
+    from texterity_jax.geometry import compose
+    from texterity_jax.objects import ObjectModel
+
+    obj = ObjectModel.builtin("pin")
+    assert obj.symmetries.shape[0] > 1
+    truth = jnp.asarray([[0.002, -0.001, 0.3]])
+    twin = compose(truth, obj.symmetries[1])
+    assert float(_smooth_error(twin, truth, obj.l_obj, obj.symmetries)[0]) < 1e-3
+    no_symmetry = jnp.zeros((1, 3))
+    assert float(_smooth_error(twin, truth, obj.l_obj, no_symmetry)[0]) > 1.0

@@ -30,7 +30,7 @@ from texterity_jax.estimation.estimator import OFFLINE_LM, EstimatorConfig, Esti
 from texterity_jax.friction.model import PRIOR, FrictionParams
 from texterity_jax.geometry import wrap_angle
 from texterity_jax.logs import Log
-from texterity_jax.metrics import normalized_error
+from texterity_jax.metrics import error_summary, nearest_twin
 from texterity_jax.perception.prepare import Prepared
 from texterity_jax.perception.single_shot import log_likelihood
 
@@ -63,8 +63,10 @@ def _truth(logs: list[Log], what: str) -> list[np.ndarray]:
     return out
 
 
-def _smooth_error(estimate: jax.Array, truth: jax.Array, l_obj) -> jax.Array:
-    """The normalized error with ``sqrt(d^2 + eps^2)`` for the norm (finite gradient at zero error)."""
+def _smooth_error(estimate: jax.Array, truth: jax.Array, l_obj, symmetries: jax.Array) -> jax.Array:
+    """The normalized error against the truth's symmetric twin nearest to the estimate (as Table I scores it),
+    with ``sqrt(d^2 + eps^2)`` for the norm (finite gradient at zero error)."""
+    truth = nearest_twin(estimate, truth, l_obj, symmetries)
     d = estimate[..., :2] - truth[..., :2]
     return jnp.abs(wrap_angle(estimate[..., 2] - truth[..., 2])) + jnp.sqrt(jnp.sum(d * d, -1) + 1e-12) / (0.5 * l_obj)
 
@@ -78,7 +80,7 @@ def continuous_loss(theta: dict, base: EstimatorController, frontend, batch: dic
     """Mean smooth normalized error of the offline continuous stage over a padded batch of logs, with the
     estimator's sigmas ``exp(theta[name])`` and prior ``theta["v_prior"]``; differentiable in ``theta``.
     ``batch``: ``gripper (B, T, 3)``, ``evidence (B, T, S)``, ``masks``, ``valid (B, T)``, ``path`` (the Viterbi
-    decode), ``truth (B, T, 3)`` relative poses and ``l_obj``."""
+    decode), ``truth (B, T, 3)`` relative poses, ``l_obj`` and the object's ``(M, 3)`` ``symmetries``."""
     out = _run_estimator(
         frontend,
         _controller(base, theta),
@@ -89,7 +91,7 @@ def continuous_loss(theta: dict, base: EstimatorController, frontend, batch: dic
         batch["valid"],
         batch["path"],
     )
-    err = _smooth_error(out[0], batch["truth"], batch["l_obj"])
+    err = _smooth_error(out[0], batch["truth"], batch["l_obj"], batch["symmetries"])
     return jnp.sum(jnp.where(batch["valid"], err, 0.0)) / jnp.sum(batch["valid"])
 
 
@@ -109,6 +111,7 @@ def _batch(prep: Prepared, logs: list[Log], masks, truth) -> dict:
         "path": path,
         "truth": tr,
         "l_obj": prep.obj.l_obj,
+        "symmetries": prep.obj.symmetries,
     }
 
 
@@ -119,17 +122,17 @@ def _discrete_loss(log_beta, prep: Prepared, batch: dict) -> jax.Array:
     evidence = log_likelihood(ss, batch["masks"].reshape(-1, *batch["masks"].shape[2:]))
     evidence = evidence.reshape(*batch["masks"].shape[:2], -1)
     run = jax.vmap(lambda e, g, v: smoothed(prep.discrete, e, g, v).expected)
-    err = _smooth_error(run(evidence, batch["gripper"], batch["valid"]), batch["truth"], batch["l_obj"])
+    expected = run(evidence, batch["gripper"], batch["valid"])
+    err = _smooth_error(expected, batch["truth"], batch["l_obj"], batch["symmetries"])
     return jnp.sum(jnp.where(batch["valid"], err, 0.0)) / jnp.sum(batch["valid"])
 
 
 def _mean_error(prep, logs, masks, truth, prior, config) -> float:
+    """The logs' mean continuous normalized error over every step (symmetric twins as Table I scores them)."""
     est = estimate_continuous(prep, logs, prior=prior, masks=masks, config=config)
-    errs = [
-        np.asarray(normalized_error(jnp.asarray(e.relative), jnp.asarray(t), prep.obj.l_obj))
-        for e, t in zip(est, truth, strict=True)
-    ]
-    return float(np.mean(np.concatenate(errs)))
+    estimates = np.concatenate([np.asarray(e.relative) for e in est])
+    summary = error_summary(estimates, np.concatenate(truth), prep.obj.l_obj, symmetries=prep.obj.symmetries)
+    return summary["normalized_error"]
 
 
 def tune(
@@ -164,15 +167,16 @@ def tune(
     hand_set = theta
     fe = prep.frontend()
 
-    def loss(theta):
+    def loss(theta, prep, base, fe, batch):
         continuous = continuous_loss({k: v for k, v in theta.items() if k != "log_temperature"}, base, fe, batch)
         return continuous + _discrete_loss(theta["log_temperature"], prep, batch)
 
+    # The models travel as arguments, not constants: XLA would otherwise fold their tables at compile time.
     value_and_grad = jax.jit(jax.value_and_grad(loss))
     optimizer = optax.adam(learning_rate)
     state, history = optimizer.init(theta), []
     for _ in tqdm(range(steps), desc="tune", unit="step"):
-        value, grad = value_and_grad(theta)
+        value, grad = value_and_grad(theta, prep, base, fe, batch)
         grad = jax.tree.map(lambda g: jnp.where(jnp.isfinite(g), g, 0.0), grad)
         updates, state = optimizer.update(grad, state)
         theta = optax.apply_updates(theta, updates)
