@@ -13,6 +13,12 @@ estimates over each episode (paper: 0.10 / 0.20 / 1.52).
 
 ``--hypotheses 2`` runs the multi-hypothesis tracker (``control.hypotheses``), ``--keep-contact`` contact keeping
 (``control.contact``); a wrong-twin episode ends with its continuous estimate over 90 deg from the truth.
+
+In-graph friction: each episode's final estimate of ``F_max/M_max`` and ``mu`` (the window's ``v``) against its
+plant, and whether the motion excited each parameter: the Cramer-Rao relative std of its log, from the Fisher
+information of the episode's true motion (``friction.excite.fisher_information``, the relative poses with the
+estimator's ``sigma_fric`` as their one-step noise), below 10 %. The record counts, per parameter, the
+excited episodes and those of them whose estimate ends within 10 % of the plant.
 """
 
 from __future__ import annotations
@@ -32,6 +38,8 @@ from texterity_jax.control.contact import ContactKeeping
 from texterity_jax.control.goals import GOALS, PLANT_NOMINAL, GoalConfig, run_goals
 from texterity_jax.control.hypotheses import MultiHypothesis
 from texterity_jax.control.loop import episode_summary
+from texterity_jax.estimation.estimator import EstimatorConfig
+from texterity_jax.friction.excite import fisher_information
 from texterity_jax.geometry import Floor
 from texterity_jax.objects import BUILTIN_OBJECTS, ObjectModel
 from texterity_jax.outputs import write_json
@@ -73,9 +81,56 @@ def evaluate_object(
         row["pressing_steps"] = int(np.sum(ep.pressing))
         row["leader_switches"] = int(np.sum(np.diff(np.asarray(ep.leader)) != 0))
         row["time_s"] = run.run_s / len(run.cases)
+        row["friction"] = _in_graph_friction(ep, row["plant"], obj, floor)
         rows.append(row)
     timing = {"prepare_s": prepare_s, "compile_s": run.compile_s, "run_s": run.run_s, "episodes": len(run.cases)}
     return rows, timing
+
+
+SIGMA_FRIC = np.asarray(EstimatorConfig().sigma_fric)
+_information = jax.jit(fisher_information)
+
+
+def _in_graph_friction(ep, plant: dict, obj: ObjectModel, floor: Floor) -> dict:
+    """The episode's final in-graph friction estimate against its plant, and which parameters its motion
+    excited (module doc)."""
+    names = ("ratio", "mu")
+    truth = np.array([plant[n] for n in names])
+    info = _information(
+        ep.gripper,
+        ep.object[0],
+        ep.contact[0],
+        np.log(truth),
+        obj.hull,
+        floor,
+        SIGMA_FRIC[2],
+        SIGMA_FRIC[0] / SIGMA_FRIC[2],
+    )
+    # A ridge far below any excited direction's information: an unexcited parameter gets a huge std, not 0.
+    rel_std = np.sqrt(np.diag(np.linalg.inv(np.asarray(info, np.float64) + 1e-9 * np.eye(len(names)))))
+    estimate = np.asarray(ep.params[-1], np.float64)
+    error = np.abs(estimate / truth - 1.0)
+    return {
+        "estimated": dict(zip(names, estimate.tolist(), strict=True)),
+        "relative_error": dict(zip(names, error.tolist(), strict=True)),
+        "crlb_relative_std": dict(zip(names, rel_std.tolist(), strict=True)),
+        "excited": {n: bool(rel_std[i] < 0.1) for i, n in enumerate(names)},
+    }
+
+
+def _friction_shares(rows: list[dict]) -> dict:
+    """Per parameter: episodes whose motion excited it, and those of them ending within 10 % of the plant."""
+    out = {}
+    for name in ("ratio", "mu"):
+        excited = [r for r in rows if r["friction"]["excited"][name]]
+        within = sum(r["friction"]["relative_error"][name] < 0.1 for r in excited)
+        out[name] = {
+            "excited": len(excited),
+            "within_10pct": int(within),
+            "share": within / len(excited) if excited else None,
+            "within_10pct_all_episodes": float(np.mean([r["friction"]["relative_error"][name] < 0.1 for r in rows])),
+        }
+    return out
 
 
 def _object_job(job: tuple[str, int, int, int, int, bool]) -> tuple[list[dict], dict]:
@@ -98,6 +153,7 @@ def _overall(rows: list[dict]) -> dict:
         "non_finite_episodes": int(sum(not r["finite"] for r in rows)),
         "wrong_twin_episodes": int(sum(r["wrong_twin"] for r in rows)),
         "pressing_steps": int(sum(r["pressing_steps"] for r in rows)),
+        "in_graph_friction": _friction_shares(rows),
     }
 
 
@@ -123,6 +179,12 @@ def print_table(rows: list[dict]) -> None:
         f"   {'overall':46s} {o['success_rate']:5.0%} {'':15s} {ne['continuous']:6.3f} {ne['discrete']:6.3f} "
         f"{ne['single_shot']:6.3f}   (paper {PAPER['continuous']} / {PAPER['discrete']} / {PAPER['single_shot']})"
     )
+    for name, f in o["in_graph_friction"].items():
+        share = "-" if f["share"] is None else f"{f['share']:.0%}"
+        print(
+            f"   in-graph {name}: within 10 % of the plant on {f['within_10pct']} of {f['excited']} "
+            f"excited episodes ({share})"
+        )
 
 
 def main() -> None:
