@@ -42,13 +42,17 @@ SIGMAS = ("sigma_tac", "sigma_gp", "sigma_fric")
 class TuneReport(NamedTuple):
     """``hand_set`` / ``tuned``: ``{name: list}`` of the fitted parameters (sigmas in m and rad, ``v_prior``
     log ``[F_max/M_max, mu]``, ``temperature``); ``held_out_before`` / ``held_out_after``: the held-out logs'
-    mean continuous normalized error with each; ``loss``: the training loss per step."""
+    mean continuous normalized error with each; ``loss``: the training loss per step; ``validation``:
+    ``[[step, error], ...]`` the validation logs' error at each checked step (empty without them);
+    ``chosen_step``: the Adam step whose values are returned (0: the hand-set ones)."""
 
     hand_set: dict
     tuned: dict
     held_out_before: float
     held_out_after: float
     loss: list
+    validation: list
+    chosen_step: int
 
 
 def _truth(logs: list[Log], what: str) -> list[np.ndarray]:
@@ -127,7 +131,15 @@ def _discrete_loss(log_beta, prep: Prepared, batch: dict) -> jax.Array:
     return jnp.sum(jnp.where(batch["valid"], err, 0.0)) / jnp.sum(batch["valid"])
 
 
-def _mean_error(prep, logs, masks, truth, prior, config) -> float:
+def _tuned(prep: Prepared, config: EstimatorConfig, theta: dict) -> tuple[Prepared, FrictionParams, EstimatorConfig]:
+    """``(prep, prior, config)`` with the values of ``theta``: the single shot's temperature, the friction
+    prior and the sigmas."""
+    tuned_prep = prep._replace(single_shot=jdc.replace(prep.single_shot, temperature=jnp.exp(theta["log_temperature"])))
+    tuned_config = dataclasses.replace(config, **{name: jnp.exp(theta[name]) for name in SIGMAS})
+    return tuned_prep, FrictionParams.from_log(theta["v_prior"]), tuned_config
+
+
+def _mean_error(prep, prior, config, logs, masks, truth) -> float:
     """The logs' mean continuous normalized error over every step (symmetric twins as Table I scores them)."""
     est = estimate_continuous(prep, logs, prior=prior, masks=masks, config=config)
     estimates = np.concatenate([np.asarray(e.relative) for e in est])
@@ -143,9 +155,17 @@ def tune(
     learning_rate: float = 0.05,
     prior: FrictionParams | None = None,
     config: EstimatorConfig | None = None,
+    validation: list[Log] | None = None,
+    check_every: int = 5,
 ) -> tuple[TuneReport, EstimatorConfig, FrictionParams, Prepared]:
     """Fit the estimator's sigmas and friction prior and the single-shot temperature to ``train`` (Adam,
     ``steps`` steps at ``learning_rate`` in log space) and judge them on ``held_out``.
+
+    With ``validation`` logs (ground truth, apart from both sets), the values returned are those of the
+    step, among 0 (hand-set) and every ``check_every``-th, with the lowest validation error, measured as
+    the held-out logs are judged (the Viterbi path decoded at that step's temperature, which the training
+    loss holds fixed): a few training logs cannot then pull the values where unseen logs do worse.
+    Without, the last step's.
 
     Returns:
         ``(report, config, prior, prep)``: the report, the tuned ``EstimatorConfig``, friction prior and
@@ -153,11 +173,16 @@ def tune(
     """
     if not train or not held_out:
         raise InputError(f"tune: expected training and held-out logs, got {len(train)} and {len(held_out)}")
-    if steps < 0 or not learning_rate > 0:
-        raise InputError(f"tune: expected steps >= 0 and learning_rate > 0, got {steps} and {learning_rate}")
+    if steps < 0 or not learning_rate > 0 or check_every < 1:
+        raise InputError(
+            f"tune: expected steps >= 0, learning_rate > 0 and check_every >= 1, got {steps}, {learning_rate} "
+            f"and {check_every}"
+        )
     prior = PRIOR if prior is None else prior
     config = EstimatorConfig(lm=OFFLINE_LM) if config is None else config
     truth_train, truth_held = _truth(train, "(training)"), _truth(held_out, "(held out)")
+    truth_val = _truth(validation, "(validation)") if validation else []
+    masks_val = [log_masks(log) for log in validation] if validation else []
     masks_train, masks_held = [log_masks(log) for log in train], [log_masks(log) for log in held_out]
     base = EstimatorController.create(prep.obj.hull, prep.floor, prior, config, symmetries=prep.obj.symmetries)
     batch = _batch(prep, train, masks_train, truth_train)
@@ -174,13 +199,25 @@ def tune(
     # The models travel as arguments, not constants: XLA would otherwise fold their tables at compile time.
     value_and_grad = jax.jit(jax.value_and_grad(loss))
     optimizer = optax.adam(learning_rate)
-    state, history = optimizer.init(theta), []
-    for _ in tqdm(range(steps), desc="tune", unit="step"):
+    state, history, checks, best = optimizer.init(theta), [], [], (np.inf, 0, theta)
+
+    def check(step: int, theta: dict):
+        nonlocal best
+        error = _mean_error(*_tuned(prep, config, theta), validation, masks_val, truth_val)
+        checks.append([step, error])
+        best = min(best, (error, step, theta), key=lambda b: b[:2])
+
+    if validation:
+        check(0, theta)
+    for step in tqdm(range(1, steps + 1), desc="tune", unit="step"):
         value, grad = value_and_grad(theta, prep, base, fe, batch)
         grad = jax.tree.map(lambda g: jnp.where(jnp.isfinite(g), g, 0.0), grad)
         updates, state = optimizer.update(grad, state)
         theta = optax.apply_updates(theta, updates)
         history.append(float(value))
+        if validation and (step % check_every == 0 or step == steps):
+            check(step, theta)
+    chosen, theta = (best[1], best[2]) if validation else (steps, theta)
 
     def readable(t):
         out = {name: np.exp(np.asarray(t[name])).tolist() for name in SIGMAS}
@@ -188,12 +225,10 @@ def tune(
         out["temperature"] = float(np.exp(t["log_temperature"]))
         return out
 
-    tuned_config = dataclasses.replace(config, **{name: jnp.exp(theta[name]) for name in SIGMAS})
-    tuned_prior = FrictionParams.from_log(theta["v_prior"])
-    tuned_prep = prep._replace(single_shot=jdc.replace(prep.single_shot, temperature=jnp.exp(theta["log_temperature"])))
-    before = _mean_error(prep, held_out, masks_held, truth_held, prior, config)
-    after = _mean_error(tuned_prep, held_out, masks_held, truth_held, tuned_prior, tuned_config)
-    report = TuneReport(readable(hand_set), readable(theta), before, after, history)
+    tuned_prep, tuned_prior, tuned_config = _tuned(prep, config, theta)
+    before = _mean_error(prep, prior, config, held_out, masks_held, truth_held)
+    after = _mean_error(tuned_prep, tuned_prior, tuned_config, held_out, masks_held, truth_held)
+    report = TuneReport(readable(hand_set), readable(theta), before, after, history, checks, chosen)
     return report, tuned_config, tuned_prior, tuned_prep
 
 
