@@ -29,7 +29,7 @@ def _log(object_poses=None) -> Log:
 def test_bad_input_is_named():
     with pytest.raises(InputError, match="training and held-out logs"):
         tune(None, [_log(np.zeros((3, 3)))], [])
-    with pytest.raises(InputError, match="steps >= 0 and learning_rate > 0"):
+    with pytest.raises(InputError, match="steps >= 0, learning_rate > 0 and check_every >= 1"):
         tune(None, [_log(np.zeros((3, 3)))], [_log(np.zeros((3, 3)))], learning_rate=0.0)
     with pytest.raises(InputError, match="held out.*no object poses"):
         tune(None, [_log(np.zeros((3, 3)))], [_log()])
@@ -38,16 +38,22 @@ def test_bad_input_is_named():
 @pytest.mark.slow
 def test_tune_command_fits_and_reports(tmp_path):
     logs = tmp_path / "logs"
-    args = ["simulate", "--kinematic", "--object", "aux", "--episodes", "3", "--steps", "8", "--out", str(logs)]
+    args = ["simulate", "--kinematic", "--object", "aux", "--episodes", "4", "--steps", "8", "--out", str(logs)]
     assert main(args) == 0
     files = sorted(str(p) for p in logs.glob("*.npz"))
     out = tmp_path / "tune.json"
     assert main(["tune", *files[:2], "--held-out", files[2], "--steps", "2", "--out", str(out)]) == 0
     report = json.loads(out.read_text())
-    assert len(report["loss"]) == 2 and np.all(np.isfinite(report["loss"]))
+    assert len(report["loss"]) == 2 and np.all(np.isfinite(report["loss"])) and report["chosen_step"] == 2
     assert np.isfinite(report["held_out_before"]) and np.isfinite(report["held_out_after"])
     for name, value in report["hand_set"].items():
         assert np.all(np.asarray(report["tuned"][name]) != np.asarray(value)), name  # every parameter moved
+    # A validation log chooses between the hand-set values (step 0) and the last step's, by its error.
+    args = ["tune", *files[:2], "--held-out", files[2], "--validation", files[3], "--steps", "2", "--out", str(out)]
+    assert main(args) == 0
+    checked = json.loads(out.read_text())
+    (step0, error0), (step2, error2) = checked["validation"]
+    assert (step0, step2) == (0, 2) and checked["chosen_step"] == (0 if error0 <= error2 else 2)
 
 
 def test_error_is_taken_against_the_nearest_twin():

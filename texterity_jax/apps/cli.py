@@ -19,7 +19,7 @@ flag out of range, an output path that cannot be written) ends the command with 
 the output paths are checked before any computation. Warnings are one line each on stderr too; stdout holds
 results only. A new subcommand gets all of this by registering its parser in :func:`build_parser` (with
 :func:`add_object` and :func:`add_out` for those flags).
-texterity tune LOG... --held-out LOG... --out FILE.json [--steps N] [--learning-rate LR]
+texterity tune LOG... --held-out LOG... --out FILE.json [--validation LOG...] [--steps N] [--learning-rate LR]
 """
 
 from __future__ import annotations
@@ -293,8 +293,11 @@ def _cmd_demo(args) -> int:
 def _cmd_tune(args) -> int:
     from texterity_jax.apps.tune import tune_files
 
-    report = tune_files(args.logs, args.held_out, args.out, args.steps, args.learning_rate)
-    print(f"held-out normalized error: {report.held_out_before:.4f} hand-set, {report.held_out_after:.4f} tuned")
+    report = tune_files(args.logs, args.held_out, args.out, args.steps, args.learning_rate, args.validation)
+    print(
+        f"held-out normalized error: {report.held_out_before:.4f} hand-set, {report.held_out_after:.4f} tuned "
+        f"(step {report.chosen_step})"
+    )
     return 0
 
 
@@ -451,6 +454,7 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("tune", help="fit the estimator's noise levels, friction prior and single-shot temperature")
     p.add_argument("logs", nargs="+", help="training log files (.npz) with object poses, one object")
     p.add_argument("--held-out", nargs="+", required=True, help="held-out log files the tuned values are judged on")
+    p.add_argument("--validation", nargs="+", help="log files that choose the step kept (hand-set included)")
     p.add_argument("--steps", type=int, default=20, help="Adam steps (default 20)")
     p.add_argument("--learning-rate", type=float, default=0.05, help="Adam step size in log space (default 0.05)")
     add_out(p, "file", "output JSON file")

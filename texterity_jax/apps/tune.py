@@ -232,9 +232,17 @@ def tune(
     return report, tuned_config, tuned_prior, tuned_prep
 
 
-def tune_files(train: list[str], held_out: list[str], out, steps: int = 20, learning_rate: float = 0.05) -> TuneReport:
-    """:func:`tune` on log files of one object, sensor and floor (prepared from the first training log);
-    writes the report to the JSON file ``out`` and returns it."""
+def tune_files(
+    train: list[str],
+    held_out: list[str],
+    out,
+    steps: int = 20,
+    learning_rate: float = 0.05,
+    validation: list[str] | None = None,
+) -> TuneReport:
+    """:func:`tune` on log files of one object, sensor and floor (prepared from the first training log),
+    with optional ``validation`` log files choosing the step; writes the report to the JSON file ``out``
+    and returns it."""
     from pathlib import Path
 
     from texterity_jax.logs import load
@@ -242,8 +250,14 @@ def tune_files(train: list[str], held_out: list[str], out, steps: int = 20, lear
     from texterity_jax.perception.prepare import prepare
 
     train_logs, held_logs = [load(p) for p in train], [load(p) for p in held_out]
+    val_logs = [load(p) for p in validation] if validation else None
     first = train_logs[0]
     prep = prepare(first.object_model(Path(train[0]).parent), first.sensor_model(), first.floor_model())
-    report = tune(prep, train_logs, held_logs, steps, learning_rate)[0]
-    write_json(Path(out), {**report._asdict(), "train": list(map(str, train)), "held_out": list(map(str, held_out))})
+    report = tune(prep, train_logs, held_logs, steps, learning_rate, validation=val_logs)[0]
+    files = {
+        "train": list(map(str, train)),
+        "validation": list(map(str, validation or [])),
+        "held_out": list(map(str, held_out)),
+    }
+    write_json(Path(out), {**report._asdict(), **files})
     return report
