@@ -226,3 +226,17 @@ def test_saddle_has_zero_gradient():
     # Started off the saddle, the solve reaches the minimum x = sqrt(t): dx/dt = 1 / (2 sqrt(t)).
     with jax.enable_x64(True):
         assert abs(float(jax.grad(lambda t: estimate(t, 0.5)[0])(jnp.asarray(4.0))) - 0.25) < 1e-6
+
+
+def test_implicit_gradient_under_vmap():
+    """A batch of windows differentiated under ``vmap`` (the CG loop runs until every member stops) gives
+    each window's own gradient."""
+    windows = [_window(seed) for seed in (0, 1, 2)]
+    stack = lambda *trees: jax.tree.map(lambda *a: jnp.stack(a), *trees)  # noqa: E731
+    theta, init = stack(*[w[0] for w in windows]), stack(*[w[1] for w in windows])
+    grad = jax.grad(_loss(jnp.ones(windows[0][1].tangent_dim), LMConfig()))
+    batched = jax.jit(jax.vmap(grad))(theta, init)
+    for i, (theta_i, init_i) in enumerate(windows):
+        one = jax.jit(grad)(theta_i, init_i)
+        for name in one:
+            np.testing.assert_allclose(batched[name][i], one[name], rtol=1e-4, atol=1e-6 * np.abs(one[name]).max())
