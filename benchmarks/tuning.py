@@ -74,7 +74,7 @@ def main() -> None:
             "hand_set": report.hand_set,
             "tuned": report.tuned,
             "loss": report.loss,
-            "validation": report.validation,
+            "validation": report.validation_errors,
             "chosen_step": report.chosen_step,
             "seconds": {"prepare_and_simulate": t1 - t0, "tune_and_judge": t2 - t1},
         }

@@ -52,7 +52,7 @@ def test_tune_command_fits_and_reports(tmp_path):
     args = ["tune", *files[:2], "--held-out", files[2], "--validation", files[3], "--steps", "2", "--out", str(out)]
     assert main(args) == 0
     checked = json.loads(out.read_text())
-    (step0, error0), (step2, error2) = checked["validation"]
+    (step0, error0), (step2, error2) = checked["validation_errors"]
     assert (step0, step2) == (0, 2) and checked["chosen_step"] == (0 if error0 <= error2 else 2)
 
 

@@ -42,7 +42,7 @@ SIGMAS = ("sigma_tac", "sigma_gp", "sigma_fric")
 class TuneReport(NamedTuple):
     """``hand_set`` / ``tuned``: ``{name: list}`` of the fitted parameters (sigmas in m and rad, ``v_prior``
     log ``[F_max/M_max, mu]``, ``temperature``); ``held_out_before`` / ``held_out_after``: the held-out logs'
-    mean continuous normalized error with each; ``loss``: the training loss per step; ``validation``:
+    mean continuous normalized error with each; ``loss``: the training loss per step; ``validation_errors``:
     ``[[step, error], ...]`` the validation logs' error at each checked step (empty without them);
     ``chosen_step``: the Adam step whose values are returned (0: the hand-set ones)."""
 
@@ -51,7 +51,7 @@ class TuneReport(NamedTuple):
     held_out_before: float
     held_out_after: float
     loss: list
-    validation: list
+    validation_errors: list
     chosen_step: int
 
 
