@@ -17,8 +17,12 @@ estimates over each episode (paper: 0.10 / 0.20 / 1.52).
 In-graph friction: each episode's final estimate of ``F_max/M_max`` and ``mu`` (the window's ``v``) against its
 plant, and whether the motion excited each parameter: the Cramer-Rao relative std of its log, from the Fisher
 information of the episode's true motion (``friction.excite.fisher_information``, the relative poses with the
-estimator's ``sigma_fric`` as their one-step noise), below 10 %. The record counts, per parameter, the
-excited episodes and those of them whose estimate ends within 10 % of the plant.
+estimator's ``sigma_fric`` as their one-step noise), below 10 %. That bound assumes the object's motion
+observed to ``sigma_fric``; the estimator sees it only through the tactile factors, so each episode also
+records the estimator's own posterior std of the log parameters at its last step
+(``EstimatorController.friction_log_std``): a parameter is identified in-graph where that is below 10 %.
+The record counts, per parameter, the excited and the identified episodes, those of each whose estimate
+ends within 10 % of the plant, and how often the error lies within two posterior stds (calibration).
 """
 
 from __future__ import annotations
@@ -110,25 +114,37 @@ def _in_graph_friction(ep, plant: dict, obj: ObjectModel, floor: Floor) -> dict:
     rel_std = np.sqrt(np.diag(np.linalg.inv(np.asarray(info, np.float64) + 1e-9 * np.eye(len(names)))))
     estimate = np.asarray(ep.params[-1], np.float64)
     error = np.abs(estimate / truth - 1.0)
+    posterior = np.asarray(ep.params_log_std[-1], np.float64)
+    named = lambda a: dict(zip(names, np.asarray(a).tolist(), strict=True))  # noqa: E731
     return {
-        "estimated": dict(zip(names, estimate.tolist(), strict=True)),
-        "relative_error": dict(zip(names, error.tolist(), strict=True)),
-        "crlb_relative_std": dict(zip(names, rel_std.tolist(), strict=True)),
-        "excited": {n: bool(rel_std[i] < 0.1) for i, n in enumerate(names)},
+        "estimated": named(estimate),
+        "relative_error": named(error),
+        "crlb_relative_std": named(rel_std),
+        "excited": named(rel_std < 0.1),
+        "posterior_log_std": named(posterior),
+        "identified": named(posterior < 0.1),
+        "within_2_std": named(np.abs(np.log(estimate / truth)) <= 2.0 * posterior),
     }
 
 
 def _friction_shares(rows: list[dict]) -> dict:
-    """Per parameter: episodes whose motion excited it, and those of them ending within 10 % of the plant."""
+    """Per parameter: episodes whose motion excited it and episodes that identified it in-graph (module doc),
+    those of each ending within 10 % of the plant, and the share of errors within two posterior stds."""
     out = {}
     for name in ("ratio", "mu"):
+        close = lambda rs, name=name: int(sum(r["friction"]["relative_error"][name] < 0.1 for r in rs))  # noqa: E731
         excited = [r for r in rows if r["friction"]["excited"][name]]
-        within = sum(r["friction"]["relative_error"][name] < 0.1 for r in excited)
+        identified = [r for r in rows if r["friction"]["identified"][name]]
         out[name] = {
             "excited": len(excited),
-            "within_10pct": int(within),
-            "share": within / len(excited) if excited else None,
-            "within_10pct_all_episodes": float(np.mean([r["friction"]["relative_error"][name] < 0.1 for r in rows])),
+            "within_10pct": close(excited),
+            "share": close(excited) / len(excited) if excited else None,
+            "identified": len(identified),
+            "identified_within_10pct": close(identified),
+            "identified_share": close(identified) / len(identified) if identified else None,
+            "within_10pct_all_episodes": close(rows) / len(rows),
+            "within_2_std_share": float(np.mean([r["friction"]["within_2_std"][name] for r in rows])),
+            "median_posterior_log_std": float(np.median([r["friction"]["posterior_log_std"][name] for r in rows])),
         }
     return out
 
@@ -180,10 +196,10 @@ def print_table(rows: list[dict]) -> None:
         f"{ne['single_shot']:6.3f}   (paper {PAPER['continuous']} / {PAPER['discrete']} / {PAPER['single_shot']})"
     )
     for name, f in o["in_graph_friction"].items():
-        share = "-" if f["share"] is None else f"{f['share']:.0%}"
         print(
-            f"   in-graph {name}: within 10 % of the plant on {f['within_10pct']} of {f['excited']} "
-            f"excited episodes ({share})"
+            f"   in-graph {name}: within 10 % of the plant on {f['within_10pct']} of {f['excited']} excited and "
+            f"{f['identified_within_10pct']} of {f['identified']} identified episodes; posterior std "
+            f"{f['median_posterior_log_std']:.2f} (median), error within 2 std on {f['within_2_std_share']:.0%}"
         )
 
 

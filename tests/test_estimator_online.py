@@ -12,6 +12,7 @@ from estimation_helpers import HULL, PRIOR, TRUTH, assert_identical, map_model, 
 from texterity_jax import friction as fr
 from texterity_jax.control.loop import online_update, update
 from texterity_jax.estimation.estimator import EstimatorConfig, EstimatorController, Goal
+from texterity_jax.estimation.solver import linearize
 from texterity_jax.geometry import Floor, relative
 from texterity_jax.perception.frontend import TactileFrontend
 
@@ -103,3 +104,24 @@ def test_a_traced_plan_is_refused_with_a_clear_type_error(problem):
     _, m = frontend.step(frontend.empty_state(), g_measured[0], evidence[0])
     with pytest.raises(TypeError, match="plan must be a Python bool.*static_argnames='plan'"):
         jax.jit(EstimatorController.step)(ctrl, ctrl.empty_state(), g_measured[0], m, goal, plan=False)
+
+
+def test_friction_log_std_is_the_windows_posterior_in_float64_and_the_prior_before_any_step(problem):
+    """``friction_log_std``: ``sigma_vp`` while no measured step has touched ``v`` (one slot); after the window
+    slid, the ``v`` block of the float64 inverse of the window's normal equations, and no larger than the prior."""
+    frontend, ctrl, g_measured, _, evidence, goal = problem
+    step = jax.jit(update)
+    state = (frontend.empty_state(), ctrl.empty_state())
+    fs, s, _, _ = step(frontend, ctrl, *state, g_measured[0], evidence[0], goal)
+    sigma_vp = np.asarray(ctrl.config.sigma_vp)
+    np.testing.assert_allclose(np.asarray(ctrl.friction_log_std(s)), sigma_vp, rtol=1e-4)
+    for t in range(1, STEPS):
+        fs, s, _, _ = step(frontend, ctrl, fs, s, g_measured[t], evidence[t], goal)
+    got = np.asarray(jax.jit(EstimatorController.friction_log_std)(ctrl, s), np.float64)
+    values = ctrl.estimation_values(s.values)
+    _, _, h = linearize(ctrl.window_problem(s), values)
+    idx = values.slot_indices([("v", 0)])
+    ref = np.sqrt(np.diag(np.linalg.inv(np.asarray(h, np.float64))[np.ix_(idx, idx)]))
+    np.testing.assert_allclose(got, ref, rtol=2e-3)
+    assert np.all(got <= sigma_vp * (1 + 1e-4))
+    assert got.min() < (1 - 1e-3) * sigma_vp.min()  # the sliding steps informed v (if only a little)

@@ -56,11 +56,12 @@ class Episode(NamedTuple):
     gripper / object / contact: true states at each observation, ``(T, 3) / (T, 3) / (T, 2)``; in_contact:
     ``(T,)`` the object touches the floor; estimate: ``(T, 3)`` continuous relative-pose estimate;
     discrete: ``(T, 3)`` discrete MAP; single_shot: ``(T, 3)`` single-shot MAP cell; estimate_object:
-    ``(T, 3)`` estimated object pose in W; params: ``(T, 2)`` estimated ``[F_max/M_max, mu]``; status /
+    ``(T, 3)`` estimated object pose in W; params: ``(T, 2)`` estimated ``[F_max/M_max, mu]``; params_log_std:
+    ``(T, 2)`` their posterior std in log (``EstimatorController.friction_log_std``, the leader's); status /
     plan_status: the estimation and planning solves' statuses (``(T,)`` leaves); pressing: ``(T,)`` the
     command pressed back onto the floor instead of the plan's (``contact.ContactKeeping``); leader: ``(T,)``
-    int32 the hypothesis planned on (``hypotheses.MultiHypothesis``; 0 without). Both ``None`` in records
-    built by hand.
+    int32 the hypothesis planned on (``hypotheses.MultiHypothesis``; 0 without). These three ``None`` in
+    records built by hand.
     """
 
     gripper: jax.Array
@@ -76,6 +77,7 @@ class Episode(NamedTuple):
     plan_status: SolveStatus
     pressing: jax.Array | None = None
     leader: jax.Array | None = None
+    params_log_std: jax.Array | None = None
 
 
 def empty_state(
@@ -158,6 +160,7 @@ def control_step(
     hold = estimate_at_goal(est, goal, ctrl.floor, ctrl.symmetries)
     g_cmd = next_command(truth.gripper, est, max_trn, max_rot, hold)
     leader = jnp.int32(0) if hypotheses is None else state.leader
+    window = state if hypotheses is None else jax.tree.map(lambda a: a[leader], state.estimator)
     pressing = jnp.asarray(False)
     if keeping is not None:
         kept, pressing, rise = keeping.lost(kept, floor_clearance(ctrl.hull, ctrl.floor, obs.gripper, meas))
@@ -177,6 +180,7 @@ def control_step(
         plan_status=est.plan_status,
         pressing=pressing,
         leader=leader,
+        params_log_std=ctrl.friction_log_std(window),
     )
     return fstate, state, record, g_cmd
 

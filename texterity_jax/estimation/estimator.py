@@ -49,6 +49,7 @@ from texterity_jax.estimation.solver import (
     Problem,
     SolveStatus,
     Values,
+    covariance,
     full_precision,
     marginalize_linearized,
     solve_and_linearize,
@@ -591,6 +592,14 @@ class EstimatorController:
             plan_status=plan_status,
         )
         return s, est
+
+    def friction_log_std(self, s: EstimatorState) -> jax.Array:
+        """``(2,)`` posterior std of ``v = [log F_max/M_max, log mu]`` in the window of ``s`` (after
+        :meth:`step`): the Laplace approximation of :meth:`window_problem` at its estimate, the marginal prior
+        of the steps that left the window and F_vp included. A relative std (0.1: known to about 10 %);
+        ``sigma_vp`` where no step informed it. Costs one linearisation and factorisation of the window."""
+        cov = covariance(self.window_problem(s), self.estimation_values(s.values), (("v", 0),))
+        return jnp.sqrt(jnp.diag(cov))
 
     def predict(self, s: EstimatorState, gripper_pose: jax.Array) -> jax.Array:
         """``(3,)`` the relative pose that the friction model predicts for the measured ``(3,)`` gripper pose

@@ -1130,8 +1130,18 @@ def _square_root_jvp(primals, tangents):
 def covariance(problem: Problem, values: Values, slots: tuple[Slot, ...]) -> jax.Array:
     """``(P, P)`` marginal covariance of ``slots`` in tangent coordinates: the block of ``H^-1`` at
     ``values`` (Laplace approximation; right-perturbation tangent, so an SE(2) slot's covariance is in its
-    own frame, order ``[vx, vy, omega]``). NaN when ``H`` is singular (a gauge freedom left open)."""
+    own frame, order ``[vx, vy, omega]``). NaN when ``H`` is singular (a gauge freedom left open).
+
+    ``H`` is equilibrated to a unit diagonal before its Cholesky factorisation: a window's entries span
+    twelve orders of magnitude (a 5e-5 m hinge beside a log parameter known to 0.5), beyond what float32
+    factorises unscaled."""
     _, _, h = linearize(problem, values)
-    idx = values.slot_indices(slots)
-    selector = jnp.eye(h.shape[0], dtype=h.dtype)[:, idx]
-    return cho_solve(cho_factor(h, lower=True), selector)[idx]
+    return _covariance_block(h, values.slot_indices(slots))
+
+
+def _covariance_block(h: jax.Array, idx: np.ndarray) -> jax.Array:
+    """``(P, P)`` block ``idx`` of ``h^-1`` (``h`` ``(D, D)`` SPD) by the Cholesky factor of
+    ``S h S``, ``S = diag(h)^-1/2``."""
+    scale = jax.lax.rsqrt(jnp.maximum(jnp.diag(h), jnp.finfo(h.dtype).tiny))
+    selector = jnp.eye(h.shape[0], dtype=h.dtype)[:, idx] * scale[:, None]
+    return scale[idx, None] * cho_solve(cho_factor(scale[:, None] * h * scale[None, :], lower=True), selector)[idx]
