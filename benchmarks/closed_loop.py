@@ -114,7 +114,7 @@ def _in_graph_friction(ep, plant: dict, obj: ObjectModel, floor: Floor) -> dict:
     rel_std = np.sqrt(np.diag(np.linalg.inv(np.asarray(info, np.float64) + 1e-9 * np.eye(len(names)))))
     estimate = np.asarray(ep.params[-1], np.float64)
     error = np.abs(estimate / truth - 1.0)
-    posterior = np.asarray(ep.params_log_std[-1], np.float64)
+    posterior = np.asarray(ep.final_params_log_std, np.float64)
     named = lambda a: dict(zip(names, np.asarray(a).tolist(), strict=True))  # noqa: E731
     return {
         "estimated": named(estimate),

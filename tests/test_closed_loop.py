@@ -172,6 +172,8 @@ def test_exact_episode_is_finite_and_reports_its_solves(exact_run):
     _, _, _, ep = exact_run
     for leaf in jax.tree.leaves(ep):
         assert np.all(np.isfinite(np.asarray(leaf)))
+    log_std = np.asarray(ep.final_params_log_std)  # the prior's 0.5 at most: steps only add information
+    assert log_std.shape == (2,) and np.all(log_std > 0.0) and np.all(log_std <= 0.5 * (1 + 1e-4))
     for status in (ep.status, ep.plan_status):
         codes = np.asarray(status.status)
         assert codes.shape == (STEPS,) and set(codes.tolist()) <= {int(s) for s in Status}

@@ -56,12 +56,13 @@ class Episode(NamedTuple):
     gripper / object / contact: true states at each observation, ``(T, 3) / (T, 3) / (T, 2)``; in_contact:
     ``(T,)`` the object touches the floor; estimate: ``(T, 3)`` continuous relative-pose estimate;
     discrete: ``(T, 3)`` discrete MAP; single_shot: ``(T, 3)`` single-shot MAP cell; estimate_object:
-    ``(T, 3)`` estimated object pose in W; params: ``(T, 2)`` estimated ``[F_max/M_max, mu]``; params_log_std:
-    ``(T, 2)`` their posterior std in log (``EstimatorController.friction_log_std``, the leader's); status /
+    ``(T, 3)`` estimated object pose in W; params: ``(T, 2)`` estimated ``[F_max/M_max, mu]``; status /
     plan_status: the estimation and planning solves' statuses (``(T,)`` leaves); pressing: ``(T,)`` the
     command pressed back onto the floor instead of the plan's (``contact.ContactKeeping``); leader: ``(T,)``
-    int32 the hypothesis planned on (``hypotheses.MultiHypothesis``; 0 without). These three ``None`` in
-    records built by hand.
+    int32 the hypothesis planned on (``hypotheses.MultiHypothesis``; 0 without); final_params_log_std: ``(2,)``
+    (no time axis) the posterior std of ``log params`` after the last step (``EstimatorController.friction_log_std``
+    of the leader's window: once per episode, it costs a linearisation). These three ``None`` in records built
+    by hand and in each step's record of :func:`control_step`.
     """
 
     gripper: jax.Array
@@ -77,7 +78,7 @@ class Episode(NamedTuple):
     plan_status: SolveStatus
     pressing: jax.Array | None = None
     leader: jax.Array | None = None
-    params_log_std: jax.Array | None = None
+    final_params_log_std: jax.Array | None = None
 
 
 def empty_state(
@@ -160,7 +161,6 @@ def control_step(
     hold = estimate_at_goal(est, goal, ctrl.floor, ctrl.symmetries)
     g_cmd = next_command(truth.gripper, est, max_trn, max_rot, hold)
     leader = jnp.int32(0) if hypotheses is None else state.leader
-    window = state if hypotheses is None else jax.tree.map(lambda a: a[leader], state.estimator)
     pressing = jnp.asarray(False)
     if keeping is not None:
         kept, pressing, rise = keeping.lost(kept, floor_clearance(ctrl.hull, ctrl.floor, obs.gripper, meas))
@@ -180,7 +180,6 @@ def control_step(
         plan_status=est.plan_status,
         pressing=pressing,
         leader=leader,
-        params_log_std=ctrl.friction_log_std(window),
     )
     return fstate, state, record, g_cmd
 
@@ -291,6 +290,17 @@ def episode_summary(ep: Episode, goal: Goal, obj: ObjectModel, floor: Floor) -> 
     }
 
 
+def final_log_std(ctrl: EstimatorController, state, hypotheses: MultiHypothesis | None, keeping) -> jax.Array:
+    """``(2,)`` ``EstimatorController.friction_log_std`` of the window the controller plans on in ``state``
+    (:func:`control_step`'s: paired with contact keeping's where ``keeping``, the tracker's where
+    ``hypotheses``)."""
+    if keeping is not None:
+        state = state[0]
+    if hypotheses is not None:
+        state = jax.tree.map(lambda a: a[state.leader], state.estimator)
+    return ctrl.friction_log_std(state)
+
+
 def _episode_scan(
     plant, frontend, ctrl, goal, conditions, g0, X0, key, max_trn, max_rot, hypotheses, keeping, *, steps: int
 ) -> Episode:
@@ -303,8 +313,8 @@ def _episode_scan(
         return (plant.advance(conditions, plant_state, g_cmd), fstate, state), record
 
     init = (plant.start(conditions, g0, X0), frontend.empty_state(), empty_state(ctrl, hypotheses, keeping))
-    _, records = jax.lax.scan(body, init, jax.random.split(key, steps))
-    return records
+    (_, _, state), records = jax.lax.scan(body, init, jax.random.split(key, steps))
+    return records._replace(final_params_log_std=final_log_std(ctrl, state, hypotheses, keeping))
 
 
 @functools.partial(jax.jit, static_argnames=("steps",))
@@ -326,6 +336,11 @@ def _step_batch(plant, frontend, ctrl, goals, conditions, plant_state, fstate, s
     return jax.vmap(control_step, in_axes=axes)(
         plant, frontend, ctrl, goals, conditions, plant_state, fstate, state, keys, max_trn, max_rot, hyp, kp
     )
+
+
+@jax.jit
+def _final_log_std_batch(ctrl, state, hyp, keeping):
+    return jax.vmap(final_log_std, in_axes=(None, 0, None, None))(ctrl, state, hyp, keeping)
 
 
 @jax.jit
@@ -373,7 +388,7 @@ def run_episodes(
             off).
 
     Returns:
-        An :class:`Episode` with ``(B, T, ...)`` leaves.
+        An :class:`Episode` with ``(B, T, ...)`` leaves (``final_params_log_std`` ``(B, 2)``).
     """
     g0s, X0s = jnp.asarray(g0s, jnp.float32), jnp.asarray(X0s, jnp.float32)
     B = g0s.shape[0] if g0s.ndim == 2 else -1
@@ -422,4 +437,5 @@ def _host_loop(plant, frontend, ctrl, goals, conditions, g0s, X0s, keys, limits,
         )
         plant_state = _advance_batch(plant, conditions, plant_state, g_cmd)
         records.append(record)
-    return jax.tree.map(lambda *a: jnp.stack(a, axis=1), *records)
+    episodes = jax.tree.map(lambda *a: jnp.stack(a, axis=1), *records)
+    return episodes._replace(final_params_log_std=_final_log_std_batch(ctrl, state, *options))
