@@ -1132,9 +1132,9 @@ def covariance(problem: Problem, values: Values, slots: tuple[Slot, ...]) -> jax
     ``values`` (Laplace approximation; right-perturbation tangent, so an SE(2) slot's covariance is in its
     own frame, order ``[vx, vy, omega]``). NaN when ``H`` is singular (a gauge freedom left open).
 
-    ``H`` is equilibrated to a unit diagonal before its Cholesky factorisation: a window's entries span
-    twelve orders of magnitude (a 5e-5 m hinge beside a log parameter known to 0.5), beyond what float32
-    factorises unscaled."""
+    ``H`` is equilibrated to a unit diagonal before its Cholesky factorisation, so that its rounding is
+    relative to each variable's own information: an estimation window's diagonal spans eight orders of
+    magnitude (4e8 for a 5e-5 m hinge, 4 for a log parameter of prior std 0.5)."""
     _, _, h = linearize(problem, values)
     return _covariance_block(h, values.slot_indices(slots))
 
