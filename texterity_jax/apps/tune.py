@@ -162,8 +162,8 @@ def tune(
     ``steps`` steps at ``learning_rate`` in log space) and judge them on ``held_out``.
 
     With ``validation`` logs (ground truth, apart from both sets), the values returned are those of the
-    step, among 0 (hand-set) and every ``check_every``-th, with the lowest validation error, measured as
-    the held-out logs are judged (the Viterbi path decoded at that step's temperature, which the training
+    step, among 0 (hand-set) and every ``check_every``-th, with the lowest validation error, scored as
+    the held-out logs are (the Viterbi path decoded at that step's temperature, which the training
     loss holds fixed): a few training logs cannot then pull the values where unseen logs do worse.
     Without, the last step's.
 

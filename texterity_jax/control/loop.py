@@ -290,7 +290,7 @@ def episode_summary(ep: Episode, goal: Goal, obj: ObjectModel, floor: Floor) -> 
     }
 
 
-def final_log_std(ctrl: EstimatorController, state, hypotheses: MultiHypothesis | None, keeping) -> jax.Array:
+def _final_log_std(ctrl: EstimatorController, state, hypotheses: MultiHypothesis | None, keeping) -> jax.Array:
     """``(2,)`` ``EstimatorController.friction_log_std`` of the window the controller plans on in ``state``
     (:func:`control_step`'s: paired with contact keeping's where ``keeping``, the tracker's where
     ``hypotheses``)."""
@@ -314,7 +314,7 @@ def _episode_scan(
 
     init = (plant.start(conditions, g0, X0), frontend.empty_state(), empty_state(ctrl, hypotheses, keeping))
     (_, _, state), records = jax.lax.scan(body, init, jax.random.split(key, steps))
-    return records._replace(final_params_log_std=final_log_std(ctrl, state, hypotheses, keeping))
+    return records._replace(final_params_log_std=_final_log_std(ctrl, state, hypotheses, keeping))
 
 
 @functools.partial(jax.jit, static_argnames=("steps",))
@@ -340,7 +340,7 @@ def _step_batch(plant, frontend, ctrl, goals, conditions, plant_state, fstate, s
 
 @jax.jit
 def _final_log_std_batch(ctrl, state, hyp, keeping):
-    return jax.vmap(final_log_std, in_axes=(None, 0, None, None))(ctrl, state, hyp, keeping)
+    return jax.vmap(_final_log_std, in_axes=(None, 0, None, None))(ctrl, state, hyp, keeping)
 
 
 @jax.jit

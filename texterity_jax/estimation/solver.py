@@ -1136,12 +1136,7 @@ def covariance(problem: Problem, values: Values, slots: tuple[Slot, ...]) -> jax
     relative to each variable's own information: an estimation window's diagonal spans eight orders of
     magnitude (4e8 for a 5e-5 m hinge, 4 for a log parameter of prior std 0.5)."""
     _, _, h = linearize(problem, values)
-    return _covariance_block(h, values.slot_indices(slots))
-
-
-def _covariance_block(h: jax.Array, idx: np.ndarray) -> jax.Array:
-    """``(P, P)`` block ``idx`` of ``h^-1`` (``h`` ``(D, D)`` SPD) by the Cholesky factor of
-    ``S h S``, ``S = diag(h)^-1/2``."""
-    scale = jax.lax.rsqrt(jnp.maximum(jnp.diag(h), jnp.finfo(h.dtype).tiny))
+    idx = values.slot_indices(slots)
+    scale = jax.lax.rsqrt(jnp.maximum(jnp.diag(h), jnp.finfo(h.dtype).tiny))  # S = diag(h)^-1/2
     selector = jnp.eye(h.shape[0], dtype=h.dtype)[:, idx] * scale[:, None]
     return scale[idx, None] * cho_solve(cho_factor(scale[:, None] * h * scale[None, :], lower=True), selector)[idx]
