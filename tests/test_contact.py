@@ -52,40 +52,68 @@ def _episode(lift: bool, steps: int = 24, seed: int = 0):
     return clearance, np.asarray(roll.mode), g_meas, tactile_measurement(X_seen)
 
 
+def _detect(keeping, clearances, gripper_poses, max_trn=1e-3):
+    """Run the detector open loop (the presses move nothing): ``(T,)`` rise and press (m)."""
+    state, rise, press = keeping.empty_state(), [], []
+    for c, g in zip(clearances, gripper_poses, strict=True):
+        state, rise_t, press_t = keeping.update(state, jnp.float32(c), jnp.asarray(g, jnp.float32), FLOOR, max_trn)
+        rise.append(float(rise_t))
+        press.append(float(press_t))
+    return np.asarray(rise), np.asarray(press)
+
+
 @pytest.mark.parametrize("lift", [False, True])
-def test_the_detector_flags_the_steps_off_the_floor_and_only_those(lift):
+def test_the_detector_presses_back_by_the_lift_and_only_after_one(lift):
     clearance, modes, g_meas, meas = _episode(lift)
-    keeping = ContactKeeping()
     measured = np.asarray(
         jax.vmap(lambda gp, m: floor_clearance(jnp.asarray(HULL, jnp.float32), FLOOR, gp, m))(g_meas, meas)
     )
     assert np.all(np.abs(measured - clearance) > 1e-3)  # the tactile pose's steady error: no absolute test
-    state, lost, rise = keeping.empty_state(), [], []
-    for c in measured:
-        state, lost_t, rise_t = keeping.lost(state, jnp.float32(c))
-        lost.append(bool(lost_t))
-        rise.append(float(rise_t))
-    lost, true_rise = np.asarray(lost), clearance - np.minimum.accumulate(clearance)
-    assert np.all(~lost[true_rise < 1e-3])
-    assert np.all(lost[true_rise > 2e-3])
-    np.testing.assert_allclose(rise, true_rise, atol=1e-3)  # noise, and the running minimum of it
+    rise, press = _detect(ContactKeeping(), measured, g_meas)
+    true_rise = clearance - np.minimum.accumulate(clearance)
+    assert np.all(press <= 1e-3 + 1e-7)
     if lift:
-        assert np.any(modes == Mode.SEPARATE) and lost[-1] and lost.sum() >= 5
+        assert np.any(modes == Mode.SEPARATE)
+        first = int(np.argmax(press > 0))
+        assert press.any() and true_rise[first] > 1.5e-3 and true_rise[max(first - 3, 0)] < 1.5e-3, (first, true_rise)
+        # open loop the object stays up: each detection presses back by its rise, then re-baselines
+        assert true_rise[-1] - 2e-3 < press.sum() < true_rise[-1] + 5e-4, (press.sum(), true_rise[-1])
     else:
-        assert not np.any(modes == Mode.SEPARATE) and not lost.any()
+        assert not np.any(modes == Mode.SEPARATE) and not press.any(), rise
+
+
+def test_noise_and_a_twin_switch_raise_no_false_alarm():
+    """60 steps on the floor, the clearance read with 0.5 mm of frame-to-frame noise, 7 mm into the floor for
+    the first 9 frames (the tactile pose on a look-alike twin, then it finds the true one). The running
+    minimum the detector once used read the switch and the noise's downward drift as lifts and pressed for
+    most of the episode; now: no press."""
+    rng = np.random.default_rng(3)
+    measured = rng.normal(0.0, 5e-4, 60)
+    measured[:9] -= 7e-3
+    g = np.zeros((60, 3)) + rng.normal(0.0, 1e-4, (60, 3))
+    rise, press = _detect(ContactKeeping(), measured, g)
+    assert not press.any(), rise.max()
+    old_minimum = measured - np.minimum.accumulate(measured)
+    assert (old_minimum > 1.5e-3).sum() > 40  # what a running minimum would have flagged
+
+
+def test_a_lift_of_the_gripper_is_a_lift_however_fast():
+    """The gripper and the object with it 3 mm up in one step: the clearance's step is the gripper's, so it
+    is a lift (pressed back by 3 mm over three steps), not a change of measurement."""
+    measured = np.r_[np.zeros(5), np.full(10, 3e-3)]
+    g = np.zeros((15, 3))
+    g[5:, :2] = 3e-3 * np.asarray(FLOOR.normal())
+    _, press = _detect(ContactKeeping(), measured, g)
+    np.testing.assert_allclose(press.sum(), 3e-3, atol=1e-4)  # less the baseline's leak
+    assert np.all(press[:6] == 0) and press[6] > 0  # the filter's first reading, 1.5 mm, is not over the threshold
 
 
 def test_the_press_back_command_closes_the_rise_along_a_tilted_floor_normal():
     floor = Floor(height=0.01, normal_angle=np.pi / 2 + 0.3)
-    keeping = ContactKeeping()
     g, g_plan = jnp.array([0.01, 0.02, 0.4]), jnp.array([0.011, 0.019, 0.41])
     n = np.array([np.cos(np.pi / 2 + 0.3), np.sin(np.pi / 2 + 0.3)])
-    for lost, rise, max_trn, down in (
-        (False, 5e-4, 1e-3, None),
-        (True, 3e-3, 1e-3, 1e-3),
-        (True, 1.7e-3, 2e-3, 1.7e-3),
-    ):
-        cmd = keeping.command(g, g_plan, jnp.asarray(lost), jnp.float32(rise), floor, max_trn)
+    for press, down in ((0.0, None), (1e-3, 1e-3), (1.7e-3, 1.7e-3)):
+        cmd = ContactKeeping.command(g, g_plan, jnp.float32(press), floor)
         expected = g_plan if down is None else [*(np.asarray(g[:2]) - down * n), 0.4]
         np.testing.assert_allclose(np.asarray(cmd), np.asarray(expected, np.float32), atol=1e-7)
 
@@ -137,5 +165,6 @@ def test_a_closed_loop_lifted_off_the_floor_presses_back_onto_it():
     )
     in_contact, pressing = np.asarray(ep.in_contact[0]), np.asarray(ep.pressing[0])
     assert not in_contact[3] and not pressing[:3].any(), (in_contact, pressing)
-    assert pressing[3:5].all(), pressing  # 3 mm up: pressed back at most 1 mm per step
-    assert in_contact[7:].all() and not pressing[9:].any(), (in_contact, pressing)
+    # 3 mm up: seen through the filter a step later, pressed back at most 1 mm per step
+    assert pressing[4:7].all(), pressing
+    assert in_contact[8:].all() and not pressing[9:].any(), (in_contact, pressing)

@@ -8,7 +8,7 @@ import pytest
 from texterity_jax.control.goals import GOALS
 from texterity_jax.control.plants import resting_start
 from texterity_jax.discrete import DiscreteModel
-from texterity_jax.geometry import Floor, wrap_angle
+from texterity_jax.geometry import Floor, compose, lowest_point, wrap_angle
 from texterity_jax.objects import ObjectModel
 from texterity_jax.perception.grid import PoseGrid
 from texterity_jax.perception.mode_check import check_modes
@@ -81,3 +81,39 @@ def test_the_bonus_is_bounded_and_local(allen_key):
     assert 3.0 < gain.max() <= 4.0 + 1e-5 and gain.min() >= 0.0
     far = [cells_off(model, i, X) > 4 for i in range(model.num_cells)]
     assert np.all(gain[far] < 1e-3)
+
+
+@pytest.fixture(scope="module")
+def usb_quarter_turns():
+    """The USB plug held near its end, whose sensed face fits the mask at quarter turns (so registration
+    alone cannot choose), resting on the floor: model, imprint, the true pose, the gripper pose, the mask."""
+    obj, sensor, floor = ObjectModel.builtin("usb"), SensorModel.create(), Floor()
+    model = DiscreteModel.from_grid(PoseGrid.build(obj, sensor), obj, floor)
+    X = np.array([0.8e-3, -7.3e-3, np.deg2rad(228.0) - 2 * np.pi], np.float32)
+    g, _, _ = resting_start(obj, floor, jnp.zeros(3), jnp.asarray(X))
+    return model, Imprint.create(obj, sensor), X, np.asarray(g), np.asarray(render_mask(sensor, obj, jnp.asarray(X)))
+
+
+def test_the_registered_heights_are_the_geometry_s(usb_quarter_turns):
+    """``pose_heights`` against ``geometry.lowest_point`` of each registered pose (an independent path)."""
+    model, imprint, X, g, mask = usb_quarter_turns
+    obj = ObjectModel.builtin("usb")
+    out = check_modes(model, imprint, jnp.zeros(model.num_cells), jnp.asarray(mask), g)
+    ref = [float(lowest_point(compose(jnp.asarray(g), out.X[k]), obj.hull, Floor())[0]) for k in range(len(out.X))]
+    np.testing.assert_allclose(np.asarray(out.height), ref, atol=2e-6)
+
+
+def test_the_floor_chooses_between_poses_that_fit_alike(usb_quarter_turns):
+    """Evidence that prefers a quarter-turn look-alike (which fits the mask as well, 6 mm into the floor):
+    with the floor test the bonus goes to the poses that rest on the floor, without it to every fit."""
+    model, imprint, X, g, mask = usb_quarter_turns
+    look_alike = np.array([5.5e-3, -15.7e-3, np.deg2rad(137.8)], np.float32)
+    evidence = np.maximum(bump(model, look_alike, 3.0), bump(model, X, 0.0)).astype(np.float32)
+    tested = check_modes(model, imprint, jnp.asarray(evidence), jnp.asarray(mask), g)
+    untested = check_modes(model, imprint, jnp.asarray(evidence), jnp.asarray(mask), g, floor_sigma=jnp.inf)
+    fits = np.asarray(tested.good)
+    heights = np.asarray(tested.height)[fits]
+    assert (np.abs(heights) > 5e-3).any() and (np.abs(heights) < 1e-3).any()  # fits off and on the floor
+    assert cells_off(model, int(np.argmax(np.asarray(untested.evidence))), X) > 5
+    best = int(np.argmax(np.asarray(tested.evidence)))
+    assert cells_off(model, best, X) <= 1.0, np.asarray(model.poses[best])

@@ -6,16 +6,24 @@ estimator cannot see it: its contact factors pull the estimated contact onto the
 proprioception can: the object pose they give together, the measured gripper pose composed with the
 tactile measurement's relative pose, has its lowest point above the floor by its clearance
 (:func:`floor_clearance`). That clearance carries the tactile pose's error along the grasp (an elongated
-imprint fixes its position along itself poorly) and the floor prior's, both steady over an episode, so
-it is taken against its lowest value so far (the episode starts resting on the floor): over
-``lift_threshold`` above it the object has risen off the floor, and the gripper, instead of the plan's
-step, moves back toward the floor by that rise (at most the per-step limit), keeping its angle, until the
-rise is within ``release`` (hysteresis: a rise just under the threshold is not left open).
+imprint fixes its position along itself poorly) and the floor prior's: steady over an episode, plus
+frame-to-frame noise. So the clearance is low-pass filtered and taken against a baseline, the lowest
+filtered value so far, which rises by ``leak`` per step (the lowest of noisy values drifts down over an
+episode, and a baseline that never rose would read later steps as lifted). Over ``lift_threshold`` above
+the baseline the contact has opened, and the gripper, instead of the plan's step, moves back toward the
+floor by at most the clearance's rise in all, at most ``max_trn`` per step, keeping its angle. Then the baseline is
+reset to the current clearance: an object that was off the floor has come down with the gripper, one that
+was on it (a false alarm) has slid along the grasp, and pressing on would push it further. A step of the
+clearance larger than ``jump`` beyond the measured gripper's own rise along the floor normal is no motion
+but a change of the measurement (the tactile pose moving to another symmetric twin, or into the right
+basin): filter and baseline move with it.
 
 Poses ``[x, y, theta]`` in W (m, rad).
 """
 
 from __future__ import annotations
+
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -24,7 +32,7 @@ import jax_dataclasses as jdc
 from texterity_jax.geometry import Floor, compose, lowest_point
 from texterity_jax.perception.measurement import TactileMeasurement
 
-__all__ = ["ContactKeeping", "floor_clearance"]
+__all__ = ["ContactKeeping", "KeepingState", "floor_clearance"]
 
 
 def floor_clearance(hull: jax.Array, floor: Floor, gripper_pose: jax.Array, measurement: TactileMeasurement):
@@ -34,38 +42,76 @@ def floor_clearance(hull: jax.Array, floor: Floor, gripper_pose: jax.Array, meas
     return lowest_point(compose(gripper_pose, measurement.X_reg), hull, floor)[0]
 
 
+class KeepingState(NamedTuple):
+    """Contact keeping's state, ``()`` leaves (m)."""
+
+    clearance: jax.Array
+    """the last floor clearance."""
+    gripper_height: jax.Array
+    """the last measured gripper height along the floor normal."""
+    filtered: jax.Array
+    """the low-pass filtered floor clearance."""
+    baseline: jax.Array
+    """the lowest filtered clearance so far, risen by ``leak`` per step since (``inf`` before the first)."""
+    budget: jax.Array
+    """press-back distance left; positive while the contact counts as open."""
+
+
 @jdc.pytree_dataclass
 class ContactKeeping:
     """Settings of contact keeping (traced).
 
     Attributes:
-        lift_threshold: the contact counts as open when the floor clearance exceeds its lowest value so far
-            by this (m): above the frame-to-frame error of the tactile pose along the grasp and of
-            proprioception.
-        release: once open, the contact counts as open until the rise is within this (m).
+        lift_threshold: the contact counts as open when the filtered clearance exceeds the baseline by this
+            (m): above the frame-to-frame error of the tactile pose along the grasp and of proprioception.
+        release: an open contact counts as closed again once the rise is within this (m).
+        smoothing: weight of the newest clearance in the filter (1: no filter).
+        leak: how fast the baseline rises toward the filtered clearance (m per step).
+        jump: a step of the clearance larger than this (m) beyond the gripper's rise moves filter and baseline
+            with it.
     """
 
     lift_threshold: jax.Array | float = 1.5e-3
     release: jax.Array | float = 3e-4
+    smoothing: jax.Array | float = 0.5
+    leak: jax.Array | float = 2e-5
+    jump: jax.Array | float = 2.5e-3
 
     @staticmethod
-    def empty_state() -> tuple[jax.Array, jax.Array]:
-        """Before an episode: the lowest clearance seen (none, ``inf``) and whether the contact is open."""
-        return jnp.float32(jnp.inf), jnp.asarray(False)
+    def empty_state() -> KeepingState:
+        """Before an episode: no clearance seen, the contact closed."""
+        f32 = jnp.float32
+        return KeepingState(f32(0.0), f32(0.0), f32(0.0), f32(jnp.inf), f32(0.0))
 
-    def lost(self, state: tuple[jax.Array, jax.Array], clearance: jax.Array):
-        """``(state, () bool lost, () rise)`` at a step of :func:`floor_clearance` ``clearance`` (m): the rise
-        above the lowest clearance so far; lost over ``lift_threshold``, or over ``release`` while lost."""
-        lowest, was_lost = state
-        lowest = jnp.minimum(lowest, clearance)
-        rise = clearance - lowest
-        lost = (rise > self.lift_threshold) | (was_lost & (rise > self.release))
-        return (lowest, lost), lost, rise
+    def update(
+        self, state: KeepingState, clearance: jax.Array, gripper_pose: jax.Array, floor: Floor, max_trn
+    ) -> tuple[KeepingState, jax.Array, jax.Array]:
+        """``(state, () rise, () press)`` at a step of :func:`floor_clearance` ``clearance`` (m) and the measured
+        ``(3,)`` gripper pose in W: the filtered clearance's rise over the baseline, and how far to press back
+        toward the floor this step (0 while the contact is closed; at most ``max_trn``)."""
+        first = jnp.isinf(state.baseline)
+        height = jnp.dot(floor.normal(), gripper_pose[:2])
+        step = (clearance - state.clearance) - (height - state.gripper_height)
+        shift = jnp.where(jnp.abs(step) > self.jump, step, 0.0)
+        last = state.filtered + shift
+        filtered = jnp.where(first, clearance, last + self.smoothing * (clearance - last))
+        baseline = jnp.where(first, filtered, jnp.minimum(state.baseline + shift + self.leak, filtered))
+        rise = filtered - baseline
+        was_open = state.budget > 0
+        # the press: the clearance's own rise, which the filter's lag would understate
+        budget = jnp.where(
+            ~was_open & (rise > self.lift_threshold), jnp.maximum(rise, clearance - baseline), state.budget
+        )
+        budget = jnp.where(rise <= self.release, 0.0, budget)
+        press = jnp.clip(jnp.minimum(rise, max_trn), 0.0, budget)
+        left = budget - press
+        ended = (budget > 0) & (left <= 0)
+        baseline = jnp.where(ended | (was_open & (budget <= 0)), filtered, baseline)
+        return KeepingState(clearance, height, filtered, baseline, jnp.maximum(left, 0.0)), rise, press
 
-    def command(
-        self, g: jax.Array, g_plan: jax.Array, lost: jax.Array, rise: jax.Array, floor: Floor, max_trn
-    ) -> jax.Array:
-        """``(3,)`` the plan's command ``g_plan`` unless ``lost``, else the gripper pose ``g`` moved back along
-        the floor normal by ``rise`` (m), at most ``max_trn``, its angle held."""
-        down = jnp.minimum(rise, max_trn) * floor.normal()
-        return jnp.where(lost, g - jnp.concatenate([down, jnp.zeros(1)]), g_plan)
+    @staticmethod
+    def command(g: jax.Array, g_plan: jax.Array, press: jax.Array, floor: Floor) -> jax.Array:
+        """``(3,)`` the plan's command ``g_plan`` where ``press`` is 0, else the gripper pose ``g`` moved back
+        along the floor normal by ``press`` (m), its angle held."""
+        down = press * floor.normal()
+        return jnp.where(press > 0, g - jnp.concatenate([down, jnp.zeros(1)]), g_plan)

@@ -163,8 +163,10 @@ def control_step(
     leader = jnp.int32(0) if hypotheses is None else state.leader
     pressing = jnp.asarray(False)
     if keeping is not None:
-        kept, pressing, rise = keeping.lost(kept, floor_clearance(ctrl.hull, ctrl.floor, obs.gripper, meas))
-        g_cmd = keeping.command(truth.gripper, g_cmd, pressing, rise, ctrl.floor, max_trn)
+        clearance = floor_clearance(ctrl.hull, ctrl.floor, obs.gripper, meas)
+        kept, _, press = keeping.update(kept, clearance, obs.gripper, ctrl.floor, max_trn)
+        g_cmd = keeping.command(truth.gripper, g_cmd, press, ctrl.floor)
+        pressing = press > 0
         state = (state, kept)
     record = Episode(
         gripper=truth.gripper,

@@ -41,6 +41,7 @@ __all__ = [
     "OFFSETS",
     "cell_heights",
     "height_terms",
+    "pose_heights",
     "log_contact",
     "log_prior",
     "log_transition",
@@ -390,6 +391,27 @@ def cell_heights(model: DiscreteModel, gripper_pose: jax.Array, cells: jax.Array
         angle, x, y = model.angle_index[cells], model.poses[cells, 0], model.poses[cells, 1]
     # Written out rather than as a matrix product, so that XLA fuses it into its consumer.
     return support[angle] + (x * normal[0] + y * normal[1]) + offset
+
+
+def pose_heights(model: DiscreteModel, gripper_pose: jax.Array, X: jax.Array, cells: jax.Array) -> jax.Array:
+    """Heights of arbitrary relative poses, not only of cell centres (a registered pose, say).
+
+    Args:
+        model: the discrete model.
+        gripper_pose: ``(3,)`` gripper pose ``g`` in W.
+        X: ``(M, 3)`` relative poses ``[x, y, theta]`` in the gripper frame.
+        cells: ``(M,)`` int cell near each pose, whose rotated hull is turned on to the pose's angle.
+
+    Returns:
+        ``(M,)`` signed distance (m) above the floor of the object's lowest point at ``o = g X``, as
+        :func:`cell_heights` (``geometry.lowest_point(compose(g, X), hull, floor)[0]``).
+    """
+    _, normal, offset = height_terms(model, gripper_pose)
+    turn = X[:, 2] - model.poses[cells, 2]
+    hulls = model.rotated_hulls[model.angle_index[cells]]
+    c, s = jnp.cos(turn)[:, None], jnp.sin(turn)[:, None]
+    along = (c * hulls[..., 0] - s * hulls[..., 1]) * normal[0] + (s * hulls[..., 0] + c * hulls[..., 1]) * normal[1]
+    return jnp.min(along, axis=1) + X[:, :2] @ normal + offset
 
 
 def height_terms(model: DiscreteModel, gripper_pose: jax.Array) -> tuple[jax.Array, jax.Array, jax.Array]:

@@ -43,6 +43,8 @@ class FrontendConfig:
             (``mode_check``); 0 switches the check off.
         check_bonus: log-likelihood added near each hypothesis whose registration fits.
         registration_max_rms: a registration fits when its rim residual is at most this (m).
+        registration_floor_sigma: scale (m) of the check's floor test of each fitting registered pose
+            (``mode_check.FLOOR_SIGMA``; ``inf``: none).
         hypotheses: distinct modes of the filter's message reported per step (the MAP first).
     """
 
@@ -51,6 +53,7 @@ class FrontendConfig:
     check_modes: jdc.Static[int] = mode_check.MODES
     check_bonus: jax.Array | float = mode_check.BONUS
     registration_max_rms: jax.Array | float = mode_check.MAX_RMS
+    registration_floor_sigma: jax.Array | float = mode_check.FLOOR_SIGMA
     hypotheses: jdc.Static[int] = 2
 
 
@@ -120,6 +123,7 @@ class TactileFrontend:
             cfg.check_modes,
             cfg.check_bonus,
             cfg.registration_max_rms,
+            cfg.registration_floor_sigma,
         ).evidence
 
     def evidence(self, mask: jax.Array, gripper_pose: jax.Array, raw: jax.Array | None = None) -> jax.Array:
