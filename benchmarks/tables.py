@@ -109,6 +109,7 @@ class Results:
         self.folder = Path(folder)
         self._cache: dict[str, dict | None] = {}
         self.machines: list[tuple] = []  # distinct machine records, in order of first use
+        self.used: set[tuple] = set()  # those tagged by the tables rendered since the last reset
 
     def get(self, name: str, gpu: bool = False) -> dict | None:
         """The parsed ``<name>.json`` (``<name>_gpu.json`` with ``gpu``), or ``None`` if absent."""
@@ -126,11 +127,17 @@ class Results:
                 return data, f"{name}_gpu.json" if gpu else f"{name}.json"
         return None
 
+    def both(self, name: str) -> list[tuple[dict, str]]:
+        """The CPU file, then the GPU one, each with its file name, where present."""
+        found = [(self.get(name, gpu), f"{name}_gpu.json" if gpu else f"{name}.json") for gpu in (False, True)]
+        return [(data, file) for data, file in found if data is not None]
+
     def machine_tag(self, data: dict) -> str:
         """A letter (``A``, ``B``, ...) for the machine record of a results file."""
         key = machine_key(data.get("machine", {}))
         if key not in self.machines:
             self.machines.append(key)
+        self.used.add(key)
         return chr(ord("A") + self.machines.index(key))
 
 
@@ -479,8 +486,7 @@ def accuracy_table(res: Results, summary: bool = False) -> list[str]:
         label = f"closed loop, friction-model plant: {o['episodes']} episodes x {d['steps']} steps"
         add(label, o["normalized_error"], d, f"`{file}`")
 
-    def mjx(key, what):
-        d, file = val
+    def mjx(d, file, key, what):
         o = d["overall"][key]
         logs = sum(r["table_i"]["logs"] for r in d["objects"] if r["object"] in o["objects"] and "table_i" in r)
         steps = {r["table_i"]["sizes"]["steps"] for r in d["objects"] if "table_i" in r}
@@ -494,9 +500,10 @@ def accuracy_table(res: Results, summary: bool = False) -> list[str]:
         guarded(synthetic_episodes)
     if res.first("closed_loop") and not summary:
         guarded(closed_loop)
-    if val is not None:
-        guarded(lambda: mjx("all", "all"))
-        guarded(lambda: mjx("paper_objects", "the paper's"))
+    for d, file in res.both("mjx_validation"):
+        if "normalized_error" in d["overall"]["all"]:
+            guarded(lambda d=d, file=file: mjx(d, file, "all", "all"))
+            guarded(lambda d=d, file=file: mjx(d, file, "paper_objects", "the paper's"))
     if not rows or (paper and len(rows) == 1):
         return []
     head = "| mean normalized error | single shot | discrete | continuous | machine | results |"
@@ -539,14 +546,15 @@ def closed_loop_table(res: Results, summary: bool = False) -> list[str]:
         success = f"{fmt_pct(o['success_rate'])} ({wins}/{o['episodes']})"
         rows.append(f"| {label} | {o['episodes']} | {success} | {DASH} | {res.machine_tag(d)} | `{file}` |")
 
-    def mjx(key, what):
-        d, file = val
+    def mjx(d, file, key, what):
         o = d["overall"][key]
         closed = [r["table_ii"] for r in d["objects"] if r["object"] in o["closed_loop_objects"] and "table_ii" in r]
         episodes = sum(c["episodes"] for c in closed)
         steps = {c["steps"] for c in closed}
         steps_txt = f", {steps.pop()} steps" if len(steps) == 1 else ""
-        label = f"MJX plant, domain randomised: {len(closed)} objects ({what}){steps_txt}"
+        k = d.get("hypotheses", 1)
+        hypotheses = f", {k} hypotheses" if k > 1 else ""
+        label = f"MJX plant, domain randomised: {len(closed)} objects ({what}){steps_txt}{hypotheses}"
         ins = f"{fmt_pct(o['insertion_success']['1mm'])} / {fmt_pct(o['insertion_success']['0.5mm'])}"
         rows.append(
             f"| {label} | {episodes} | {fmt_pct(o['goal_success_rate'])} | {ins} | {res.machine_tag(d)} | `{file}` |"
@@ -556,10 +564,11 @@ def closed_loop_table(res: Results, summary: bool = False) -> list[str]:
         guarded(paper)
     if res.first("closed_loop") and not summary:
         guarded(friction_plant)
-    if val is not None:
-        if not summary:
-            guarded(lambda: mjx("all", "all"))
-        guarded(lambda: mjx("paper_objects", "the paper's"))
+    for d, file in res.both("mjx_validation"):
+        if "goal_success_rate" in d["overall"]["all"]:
+            if not summary:
+                guarded(lambda d=d, file=file: mjx(d, file, "all", "all"))
+            guarded(lambda d=d, file=file: mjx(d, file, "paper_objects", "the paper's"))
     if not rows or (val is not None and len(rows) == 1):
         return []
     head = "| closed-loop regrasp | episodes | goal success | insertion 1 mm / 0.5 mm clearance | machine | results |"
@@ -574,6 +583,9 @@ def render(folder: Path = RESULTS_DIR, summary: bool = False) -> str:
     """The generated block, markers included (no trailing newline); ``summary``: the headline rows only
     (the top-level README's rendering), else every table (``benchmarks/README.md``'s)."""
     res = Results(folder)
+    if summary:  # letter the machines as the full tables do, so that a summary row is its full table's row
+        speed_table(res), accuracy_table(res), closed_loop_table(res)
+        res.used = set()
     speed = speed_table(res, summary)
     accuracy, closed = accuracy_table(res, summary), closed_loop_table(res, summary)
     out = [BEGIN, "<!-- generated by `python -m benchmarks.tables` from benchmarks/results/*.json; do not edit -->", ""]
@@ -599,9 +611,9 @@ def render(folder: Path = RESULTS_DIR, summary: bool = False) -> str:
             "Closed loop (the paper's Table II: regrasp, then a simulated insertion):" if summary else "Closed loop:"
         ]
         out += ["", *closed, ""]
-    if res.machines:
+    if res.used:
         out += ["Machines:", ""]
-        out += [f"- [{chr(ord('A') + i)}] {describe_machine(k)}" for i, k in enumerate(res.machines)]
+        out += [f"- [{chr(ord('A') + i)}] {describe_machine(k)}" for i, k in enumerate(res.machines) if k in res.used]
         out += [""]
     if not (speed or accuracy or closed):
         out += ["No results in `benchmarks/results/` yet.", ""]
