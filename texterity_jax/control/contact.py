@@ -6,17 +6,20 @@ estimator cannot see it: its contact factors pull the estimated contact onto the
 proprioception can: the object pose they give together, the measured gripper pose composed with the
 tactile measurement's relative pose, has its lowest point above the floor by its clearance
 (:func:`floor_clearance`). That clearance carries the tactile pose's error along the grasp (an elongated
-imprint fixes its position along itself poorly) and the floor prior's: steady over an episode, plus
-frame-to-frame noise. So the clearance is low-pass filtered and taken against a baseline, the lowest
-filtered value so far, which rises by ``leak`` per step (the lowest of noisy values drifts down over an
-episode, and a baseline that never rose would read later steps as lifted). Over ``lift_threshold`` above
-the baseline the contact has opened, and the gripper, instead of the plan's step, moves back toward the
-floor by at most the clearance's rise in all, at most ``max_trn`` per step, keeping its angle. Then the baseline is
-reset to the current clearance: an object that was off the floor has come down with the gripper, one that
-was on it (a false alarm) has slid along the grasp, and pressing on would push it further. A step of the
-clearance larger than ``jump`` beyond the measured gripper's own rise along the floor normal is no motion
-but a change of the measurement (the tactile pose moving to another symmetric twin, or into the right
-basin): filter and baseline move with it.
+imprint fixes its position along itself poorly) and the floor prior's, steady over an episode, plus
+frame-to-frame noise. So:
+
+- the clearance is low-pass filtered (``smoothing``) and taken against a baseline, the lowest filtered
+  value so far, which rises by ``leak`` per step (the lowest of noisy values drifts down over an episode,
+  and a baseline that never rose would read later steps as lifted);
+- over ``lift_threshold`` above the baseline the contact has opened: the gripper, instead of the plan's
+  step, moves back toward the floor by the clearance's rise in all, at most ``max_trn`` per step, keeping
+  its angle; then the baseline is reset to the current clearance (an object that was off the floor has
+  come down with the gripper, one that was on it, a false alarm, has slid along the grasp, and pressing on
+  would push it further);
+- a step of the clearance larger than ``jump`` beyond the measured gripper's own rise along the floor
+  normal is no motion but a change of the measurement (the tactile pose moving to another symmetric twin,
+  or into the right basin): filter and baseline move with it.
 
 Poses ``[x, y, theta]`` in W (m, rad).
 """
