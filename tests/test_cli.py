@@ -94,6 +94,7 @@ def test_a_pose_off_the_pad_is_warned_about(tmp_path, capsys):
     assert summary["contact"] is False and summary["mask_area_px"] == 0 and summary["iou"] is None
 
 
+@pytest.mark.slow  # compile-heavy: keeps the default run under 15 minutes on 2 cores
 def test_estimate_continuous_stage(tmp_path):
     logs = tmp_path / "logs"
     args = ["simulate", "--kinematic", "--object", "stud", "--episodes", "2", "--steps", "30", "--seed", "3"]

@@ -11,6 +11,7 @@ import pytest
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "examples"))
 
 
+@pytest.mark.slow  # compile-heavy: keeps the default run under 15 minutes on 2 cores
 def test_offline_estimation_example():
     import offline_estimation
 
@@ -36,6 +37,7 @@ def test_jax_pipeline_example():
     assert np.abs(out["grad"]).max() > 1e-4  # the parameters really move the user's loss
 
 
+@pytest.mark.slow  # compile-heavy: keeps the default run under 15 minutes on 2 cores
 def test_your_own_mesh_example():
     import your_own_mesh
 

@@ -289,6 +289,7 @@ def _compare(ref: dict, sharded: dict, counts: list[int], exact: tuple[str, ...]
                 np.testing.assert_allclose(got, want, rtol=0, atol=tol, err_msg=f"{n} devices: {name}")
 
 
+@pytest.mark.slow  # compile-heavy: keeps the default run under 15 minutes on 2 cores
 def test_discrete_estimates_over_4_and_3_devices_equal_one_device(tmp_path):
     """5 logs over 4 devices (padded to 8) and over 3 (padded to 6): the same MAP cells, and confidences and
     path scores equal to float32 round-off (measured: identical); on one device, bit for bit the unsharded
