@@ -105,11 +105,11 @@ class ContactKeeping:
         budget = jnp.where(
             ~was_open & (rise > self.lift_threshold), jnp.maximum(rise, clearance - baseline), state.budget
         )
+        opened = budget > 0
         budget = jnp.where(rise <= self.release, 0.0, budget)
         press = jnp.clip(jnp.minimum(rise, max_trn), 0.0, budget)
         left = budget - press
-        ended = (budget > 0) & (left <= 0)
-        baseline = jnp.where(ended | (was_open & (budget <= 0)), filtered, baseline)
+        baseline = jnp.where(opened & (left <= 0), filtered, baseline)  # an open contact closes: re-baseline
         return KeepingState(clearance, height, filtered, baseline, jnp.maximum(left, 0.0)), rise, press
 
     @staticmethod

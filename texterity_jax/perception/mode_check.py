@@ -14,8 +14,8 @@ mask from each, and adds ``bonus`` (log-likelihood) to the cells near every hypo
 within ``max_rms``, weighted by how well the registered pose rests on the floor: the object is pushed
 against it, and a registered pose, unlike a cell centre (whose height is off by a few mm), is precise
 enough to tell. A sensed face that fits the mask at several poses (the USB plug's rectangle at quarter
-turns, the auxiliary cable's end at a half turn) leaves only the floor to choose, and the look-alikes rest
-5-9 mm into it or above it. When none fits (a smudged frame, a pose between basins) the evidence is
+turns, the auxiliary cable's end at a half turn) leaves only the floor to choose: the look-alikes rest
+millimetres into it or above it. When none fits (a smudged frame, a pose between basins) the evidence is
 unchanged: only a good fit has the authority to re-rank. Symmetric twins fit alike and keep their tie.
 """
 
