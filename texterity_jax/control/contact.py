@@ -1,4 +1,6 @@
-"""Keeping the floor contact: detect that it opened and press back along the floor normal before pushing on.
+"""Keeping the floor contact: commands that do not lift it (:func:`pressed_command`, every step), and
+detecting that it opened, to press back along the floor normal before pushing on (:class:`ContactKeeping`,
+opt-in).
 
 Every plan assumes the object rests on the floor; once it is off (a plan that lifted it, a floor lower
 than the prior), the pushes it commands move the object rigidly with the gripper and achieve nothing. The
@@ -32,10 +34,28 @@ import jax
 import jax.numpy as jnp
 import jax_dataclasses as jdc
 
-from texterity_jax.geometry import Floor, compose, lowest_point
+from texterity_jax.geometry import Floor, compose, lowest_point, rotate
 from texterity_jax.perception.measurement import TactileMeasurement
 
-__all__ = ["ContactKeeping", "KeepingState", "floor_clearance"]
+__all__ = ["ContactKeeping", "KeepingState", "floor_clearance", "pressed_command"]
+
+
+def pressed_command(
+    g: jax.Array, g_cmd: jax.Array, g_est: jax.Array, c_est: jax.Array, floor: Floor, epsilon
+) -> jax.Array:
+    """``(3,)`` the command ``g_cmd`` moved along the floor normal, as little as needed, so that it carries the
+    estimated contact at least ``epsilon`` (m) into the floor.
+
+    The estimated ``(2,)`` contact ``c_est`` (in W, at the estimated ``(3,)`` gripper pose ``g_est``) is placed
+    at the actual ``(3,)`` gripper pose ``g``, as the relative command (``loop.next_command``) places the plan's
+    step, and carried rigidly by the motion ``g -> g_cmd``. The plan asks the same of itself (F_cm), but as a
+    soft factor it trades a lift for predicted progress toward the goal; a lift the estimator cannot see
+    (an imprint that does not fix the position along the grasp reads it as a slide) then compounds."""
+    c = g[:2] + rotate(g[2] - g_est[2], c_est - g_est[:2])
+    carried = g_cmd[:2] + rotate(g_cmd[2] - g[2], c - g[:2])
+    n = floor.normal()
+    lift = jnp.maximum(jnp.dot(n, carried - c) + epsilon, 0.0)
+    return g_cmd - jnp.concatenate([lift * n, jnp.zeros(1)])
 
 
 def floor_clearance(hull: jax.Array, floor: Floor, gripper_pose: jax.Array, measurement: TactileMeasurement):

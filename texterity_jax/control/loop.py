@@ -4,7 +4,8 @@ Each control step the plant (``control.plants``) shows its tactile frame and the
 tactile front-end (``perception.frontend``) turns the frame into a tactile measurement, using the
 estimator's prediction to pick a symmetric twin; the estimator-controller absorbs it and re-plans; the
 plan's first step, relative to the estimated gripper pose and clipped to per-step motion limits
-(:func:`next_command`; held while the estimate is at the goal, :func:`estimate_at_goal`) goes to the plant.
+(:func:`next_command`; held while the estimate is at the goal, :func:`estimate_at_goal`), moved along the
+floor normal where it would lift the estimated contact (``contact.pressed_command``), goes to the plant.
 :func:`run_episodes` runs a batch of episodes, ``vmap``-ed: as one ``lax.scan`` per episode where the
 plant allows (``Plant.scan``), else stepped from the host with two jitted calls per control step (the MJX
 plant: one scan holding physics and estimator compiles for minutes).
@@ -19,7 +20,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from texterity_jax.control.contact import ContactKeeping, floor_clearance
+from texterity_jax.control.contact import ContactKeeping, floor_clearance, pressed_command
 from texterity_jax.control.hypotheses import HypothesesState, MultiHypothesis
 from texterity_jax.control.plants import Plant
 from texterity_jax.estimation.estimator import Estimate, EstimatorController, EstimatorState, Goal, goal_twin
@@ -160,6 +161,8 @@ def control_step(
     )
     hold = estimate_at_goal(est, goal, ctrl.floor, ctrl.symmetries)
     g_cmd = next_command(truth.gripper, est, max_trn, max_rot, hold)
+    pressed = pressed_command(truth.gripper, g_cmd, est.gripper, est.contact, ctrl.floor, ctrl.config.cm_epsilon)
+    g_cmd = jnp.where(hold, g_cmd, pressed)
     leader = jnp.int32(0) if hypotheses is None else state.leader
     pressing = jnp.asarray(False)
     if keeping is not None:
