@@ -83,6 +83,7 @@ def evaluate_object(
         row.update(episode_summary(ep, run.goals[b], obj, floor))
         row["wrong_twin"] = row["final_estimate_error"]["rotation_error_deg"] > 90.0
         row["pressing_steps"] = int(np.sum(ep.pressing))
+        row["pivot_steps"] = int(np.sum(ep.pivoting))
         row["leader_switches"] = int(np.sum(np.diff(np.asarray(ep.leader)) != 0))
         row["time_s"] = run.run_s / len(run.cases)
         row["friction"] = _in_graph_friction(ep, row["plant"], obj, floor)
@@ -169,6 +170,7 @@ def _overall(rows: list[dict]) -> dict:
         "non_finite_episodes": int(sum(not r["finite"] for r in rows)),
         "wrong_twin_episodes": int(sum(r["wrong_twin"] for r in rows)),
         "pressing_steps": int(sum(r["pressing_steps"] for r in rows)),
+        "pivot_steps": int(sum(r["pivot_steps"] for r in rows)),
         "in_graph_friction": _friction_shares(rows),
     }
 

@@ -148,6 +148,7 @@ def table_ii_extras(closed: dict) -> dict:
         "wrong_twin_episodes": count(r["wrong_twin"] for r in rows),
         "steps_per_class": {
             "pressing_back": count(r["pressing_steps"] for r in rows),
+            "pivoting": count(r.get("pivot_steps", 0) for r in rows),
             "off_floor": int(round(sum((1.0 - r["in_contact_share"]) * steps for r in rows))),
             "leader_switches": count(r["leader_switches"] for r in rows),
             "all": n * steps,
@@ -235,7 +236,7 @@ def print_tables(rows: list[dict], overall: dict) -> None:
                 cls = c["steps_per_class"]
                 print(
                     f"{'':20s} goal 95 % [{lo:.0%}, {hi:.0%}], wrong twin {c['wrong_twin_episodes']}, steps pressing "
-                    f"back {cls['pressing_back']}, off the floor {cls['off_floor']} of {cls['all']}, "
+                    f"back {cls['pressing_back']}, pivoting {cls.get('pivoting', 0)}, off the floor {cls['off_floor']} of {cls['all']}, "
                     f"{c['seconds']:.0f} s incl. compilation"
                 )
 

@@ -77,6 +77,7 @@ def run_control(
         "hypotheses": 1 if hypotheses is None else hypotheses.count,
         "keep_contact": keeping is not None,
         "pressing_steps": int(np.sum(ep.pressing)),
+        "pivot_steps": int(np.sum(ep.pivoting)),
         **episode_summary(ep, target, obj, floor),
         "final_params": {"ratio": float(ep.params[-1, 0]), "mu": float(ep.params[-1, 1])},
         "timings": {"prepare_s": prepare_s, "episode_s": run.run_s},

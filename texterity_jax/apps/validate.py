@@ -275,6 +275,7 @@ def closed_loop_report(
                 "in_contact_share": float(np.mean(ep.in_contact)),
                 "wrong_twin": bool(final["rotation_error_deg"] > 90.0),
                 "pressing_steps": int(np.sum(ep.pressing)),
+                "pivot_steps": int(np.sum(ep.pivoting)),
                 "leader_switches": int(np.sum(np.diff(np.asarray(ep.leader)) != 0)),
                 "finite": bool(np.all(np.isfinite(np.asarray(ep.estimate)))),
                 "errors": err["summary"],

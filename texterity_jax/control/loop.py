@@ -4,8 +4,10 @@ Each control step the plant (``control.plants``) shows its tactile frame and the
 tactile front-end (``perception.frontend``) turns the frame into a tactile measurement, using the
 estimator's prediction to pick a symmetric twin; the estimator-controller absorbs it and re-plans; the
 plan's first step, relative to the estimated gripper pose and clipped to per-step motion limits
-(:func:`next_command`; held while the estimate is at the goal, :func:`estimate_at_goal`), moved along the
-floor normal where it would lift the estimated contact (``contact.pressed_command``), goes to the plant.
+(:func:`next_command`; held while the estimate is at the goal, :func:`estimate_at_goal`; a roll about the
+floor contact instead where the floor cannot turn the object the way the goal needs, ``pivot.pivot_command``),
+moved along the floor normal where it would lift the estimated contact (``contact.pressed_command``), goes to
+the plant.
 :func:`run_episodes` runs a batch of episodes, ``vmap``-ed: as one ``lax.scan`` per episode where the
 plant allows (``Plant.scan``), else stepped from the host with two jitted calls per control step (the MJX
 plant: one scan holding physics and estimator compiles for minutes).
@@ -22,6 +24,7 @@ import numpy as np
 
 from texterity_jax.control.contact import ContactKeeping, floor_clearance, pressed_command
 from texterity_jax.control.hypotheses import HypothesesState, MultiHypothesis
+from texterity_jax.control.pivot import pivot_command
 from texterity_jax.control.plants import Plant
 from texterity_jax.estimation.estimator import Estimate, EstimatorController, EstimatorState, Goal, goal_twin
 from texterity_jax.estimation.solver import SolveStatus
@@ -60,10 +63,12 @@ class Episode(NamedTuple):
     ``(T, 3)`` estimated object pose in W; params: ``(T, 2)`` estimated ``[F_max/M_max, mu]``; status /
     plan_status: the estimation and planning solves' statuses (``(T,)`` leaves); pressing: ``(T,)`` the
     command pressed back onto the floor instead of the plan's (``contact.ContactKeeping``); leader: ``(T,)``
-    int32 the hypothesis planned on (``hypotheses.MultiHypothesis``; 0 without); final_params_log_std: ``(2,)``
-    (no time axis) the posterior std of ``log params`` after the last step (``EstimatorController.friction_log_std``
-    of the leader's window: once per episode, it costs a linearisation). These three ``None`` in records built
-    by hand and in each step's record of :func:`control_step`.
+    int32 the hypothesis planned on (``hypotheses.MultiHypothesis``; 0 without); pivoting: ``(T,)`` the command
+    rolled the grasp about the floor contact instead of the plan's step (``pivot.pivot_command``);
+    final_params_log_std: ``(2,)`` (no time axis) the posterior std of ``log params`` after the last step
+    (``EstimatorController.friction_log_std`` of the leader's window: once per episode, it costs a
+    linearisation). These four ``None`` in records built by hand, and the last in each step's record of
+    :func:`control_step`.
     """
 
     gripper: jax.Array
@@ -79,6 +84,7 @@ class Episode(NamedTuple):
     plan_status: SolveStatus
     pressing: jax.Array | None = None
     leader: jax.Array | None = None
+    pivoting: jax.Array | None = None
     final_params_log_std: jax.Array | None = None
 
 
@@ -161,6 +167,10 @@ def control_step(
     )
     hold = estimate_at_goal(est, goal, ctrl.floor, ctrl.symmetries)
     g_cmd = next_command(truth.gripper, est, max_trn, max_rot, hold)
+    g_cmd, pivoting = pivot_command(
+        truth.gripper, g_cmd, est, goal, ctrl.floor, max_rot, HOLD_FRACTION * TOL_ROT, ctrl.config.pivot_margin
+    )
+    pivoting = pivoting & ~hold
     pressed = pressed_command(truth.gripper, g_cmd, est.gripper, est.contact, ctrl.floor, ctrl.config.cm_epsilon)
     g_cmd = jnp.where(hold, g_cmd, pressed)
     leader = jnp.int32(0) if hypotheses is None else state.leader
@@ -185,6 +195,7 @@ def control_step(
         plan_status=est.plan_status,
         pressing=pressing,
         leader=leader,
+        pivoting=pivoting,
     )
     return fstate, state, record, g_cmd
 

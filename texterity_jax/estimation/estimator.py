@@ -121,6 +121,9 @@ class EstimatorConfig:
             this (rim pixels are not independent) and by the MAP's confidence.
         cm_epsilon: the F_cm margin: the plan pushes the contact at least this far into the floor per step;
             small, because every step of push slides the object along the grasp.
+        pivot_margin: the controller rolls the grasp about the floor contact before a turn against the floor's
+            push until that turn needs at most the estimated friction over this margin (``control.pivot``; 0:
+            never).
         sigma_cm: sigma of the F_cm hinge and of the F_floor hinge on the current contact; tight, so the
             plan cannot trade a lift off the floor for the goal.
         sigma_goal_relative / sigma_goal_orientation / sigma_goal_contact: goal sigmas, a tenth to a
@@ -144,6 +147,7 @@ class EstimatorConfig:
     sigma_motion: jax.Array = jdc.field(default_factory=lambda: jnp.array([2e-3, 2e-3, 0.03]))
     registration_weight: jax.Array | float = 0.25
     cm_epsilon: jax.Array | float = 3e-5
+    pivot_margin: jax.Array | float = 2.0
     sigma_cm: jax.Array | float = 5e-5
     sigma_goal_relative: jax.Array = jdc.field(default_factory=lambda: jnp.array([5e-4, 5e-4, 5e-3]))
     sigma_goal_orientation: jax.Array | float = 5e-3

@@ -1,0 +1,58 @@
+"""Pivoting before turning: when the floor cannot turn the object the way the goal needs, roll the grasp about
+the floor contact until it can.
+
+Pressed into the floor, the object slips in the grasp with the moment of the floor's push about the pad
+centre (the gripper origin): ``cross(r, n)`` for the contact's offset ``r`` from the pad centre and the floor
+normal ``n``. Turning it the other way needs the floor's friction to outweigh that moment, a friction
+coefficient above ``tan(alpha)`` (``alpha``: the contact's tilt off straight below the pad centre) with the
+grasp's own force limit on top; on a slippery floor pressing then turns the object the wrong way, however
+the plan moves. A rigid roll of gripper and object about the contact costs no moment and changes
+``alpha``. So while the turn the goal needs is against the push, and ``tan(alpha)`` exceeds the estimated
+friction over a margin (``EstimatorConfig.pivot_margin``), the gripper rolls about the estimated contact
+instead of taking the plan's step (:func:`pivot_command`); then the plan turns the object with friction to
+spare.
+
+Only for goals without a world angle (``Goal.use_orientation`` 0): the roll changes the object's angle in W.
+Poses ``[x, y, theta]`` in W (m, rad).
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+
+from texterity_jax.estimation.estimator import Estimate, Goal
+from texterity_jax.geometry import Floor, rotate, wrap_angle
+
+__all__ = ["pivot_command"]
+
+
+def pivot_command(
+    g: jax.Array,
+    g_cmd: jax.Array,
+    estimate: Estimate,
+    goal: Goal,
+    floor: Floor,
+    max_rot,
+    tol_rot,
+    margin,
+) -> tuple[jax.Array, jax.Array]:
+    """``((3,) command, () bool pivoting)``: the plan's command ``g_cmd``, or, where the goal's turn is against
+    the floor's push and needs more friction than ``estimate.params.mu / margin``, the actual ``(3,)`` gripper
+    pose ``g`` rolled about the estimated contact by at most ``max_rot`` (rad) toward ``tan(alpha) = mu /
+    margin`` (``EstimatorConfig.pivot_margin``; 0: never roll). No roll once the estimated relative angle is
+    within ``tol_rot`` (rad) of the goal's."""
+    n = floor.normal()
+    r = estimate.contact - estimate.gripper[:2]  # the contact from the pad centre, in W
+    push = r[0] * n[1] - r[1] * n[0]  # cross(r, n): the sign the floor's push turns the object in the grasp
+    below = -jnp.dot(r, n)
+    turn = wrap_angle(goal.relative[2] - estimate.relative[2]) * goal.relative_mask[2]
+    tilt = jnp.arctan2(jnp.abs(push), below)
+    target = jnp.arctan2(estimate.params.mu, margin)
+    against = (turn * push < 0) & (below > 0) & (jnp.abs(turn) > tol_rot) & (goal.use_orientation == 0)
+    pivoting = against & (tilt > target)
+    # rolling by phi turns r by phi; toward straight below: against the sign of the push
+    phi = -jnp.sign(push) * jnp.minimum(tilt - target, max_rot)
+    c = g[:2] + rotate(g[2] - estimate.gripper[2], r)  # the contact placed at the actual gripper pose
+    rolled = jnp.concatenate([c + rotate(phi, g[:2] - c), (g[2] + phi)[None]])
+    return jnp.where(pivoting, rolled, g_cmd), pivoting
