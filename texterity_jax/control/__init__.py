@@ -1,2 +1,3 @@
-"""Closed loop: the goal set (``goals``), the plants a loop can drive (``plants``) and the one
-sense -> estimate -> command loop over them (``loop``)."""
+"""Closed loop: the goal set (``goals``), the plants a loop can drive (``plants``), the one
+sense -> estimate -> command loop over them (``loop``), and what shapes its commands: several hypotheses
+(``hypotheses``), the floor contact kept (``contact``) and a roll about it before a turn (``pivot``)."""
