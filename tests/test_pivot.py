@@ -74,7 +74,7 @@ def test_roll_makes_the_turn_against_the_push_possible():
     sign = -np.sign(_push(g, c))
     assert _best_turn(g, o, c, params, sign) < 1e-5
     goal = Goal.create(relative=relative(g, o) + jnp.array([0.0, 0.0, 0.2 * sign]), relative_mask=(0.0, 0.0, 1.0))
-    g_roll, pivoting = pivot_command(g, g, _estimate(g, o, c, 0.3), goal, FLOOR, 1.0, 0.01, 2.0)
+    g_roll, pivoting = pivot_command(g, g, _estimate(g, o, c, 0.3), goal, FLOOR, None, 1.0, 0.01, 2.0)
     assert bool(pivoting)
     phi = float(g_roll[2] - g[2])
     o_roll = jnp.concatenate([c + rotate(phi, o[:2] - c), (o[2] + phi)[None]])
@@ -92,7 +92,7 @@ def test_roll_keeps_the_contact_and_steps_by_at_most_max_rot(normal_angle):
     est = _estimate(g, o, c, 0.5)
     # the actual gripper 0.3 mm and 5 mrad off the estimate: the roll is about the contact placed at it
     g_act = g + jnp.array([3e-4, -1e-4, 5e-3])
-    g_roll, pivoting = pivot_command(g_act, g_act, est, goal, floor, 0.035, 0.01, 2.0)
+    g_roll, pivoting = pivot_command(g_act, g_act, est, goal, floor, None, 0.035, 0.01, 2.0)
     assert bool(pivoting)
     tilt = np.arctan2(abs(_push(g, c, floor)), -float(jnp.dot(c - g[:2], floor.normal())))
     step = min(0.035, tilt - np.arctan(0.5 / 2.0))
@@ -119,12 +119,14 @@ def test_no_roll_where_the_push_turns_the_right_way_or_the_world_angle_counts():
     }
     for name, goal in cases.items():
         g_cmd = g + jnp.array([1e-4, -1e-4, 0.01])
-        out, pivoting = pivot_command(g, g_cmd, est, goal, FLOOR, 0.035, 0.01, 2.0)
+        out, pivoting = pivot_command(g, g_cmd, est, goal, FLOOR, None, 0.035, 0.01, 2.0)
         assert not bool(pivoting), name
         np.testing.assert_array_equal(np.asarray(out), np.asarray(g_cmd))
     goal = Goal.create(relative=against, relative_mask=(0, 0, 1))
-    assert not bool(pivot_command(g, g, est, goal, FLOOR, 0.035, 0.01, 0.0)[1])  # margin 0: off
-    assert not bool(pivot_command(g, g, _estimate(g, o, c, 5.0), goal, FLOOR, 0.035, 0.01, 2.0)[1])  # grippy floor
+    assert not bool(pivot_command(g, g, est, goal, FLOOR, None, 0.035, 0.01, 0.0)[1])  # margin 0: off
+    assert not bool(
+        pivot_command(g, g, _estimate(g, o, c, 5.0), goal, FLOOR, None, 0.035, 0.01, 2.0)[1]
+    )  # grippy floor
 
 
 @pytest.mark.parametrize("normal_angle", [np.pi / 2, np.pi / 2 - 0.3])
@@ -149,3 +151,17 @@ def test_pressed_command_removes_the_lift_and_nothing_else(normal_angle):
             np.testing.assert_allclose(n[0] * moved[1] - n[1] * moved[0], 0.0, atol=1e-9)  # along the normal
         else:
             np.testing.assert_array_equal(out, np.asarray(g_cmd))
+
+
+def test_roll_decides_on_the_goal_twin_the_plan_heads_for():
+    """A half-turn symmetric object whose goal is given on the far twin of a turn with the push: taken
+    literally, that goal lies the other way round (a roll); on the twin nearest the estimate, no roll."""
+    g, o, c = _held(0.5)
+    est = _estimate(g, o, c, 0.5)
+    sign = -np.sign(_push(g, c))
+    with_push = relative(g, o) - jnp.array([0.0, 0.0, 0.2 * sign])
+    far = compose(with_push, jnp.array([0.0, 0.0, np.pi]))
+    goal = Goal.create(relative=far, relative_mask=(0, 0, 1))
+    half_turn = jnp.array([[0.0, 0.0, 0.0], [0.0, 0.0, np.pi]])
+    assert bool(pivot_command(g, g, est, goal, FLOOR, None, 0.035, 0.01, 2.0)[1])
+    assert not bool(pivot_command(g, g, est, goal, FLOOR, half_turn, 0.035, 0.01, 2.0)[1])

@@ -168,9 +168,16 @@ def control_step(
     hold = estimate_at_goal(est, goal, ctrl.floor, ctrl.symmetries)
     g_cmd = next_command(truth.gripper, est, max_trn, max_rot, hold)
     g_cmd, pivoting = pivot_command(
-        truth.gripper, g_cmd, est, goal, ctrl.floor, max_rot, HOLD_FRACTION * TOL_ROT, ctrl.config.pivot_margin
+        truth.gripper,
+        g_cmd,
+        est,
+        goal,
+        ctrl.floor,
+        ctrl.symmetries,
+        max_rot,
+        HOLD_FRACTION * TOL_ROT,
+        ctrl.config.pivot_margin,
     )
-    pivoting = pivoting & ~hold
     pressed = pressed_command(truth.gripper, g_cmd, est.gripper, est.contact, ctrl.floor, ctrl.config.cm_epsilon)
     g_cmd = jnp.where(hold, g_cmd, pressed)
     leader = jnp.int32(0) if hypotheses is None else state.leader

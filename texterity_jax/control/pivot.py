@@ -21,7 +21,7 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
-from texterity_jax.estimation.estimator import Estimate, Goal
+from texterity_jax.estimation.estimator import Estimate, Goal, goal_twin
 from texterity_jax.geometry import Floor, rotate, wrap_angle
 
 __all__ = ["pivot_command"]
@@ -33,6 +33,7 @@ def pivot_command(
     estimate: Estimate,
     goal: Goal,
     floor: Floor,
+    symmetries: jax.Array | None,
     max_rot,
     tol_rot,
     margin,
@@ -41,7 +42,10 @@ def pivot_command(
     the floor's push and needs more friction than ``estimate.params.mu / margin``, the actual ``(3,)`` gripper
     pose ``g`` rolled about the estimated contact by at most ``max_rot`` (rad) toward ``tan(alpha) = mu /
     margin`` (``EstimatorConfig.pivot_margin``; 0: never roll). No roll once the estimated relative angle is
-    within ``tol_rot`` (rad) of the goal's."""
+    within ``tol_rot`` (rad) of the goal's; with the object's ``(M, 3)`` ``symmetries``, of the goal's twin
+    nearest the estimate (``estimator.goal_twin``), the one the plan heads for."""
+    if symmetries is not None:
+        goal = goal_twin(goal, jnp.asarray(symmetries, jnp.float32), estimate.gripper, estimate.object)
     n = floor.normal()
     r = estimate.contact - estimate.gripper[:2]  # the contact from the pad centre, in W
     push = r[0] * n[1] - r[1] * n[0]  # cross(r, n): the sign the floor's push turns the object in the grasp
