@@ -27,8 +27,8 @@ Overall = mean over objects (as the paper's), also over the paper's four objects
         --hypotheses 2 --keep-contact --batch-size 0 --out results/mjx_table_ii_k2_gpu.json  # Table II at scale
 
 Table II rows carry 95 % Wilson intervals of goal success and insertion, the episodes whose final estimate
-is a half-turn flip (``wrong_twin``), the steps spent per class (pressing back onto the floor, off the floor,
-hypothesis hand-overs) and the closed loop's wall time including compilation (``seconds``).
+is a half-turn flip (``wrong_twin``), the steps spent per class (pressing back onto the floor, rolling about
+it, off the floor, hypothesis hand-overs) and the closed loop's wall time including compilation (``seconds``).
 ``--hypotheses K`` tracks K hypotheses (``control.hypotheses``), ``--keep-contact`` keeps the floor contact
 (``control.contact``), ``--batch-size 0`` vmaps every closed-loop episode of an object together (one GPU).
 """
@@ -236,8 +236,8 @@ def print_tables(rows: list[dict], overall: dict) -> None:
                 cls = c["steps_per_class"]
                 print(
                     f"{'':20s} goal 95 % [{lo:.0%}, {hi:.0%}], wrong twin {c['wrong_twin_episodes']}, steps pressing "
-                    f"back {cls['pressing_back']}, pivoting {cls.get('pivoting', 0)}, off the floor {cls['off_floor']} of {cls['all']}, "
-                    f"{c['seconds']:.0f} s incl. compilation"
+                    f"back {cls['pressing_back']}, pivoting {cls.get('pivoting', 0)}, "
+                    f"off the floor {cls['off_floor']} of {cls['all']}, {c['seconds']:.0f} s incl. compilation"
                 )
 
 
