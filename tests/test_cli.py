@@ -36,6 +36,7 @@ def aux_logs(tmp_path_factory) -> list[str]:
     return sorted(str(p) for p in logs.glob("*.npz"))
 
 
+@pytest.mark.slow  # compile-heavy: keeps the default run under 15 minutes on 2 cores
 def test_simulate_then_estimate_with_both_backends(tmp_path, aux_logs):
     files = aux_logs
     assert len(files) == 2

@@ -57,6 +57,7 @@ def test_map_model_hands_the_frontend_the_given_maps_and_confidences():
         assert not bool(m.registered)
 
 
+@pytest.mark.slow  # compile-heavy: keeps the default run under 15 minutes on 2 cores
 def test_online_update_is_the_jitted_update_bit_for_bit_and_takes_no_frontend_or_controller_arrays(problem):
     frontend, ctrl, g_measured, _, evidence, goal = problem
     online, reference = online_update(frontend, ctrl), jax.jit(update)
@@ -78,6 +79,7 @@ def test_online_update_is_the_jitted_update_bit_for_bit_and_takes_no_frontend_or
     assert _main_parameters(reference.lower(frontend, ctrl, *args)) > n_call + n_models // 2
 
 
+@pytest.mark.slow  # compile-heavy: keeps the default run under 15 minutes on 2 cores
 def test_online_step_is_the_jitted_step_bit_for_bit_and_takes_no_controller_arrays(problem):
     frontend, ctrl, g_measured, _, evidence, goal = problem
     # the front-end's measurements of the log, each with the twin prediction of the reference run

@@ -119,6 +119,7 @@ def controller(problem):
     return ctrl, goal
 
 
+@pytest.mark.slow  # compile-heavy: keeps the default run under 15 minutes on 2 cores
 def test_frontend_step_then_estimator_step_is_the_loops_update(problem, controller):
     """Each step: the estimator's twin prediction, ``TactileFrontend.step`` on the frame's raw evidence and
     mask, then ``EstimatorController.step`` on its measurement give the same numbers as

@@ -187,6 +187,7 @@ def test_held_entries_and_linearization_carry_gradients():
         assert jnp.all(jnp.where(free, g_init.flat(), 0.0) == 0.0)  # free entries do not depend on the start
 
 
+@pytest.mark.slow  # compile-heavy: keeps the default run under 15 minutes on 2 cores
 def test_unconverged_solve_has_zero_gradient():
     """The rule: a solve whose status is not CONVERGED is a constant to the implicit backward pass."""
     theta, init = _window(5)
