@@ -281,8 +281,8 @@ def _fit(theta_prior, data, counted, noise, prior_log_std, length_scale, xtol, r
     problem = _problem(theta_prior, data, counted, noise, prior_log_std, length_scale)
     values = Values.create(euclidean={"theta": theta_prior[None]})
     dtype = values["theta"].dtype
-    # cost_rtol = 0: in float32 a relative cost decrease of 1e-6 ended noisy fits up to 1 % off the optimum,
-    # so the step tolerance ends the solve.
+    # cost_rtol = 0: in float32 a tiny relative cost decrease ends noisy fits short of the optimum, so the
+    # step tolerance ends the solve.
     config = LMConfig(max_iterations=max_iters, step_tol=xtol, cost_rtol=0.0)
     # The data factors alone in the returned linearisation: their cost is the residual RMS without cancellation.
     select = (jnp.ones(problem.factors[0].num_factors, dtype), jnp.zeros(1, dtype))
@@ -382,8 +382,8 @@ def fit_friction(
         face_tol, face_len: leave out steps where the logged object lies on a face at either end (a hull
             vertex at least ``face_len`` (m) from the lowest one within ``face_tol`` (m) of its height);
             ``None`` counts every valid step. There the point contact holds only through the geometric
-            projection of ``StepResult.switched``, not through friction, and pose noise of 1 mm / 1 deg
-            biased the fitted ratio by 9-31 % on the built-in objects when such steps counted.
+            projection of ``StepResult.switched``, not through friction, and pose noise there biases the
+            fitted ratio (``benchmarks/README.md``).
 
     Raises:
         InputError: a non-positive or non-finite prior, an exponent not above 1, or no step left to count.

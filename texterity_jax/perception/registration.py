@@ -144,9 +144,9 @@ def register(
         prior_sigma: ``(3,)`` Gaussian prior (m, m, rad) around ``X0`` (half a grid cell): directions the rim
             does not fix (a strip whose ends the pad cuts off) stay at ``X0``.
         coarse_scale: when given, a first pass of ``iterations`` steps with this Cauchy scale (m) and twice
-            ``prior_sigma`` brings a start up to a grid cell off into the basin of the final pass: from
-            random starts within half a cell of the true pose of the Allen key's L-shaped imprint, 0.5 mm
-            alone reached it from 40 % of them, a 2 mm pass first from 78-97 %. ``None``: one pass.
+            ``prior_sigma`` brings a start up to a grid cell off into the basin of the final pass, which a
+            fine scale alone reaches from few starts on an L-shaped imprint (``benchmarks/README.md``).
+            ``None``: one pass.
 
     Returns:
         :class:`Registration`; with no rim pixel at all ``X`` is ``X0``. Works under jit and vmap.

@@ -108,8 +108,8 @@ def control_step(model: mjx.Model, d: mjx.Data, g_prev: jax.Array, g_next: jax.A
         qvel = d.qvel.at[GRIPPER_DOFS].set(vel)
         return mjx.step(model, d.replace(qpos=qpos, qvel=qvel)), None
 
-    # Full float32 matmuls: with the GPU default (TF32) the contact solver diverged to NaN in batched
-    # rollouts on an H200 (batch 1,024, the pressed pivot); CPU results are unchanged.
+    # Full float32 matmuls: with the GPU default (TF32) the contact solver diverges to NaN in large batched
+    # rollouts; CPU results are unchanged.
     with jax.default_matmul_precision("highest"):
         d, _ = lax.scan(physics, d, jnp.arange(substeps, dtype=dt.dtype))
     return d
