@@ -37,7 +37,14 @@ import jax_dataclasses as jdc
 from texterity_jax.geometry import Floor, compose, lowest_point, rotate
 from texterity_jax.perception.measurement import TactileMeasurement
 
-__all__ = ["ContactKeeping", "KeepingState", "floor_clearance", "pressed_command"]
+__all__ = ["ContactKeeping", "KeepingState", "contact_at", "floor_clearance", "pressed_command"]
+
+
+def contact_at(g: jax.Array, g_est: jax.Array, c_est: jax.Array) -> jax.Array:
+    """``(2,)`` the estimated contact ``c_est`` (in W, at the estimated ``(3,)`` gripper pose ``g_est``) moved
+    with the gripper to its actual ``(3,)`` pose ``g``: where the relative command (``loop.next_command``)
+    acts on it."""
+    return g[:2] + rotate(g[2] - g_est[2], c_est - g_est[:2])
 
 
 def pressed_command(
@@ -51,7 +58,7 @@ def pressed_command(
     step, and carried rigidly by the motion ``g -> g_cmd``. The plan asks the same of itself (F_cm), but as a
     soft factor it trades a lift for predicted progress toward the goal; a lift the estimator cannot see
     (an imprint that does not fix the position along the grasp reads it as a slide) then compounds."""
-    c = g[:2] + rotate(g[2] - g_est[2], c_est - g_est[:2])
+    c = contact_at(g, g_est, c_est)
     carried = g_cmd[:2] + rotate(g_cmd[2] - g[2], c - g[:2])
     n = floor.normal()
     lift = jnp.maximum(jnp.dot(n, carried - c) + epsilon, 0.0)

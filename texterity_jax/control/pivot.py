@@ -21,6 +21,7 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
+from texterity_jax.control.contact import contact_at
 from texterity_jax.estimation.estimator import Estimate, Goal, goal_twin
 from texterity_jax.geometry import Floor, rotate, wrap_angle
 
@@ -57,6 +58,6 @@ def pivot_command(
     pivoting = against & (tilt > target)
     # rolling by phi turns r by phi; toward straight below: against the sign of the push
     phi = -jnp.sign(push) * jnp.minimum(tilt - target, max_rot)
-    c = g[:2] + rotate(g[2] - estimate.gripper[2], r)  # the contact placed at the actual gripper pose
+    c = contact_at(g, estimate.gripper, estimate.contact)
     rolled = jnp.concatenate([c + rotate(phi, g[:2] - c), (g[2] + phi)[None]])
     return jnp.where(pivoting, rolled, g_cmd), pivoting
