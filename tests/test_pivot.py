@@ -13,8 +13,8 @@ import numpy as np
 import pytest
 
 from texterity_jax.control.contact import pressed_command
-from texterity_jax.control.pivot import pivot_command
-from texterity_jax.estimation.estimator import Estimate, Goal
+from texterity_jax.control.pivot import STEADY_ROT, pivot_command, steady_estimate
+from texterity_jax.estimation.estimator import Estimate, EstimatorController, Goal
 from texterity_jax.estimation.solver import SolveStatus
 from texterity_jax.friction.model import FrictionParams
 from texterity_jax.friction.model import step as friction_step
@@ -165,3 +165,30 @@ def test_roll_decides_on_the_goal_twin_the_plan_heads_for():
     half_turn = jnp.array([[0.0, 0.0, 0.0], [0.0, 0.0, np.pi]])
     assert bool(pivot_command(g, g, est, goal, FLOOR, None, 0.035, 0.01, 2.0)[1])
     assert not bool(pivot_command(g, g, est, goal, FLOOR, half_turn, 0.035, 0.01, 2.0)[1])
+
+
+def test_roll_waits_for_a_steady_estimate():
+    """The roll needs the latest ``slots`` slots of the window filled and registered within ``STEADY_ROT`` of
+    the estimate: a look-alike 60 deg off in one of them, or a window not yet that full, stops it."""
+    g, o, c = _held(0.5)
+    est = _estimate(g, o, c, 0.5)
+    sign = -np.sign(_push(g, c))
+    goal = Goal.create(relative=relative(g, o) + jnp.array([0.0, 0.0, 0.2 * sign]), relative_mask=(0, 0, 1))
+    window = EstimatorController.create(HULL, FLOOR, FrictionParams(150.0, 0.5)).empty_state()
+    P = window.X_reg.shape[0]
+    X = relative(g, o)
+    agreeing = jnp.tile(X, (P, 1)).at[:, 2].add(jnp.linspace(-0.1, 0.1, P))
+    full = window._replace(X_reg=agreeing, filled=jnp.ones(P, bool))
+    cases = {
+        "steady": (full, True),
+        "a look-alike in the latest slots": (full._replace(X_reg=agreeing.at[P - 2, 2].add(1.05)), False),
+        "a look-alike before them": (full._replace(X_reg=agreeing.at[P - 4, 2].add(1.05)), True),
+        "two slots filled": (full._replace(filled=jnp.arange(P) >= P - 2), False),
+        "no slots filled": (window, False),
+    }
+    for name, (w, expected) in cases.items():
+        steady = steady_estimate(w, est.relative, 3)
+        assert bool(steady) == expected, name
+        assert bool(pivot_command(g, g, est, goal, FLOOR, None, 0.035, 0.01, 2.0, steady)[1]) == expected, name
+    assert bool(steady_estimate(window, est.relative, 0))  # no slots asked for: always steady
+    assert abs(float(agreeing[-1, 2] - X[2])) < STEADY_ROT < 1.05 - 0.1

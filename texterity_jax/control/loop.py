@@ -24,7 +24,7 @@ import numpy as np
 
 from texterity_jax.control.contact import ContactKeeping, floor_clearance, pressed_command
 from texterity_jax.control.hypotheses import HypothesesState, MultiHypothesis
-from texterity_jax.control.pivot import pivot_command
+from texterity_jax.control.pivot import pivot_command, steady_estimate
 from texterity_jax.control.plants import Plant
 from texterity_jax.estimation.estimator import Estimate, EstimatorController, EstimatorState, Goal, goal_twin
 from texterity_jax.estimation.solver import SolveStatus
@@ -165,6 +165,7 @@ def control_step(
     fstate, state, meas, est = update(
         frontend, ctrl, fstate, state, obs.gripper, evidence, goal, obs.mask, hypotheses=hypotheses
     )
+    window = state if hypotheses is None else jax.tree.map(lambda a: a[state.leader], state.estimator)
     hold = estimate_at_goal(est, goal, ctrl.floor, ctrl.symmetries)
     g_cmd = next_command(truth.gripper, est, max_trn, max_rot, hold)
     g_cmd, pivoting = pivot_command(
@@ -177,6 +178,7 @@ def control_step(
         max_rot,
         HOLD_FRACTION * TOL_ROT,
         ctrl.config.pivot_margin,
+        steady_estimate(window, est.relative, ctrl.config.pivot_steady),
     )
     pressed = pressed_command(truth.gripper, g_cmd, est.gripper, est.contact, ctrl.floor, ctrl.config.cm_epsilon)
     g_cmd = jnp.where(hold, g_cmd, pressed)

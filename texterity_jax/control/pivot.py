@@ -10,7 +10,8 @@ the plan moves. A rigid roll of gripper and object about the contact costs no mo
 ``alpha``. So while the turn the goal needs is against the push, and ``tan(alpha)`` exceeds the estimated
 friction over a margin (``EstimatorConfig.pivot_margin``), the gripper rolls about the estimated contact
 instead of taking the plan's step (:func:`pivot_command`); then the plan turns the object with friction to
-spare.
+spare. Only on a steady estimate (:func:`steady_estimate`): a roll about a look-alike's contact lifts the
+object off the floor, and the estimator, which holds it on the floor, cannot see the lift.
 
 Only for goals without a world angle (``Goal.use_orientation`` 0): the roll changes the object's angle in W.
 Poses ``[x, y, theta]`` in W (m, rad).
@@ -22,10 +23,23 @@ import jax
 import jax.numpy as jnp
 
 from texterity_jax.control.contact import contact_at
-from texterity_jax.estimation.estimator import Estimate, Goal, goal_twin
+from texterity_jax.estimation.estimator import Estimate, EstimatorState, Goal, goal_twin
 from texterity_jax.geometry import Floor, rotate, wrap_angle
 
-__all__ = ["pivot_command"]
+__all__ = ["STEADY_ROT", "pivot_command", "steady_estimate"]
+
+STEADY_ROT = 0.17
+"""rad (about 10 deg): the registrations of a steady estimate agree with it this closely; a look-alike of the
+sensed part is several times farther."""
+
+
+def steady_estimate(window: EstimatorState, relative: jax.Array, slots) -> jax.Array:
+    """``()`` bool: the latest ``slots`` slots of the estimator's ``window`` are filled and registered the
+    object within :data:`STEADY_ROT` of the estimated ``(3,)`` relative pose's angle."""
+    P = window.X_reg.shape[0]
+    recent = jnp.arange(P) >= P - slots
+    agree = window.filled & (jnp.abs(wrap_angle(window.X_reg[:, 2] - relative[2])) <= STEADY_ROT)
+    return jnp.all(agree | ~recent)
 
 
 def pivot_command(
@@ -38,13 +52,15 @@ def pivot_command(
     max_rot,
     tol_rot,
     margin,
+    steady=True,
 ) -> tuple[jax.Array, jax.Array]:
     """``((3,) command, () bool pivoting)``: the plan's command ``g_cmd``, or, where the goal's turn is against
     the floor's push and needs more friction than ``estimate.params.mu / margin``, the actual ``(3,)`` gripper
     pose ``g`` rolled about the estimated contact by at most ``max_rot`` (rad) toward ``tan(alpha) = mu /
     margin`` (``EstimatorConfig.pivot_margin``; 0: never roll). No roll once the estimated relative angle is
     within ``tol_rot`` (rad) of the goal's; with the object's ``(M, 3)`` ``symmetries``, of the goal's twin
-    nearest the estimate (``estimator.goal_twin``), the one the plan heads for."""
+    nearest the estimate (``estimator.goal_twin``), the one the plan heads for. ``steady``: ``()`` bool, no
+    roll unless true (:func:`steady_estimate`)."""
     if symmetries is not None:
         goal = goal_twin(goal, jnp.asarray(symmetries, jnp.float32), estimate.gripper, estimate.object)
     n = floor.normal()
@@ -55,7 +71,7 @@ def pivot_command(
     tilt = jnp.arctan2(jnp.abs(push), below)
     target = jnp.arctan2(estimate.params.mu, margin)
     against = (turn * push < 0) & (below > 0) & (jnp.abs(turn) > tol_rot) & (goal.use_orientation == 0)
-    pivoting = against & (tilt > target)
+    pivoting = against & (tilt > target) & steady
     # rolling by phi turns r by phi; toward straight below: against the sign of the push
     phi = -jnp.sign(push) * jnp.minimum(tilt - target, max_rot)
     c = contact_at(g, estimate.gripper, estimate.contact)

@@ -124,6 +124,9 @@ class EstimatorConfig:
         pivot_margin: the controller rolls the grasp about the floor contact before a turn against the floor's
             push until that turn needs at most the estimated friction over this margin (``control.pivot``; 0:
             never).
+        pivot_steady: the roll waits until this many latest slots of the window registered the tactile image
+            within ``control.pivot.STEADY_ROT`` of the estimated angle: a roll about a look-alike's contact
+            lifts the object off the floor.
         sigma_cm: sigma of the F_cm hinge and of the F_floor hinge on the current contact; tight, so the
             plan cannot trade a lift off the floor for the goal.
         sigma_goal_relative / sigma_goal_orientation / sigma_goal_contact: goal sigmas, a tenth to a
@@ -148,6 +151,7 @@ class EstimatorConfig:
     registration_weight: jax.Array | float = 0.25
     cm_epsilon: jax.Array | float = 3e-5
     pivot_margin: jax.Array | float = 2.0
+    pivot_steady: jax.Array | int = 3
     sigma_cm: jax.Array | float = 5e-5
     sigma_goal_relative: jax.Array = jdc.field(default_factory=lambda: jnp.array([5e-4, 5e-4, 5e-3]))
     sigma_goal_orientation: jax.Array | float = 5e-3
