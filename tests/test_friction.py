@@ -424,6 +424,48 @@ def test_gradients_finite_at_boundaries(x64):
         assert np.isfinite(o).all() and np.isfinite(j).all(), name
 
 
+@pytest.mark.parametrize("a_n", [1e-4, 1e-2, 0.3])
+def test_a_slide_along_the_floor_is_regularised_inside_the_edge_band_only(a_n):
+    """A drag along the floor with a press of 7 nm, sliding on the edge whose ``n . A e`` is ``a_n`` (the ratio
+    chosen for it; ``|A e|`` is about 5, so the band ends at 0.25). The exact model's Jacobian grows as
+    ``1 / a_n`` (2e6 at 1e-4, as in the estimation window that went indefinite); inside ``EDGE_BAND`` the
+    step's stays near 1e3 and is its own central differences; outside it the step is the float64 reference's,
+    Jacobian included."""
+    floor_angle, mu = np.pi / 2, 0.5
+    g_prev, o_prev, c_prev, g_next = make_config(
+        -np.pi / 2, [1.0] * len(HULL), 0.0, -1e-5, 7e-4, 0.0, floor_angle, 0.0, 0.0
+    )
+    lever = c_prev - g_prev[:2]
+    mt, mn = -lever[1], lever[0]  # m = z x l_gc in floor coordinates (t = x, n = y)
+    ratio = float(np.sqrt((1.0 - a_n) / (-mn * (-mt * mu + mn))))  # n . A e of the edge beta = -mu is a_n
+
+    def exact(g):
+        return reference(g_prev, o_prev, c_prev, g, ratio, mu, floor_angle, 0.0)[fr.Mode.SLIDE_POS][1]
+
+    with jax.enable_x64(True):
+        floor = Floor(height=jnp.asarray(0.0), normal_angle=jnp.asarray(floor_angle))
+        params = fr.FrictionParams(jnp.asarray(ratio), jnp.asarray(mu))
+        args = (jnp.asarray(g_prev), jnp.asarray(o_prev), jnp.asarray(c_prev))
+        step = jax.jit(lambda g: fr.step(*args, g, params, jnp.asarray(HULL), floor))
+        res = step(jnp.asarray(g_next))
+        jac = np.asarray(jax.jacfwd(lambda g: step(g).o_next)(jnp.asarray(g_next)))
+        h = 1e-9
+        shifts = np.eye(3) * h
+        fd = np.stack([np.asarray(step(g_next + e).o_next - step(g_next - e).o_next) / (2 * h) for e in shifts], 1)
+    fd_exact = np.stack([(exact(g_next + e) - exact(g_next - e)) / (2 * h) for e in shifts], 1)
+    assert (
+        fr.Mode(int(res.mode)) == fr.Mode.SLIDE_POS
+        and reference(g_prev, o_prev, c_prev, g_next, ratio, mu, floor_angle, 0.0)[fr.Mode.SLIDE_POS][0]
+    )
+    np.testing.assert_allclose(jac, fd, rtol=1e-5, atol=1e-3)
+    if a_n < 0.25:
+        np.testing.assert_allclose(np.abs(fd_exact).max(), 2.1e2 / a_n, rtol=0.05)  # the exact 1 / a_n growth
+        assert np.abs(jac).max() < 2e3 < np.abs(fd_exact).max()
+    else:
+        assert_pose_close(res.o_next, exact(g_next), atol=1e-12)
+        np.testing.assert_allclose(jac, fd_exact, rtol=1e-5, atol=1e-3)
+
+
 # ---------------------------------------------------------------------------------------------------
 # rollouts and fitting: every case shares one log shape, so each entry point compiles once
 

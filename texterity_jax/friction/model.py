@@ -32,7 +32,9 @@ starts on the floor, as the estimator's contact-on-floor factor keeps it; otherw
 gap, which keeps long rollouts from drifting). The stick system in ``(omega, kappa, kappa beta)`` is
 ``A p = u`` plus one decoupled equation for ``omega``; a sliding edge ``beta = sigma mu`` in
 ``(omega, s, kappa)`` is ``kappa A (n + sigma mu t) = u + s t`` (``s``: tangential contact displacement).
-Sherman-Morrison solves the first, one division each edge.
+Sherman-Morrison solves the first, one division each edge. An edge whose ``A e`` lies along the floor
+(``|n . A e|`` within :data:`EDGE_BAND` of ``|A e|``) makes the model ill-posed, its force scale unbounded;
+there the division is regularised (:func:`_edge_kappa`) and the mode still chosen by the exact solve.
 
 Mode choice, in this order:
 
@@ -103,6 +105,7 @@ __all__ = [
     "SWITCH_TOL",
     "CONSISTENCY_RTOL",
     "CONTACT_BAND",
+    "EDGE_BAND",
 ]
 
 SWITCH_TOL = 1e-6
@@ -120,6 +123,13 @@ CONSISTENCY_RTOL = 1e-4
 rounding on the boundaries between modes, where neighbouring solutions agree. Used only where no mode is
 consistent without it: stick accepted just outside its cone (force ratio 0.2001 against mu = 0.2) turned the
 object 1e-4 rad away from the slide that was consistent."""
+
+
+EDGE_BAND = 0.05
+"""A sliding edge whose slip moves the contact within this (the sine of the angle) of the floor's tangent has
+its force scale regularised (:func:`_edge_kappa`): there the quasi-static model is ill-posed (a slip along the
+floor needs no press, so the press leaves the force undetermined) and the exact scale ``u_n / d_n`` and its
+derivative grow without bound, which once made an estimation window indefinite in float32."""
 
 
 class Mode(enum.IntEnum):
@@ -304,6 +314,22 @@ def _choose_mode(un, tol, stick_ok, neg, pos):
     return mode, pick
 
 
+def _edge_kappa(un, d, dtype) -> tuple[jax.Array, jax.Array, jax.Array]:
+    """A sliding edge whose slip moves the contact by ``kappa d`` (``(2,)`` floor coordinates), needing the
+    normal displacement ``un``: ``(exact, regularised, solvable)`` force scales. ``exact = un / d_n`` decides
+    the mode; ``regularised`` is the same wherever ``|d_n| >= EDGE_BAND |d|``, and inside that band divides by
+    ``|d_n|`` held smoothly (C1) above half the band, so the step stays bounded and differentiable where
+    ``d_n`` crosses zero. ``solvable``: ``d_n`` is not zero."""
+    solvable = jnp.abs(d[1]) > jnp.finfo(dtype).eps
+    exact = un / jnp.where(solvable, d[1], 1.0)
+    size_sq = d @ d
+    nonzero = size_sq > jnp.finfo(dtype).tiny
+    band = jnp.where(nonzero, EDGE_BAND * jnp.sqrt(jnp.where(nonzero, size_sq, 1.0)), 1.0)
+    a = jnp.abs(d[1])
+    held = jnp.where(d[1] >= 0, 1.0, -1.0) * (0.5 * band + 0.5 * a**2 / band)
+    return exact, un / jnp.where(a >= band, d[1], held), solvable
+
+
 def _ellipsoid_load(ut, un, mt, mn, params: FrictionParams, tol, dtype) -> _Load:
     """The ellipsoid's modes in closed form (module doc): Sherman-Morrison for stick, a division per edge."""
     ratio_sq = jnp.asarray(params.ratio, dtype) ** 2
@@ -314,23 +340,23 @@ def _ellipsoid_load(ut, un, mt, mn, params: FrictionParams, tol, dtype) -> _Load
     pt_stick, pn_stick = ut - k * mt, un - k * mn
 
     def edge(sigma: float):
-        """Sliding edge beta = sigma mu: kappa A e = u + s t with e = (sigma mu, 1) -> kappa, s, solvable."""
+        """Sliding edge beta = sigma mu: kappa A e = u + s t with e = (sigma mu, 1) -> the mode test's
+        (kappa, s, solvable) and the regularised (kappa, s) (:func:`_edge_kappa`)."""
         et = sigma * mu
         m_e = mt * et + mn
         ae_t, ae_n = et + ratio_sq * mt * m_e, 1.0 + ratio_sq * mn * m_e
-        solvable = jnp.abs(ae_n) > jnp.finfo(dtype).eps
-        kappa = un / jnp.where(solvable, ae_n, 1.0)
-        return kappa, kappa * ae_t - ut, solvable
+        exact, kappa, solvable = _edge_kappa(un, jnp.stack([ae_t, ae_n]), dtype)
+        return (exact, exact * ae_t - ut, solvable), (kappa, kappa * ae_t - ut)
 
-    kappa_neg, s_neg, neg_solvable = edge(1.0)  # F_T = +mu F_N: the contact slides toward -t
-    kappa_pos, s_pos, pos_solvable = edge(-1.0)
+    neg, (kappa_neg, s_neg) = edge(1.0)  # F_T = +mu F_N: the contact slides toward -t
+    pos, (kappa_pos, s_pos) = edge(-1.0)
 
     mode, pick = _choose_mode(
         un,
         tol,
         lambda slack: jnp.abs(pt_stick) <= mu * pn_stick + slack,  # inside the cone |F_T| <= mu F_N
-        (kappa_neg, s_neg, neg_solvable),
-        (kappa_pos, s_pos, pos_solvable),
+        neg,
+        pos,
     )
 
     pt = pick(pt_stick, kappa_neg * mu, -kappa_pos * mu, 0.0)  # scaled floor force p = kappa F
@@ -416,19 +442,18 @@ def _pnorm_load(ut, un, mt, mn, params: FrictionParams, axes, tol, dtype) -> _Lo
 
     def edge(sigma: float):
         d, v, w = flow(sigma * mu)
-        solvable = jnp.abs(d[1]) > jnp.finfo(dtype).eps
-        kappa = un / jnp.where(solvable, d[1], 1.0)
-        return kappa, kappa * d[0] - ut, solvable, kappa * v, kappa * w
+        exact, kappa, solvable = _edge_kappa(un, d, dtype)
+        return (exact, exact * d[0] - ut, solvable), (kappa * d[0] - ut, kappa * v, kappa * w)
 
-    kappa_neg, s_neg, neg_solvable, v_neg, w_neg = edge(1.0)
-    kappa_pos, s_pos, pos_solvable, v_pos, w_pos = edge(-1.0)
+    neg, (s_neg, v_neg, w_neg) = edge(1.0)
+    pos, (s_pos, v_pos, w_pos) = edge(-1.0)
     u_norm = jnp.sqrt(u @ u)
 
     def stick_ok(slack):
         angle_slack = slack / jnp.maximum(u_norm, jnp.finfo(dtype).tiny)
         return (target <= sweep + angle_slack) | (2 * jnp.pi - target <= angle_slack) | ~moving
 
-    mode, pick = _choose_mode(un, tol, stick_ok, (kappa_neg, s_neg, neg_solvable), (kappa_pos, s_pos, pos_solvable))
+    mode, pick = _choose_mode(un, tol, stick_ok, neg, pos)
 
     slip = pick(kappa_stick * v_stick, v_neg, v_pos, jnp.zeros(2, dtype))
     slip_omega = pick(kappa_stick * w_stick, w_neg, w_pos, 0.0)
