@@ -165,7 +165,7 @@ def control_step(
     fstate, state, meas, est = update(
         frontend, ctrl, fstate, state, obs.gripper, evidence, goal, obs.mask, hypotheses=hypotheses
     )
-    window = state if hypotheses is None else jax.tree.map(lambda a: a[state.leader], state.estimator)
+    window = _planned_window(state, hypotheses)
     hold = estimate_at_goal(est, goal, ctrl.floor, ctrl.symmetries)
     g_cmd = next_command(truth.gripper, est, max_trn, max_rot, hold)
     g_cmd, pivoting = pivot_command(
@@ -319,11 +319,13 @@ def _final_log_std(ctrl: EstimatorController, state, hypotheses: MultiHypothesis
     """``(2,)`` ``EstimatorController.friction_log_std`` of the window the controller plans on in ``state``
     (:func:`control_step`'s: paired with contact keeping's where ``keeping``, the tracker's where
     ``hypotheses``)."""
-    if keeping is not None:
-        state = state[0]
-    if hypotheses is not None:
-        state = jax.tree.map(lambda a: a[state.leader], state.estimator)
-    return ctrl.friction_log_std(state)
+    return ctrl.friction_log_std(_planned_window(state[0] if keeping is not None else state, hypotheses))
+
+
+def _planned_window(state, hypotheses: MultiHypothesis | None) -> EstimatorState:
+    """The estimator window the controller plans on: ``state`` itself, or the tracker's leader's where
+    ``hypotheses``."""
+    return state if hypotheses is None else jax.tree.map(lambda a: a[state.leader], state.estimator)
 
 
 def _episode_scan(

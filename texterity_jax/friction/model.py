@@ -129,7 +129,7 @@ EDGE_BAND = 0.05
 """A sliding edge whose slip moves the contact within this (the sine of the angle) of the floor's tangent has
 its force scale regularised (:func:`_edge_kappa`): there the quasi-static model is ill-posed (a slip along the
 floor needs no press, so the press leaves the force undetermined) and the exact scale ``u_n / d_n`` and its
-derivative grow without bound, which once made an estimation window indefinite in float32."""
+derivative grow without bound, enough to make an estimation window's normal equations indefinite in float32."""
 
 
 class Mode(enum.IntEnum):
