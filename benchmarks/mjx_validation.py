@@ -25,12 +25,16 @@ Overall = mean over objects (as the paper's), also over the paper's four objects
                                                                                  # kept with the rest
     python benchmarks/mjx_validation.py --episodes 0 --friction-episodes 0 --closed-loop-episodes 50 \
         --hypotheses 2 --keep-contact --batch-size 0 --out results/mjx_table_ii_k2_gpu.json  # Table II at scale
+    python benchmarks/mjx_validation.py --use-fit --closed-loop-episodes 10      # fit -> use, side by side
 
 Table II rows carry 95 % Wilson intervals of goal success and insertion, the episodes whose final estimate
 is a half-turn flip (``wrong_twin``), the steps spent per class (pressing back onto the floor, rolling about
 it, off the floor, hypothesis hand-overs) and the closed loop's wall time including compilation (``seconds``).
 ``--hypotheses K`` tracks K hypotheses (``control.hypotheses``), ``--keep-contact`` keeps the floor contact
-(``control.contact``), ``--batch-size 0`` vmaps every closed-loop episode of an object together (one GPU).
+(``control.contact``), ``--batch-size 0`` vmaps every closed-loop episode of an object together (one GPU). ``--use-fit`` runs Table I
+and Table II a second time with the object's friction fit as the estimator's prior (what ``texterity estimate
+--friction FILE.json`` does): ``table_i_fitted`` and ``table_ii_fitted`` beside ``table_i`` and ``table_ii``,
+on the same logs, episodes and plants.
 """
 
 from __future__ import annotations
@@ -49,6 +53,7 @@ import trimesh
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from common import RESULTS_DIR, machine_info, wilson_interval, write_result  # noqa: E402
 
+from texterity_jax.apps.pipeline import log_masks  # noqa: E402
 from texterity_jax.apps.validate import (  # noqa: E402
     STAGES,
     closed_loop_report,
@@ -58,6 +63,7 @@ from texterity_jax.apps.validate import (  # noqa: E402
 )
 from texterity_jax.control.contact import ContactKeeping  # noqa: E402
 from texterity_jax.control.hypotheses import MultiHypothesis  # noqa: E402
+from texterity_jax.friction.model import PRIOR, FrictionParams  # noqa: E402
 from texterity_jax.objects import BUILTIN_OBJECTS, ObjectModel  # noqa: E402
 from texterity_jax.outputs import write_json  # noqa: E402
 from texterity_jax.perception.prepare import prepare  # noqa: E402
@@ -92,7 +98,9 @@ def l_bracket(folder: Path) -> Path:
 
 def evaluate(obj: ObjectModel, args, key: jax.Array) -> dict:
     """Table I row (``args.episodes > 0``), friction fit (and ``args.friction_episodes > 0``) and Table II row
-    (``args.closed_loop_episodes > 0``) of one object."""
+    (``args.closed_loop_episodes > 0``) of one object; with ``args.use_fit`` Table I and Table II again with
+    the fitted parameters as the estimator's friction prior (``table_i_fitted``, ``table_ii_fitted``: the same
+    logs, episodes and plants)."""
     sensor = SensorModel.create()
     k_prep, k_sim, k_loop = jax.random.split(key, 3)
     t0 = time.perf_counter()
@@ -100,37 +108,42 @@ def evaluate(obj: ObjectModel, args, key: jax.Array) -> dict:
     prep = prepare(obj, sensor, scene.params.floor, key=k_prep)
     timings = {"prepare_s": time.perf_counter() - t0}
     row = {"object": obj.name, "timings": timings}
-    if args.episodes > 0:
-        t0 = time.perf_counter()
-        grid = np.asarray(prep.grid.poses)
-        _, logs = simulate_mjx(obj, sensor, args.episodes, args.steps, k_sim, scene=scene, grid_poses=grid)
-        timings["simulate_s"] = time.perf_counter() - t0
-        t0 = time.perf_counter()
-        row["table_i"], _ = estimation_report(prep, logs)
-        row["table_i"]["sizes"] = {"episodes": args.episodes, "steps": args.steps}
-        timings["estimate_s"] = time.perf_counter() - t0
+    priors = {"": PRIOR}  # row-key suffix -> the estimator's friction prior
+    grid = np.asarray(prep.grid.poses)
     if args.episodes > 0 and args.friction_episodes > 0:
         t0 = time.perf_counter()
         # episodes of their own (the Table I logs keep their key): V barely shows in one-step predictions, and
         # the best V depends on which side of the object loads the floor; fitted on 3 or 8 logs, it predicted
         # the next 3 or 8 worse than the prior for the USB plug or the L-bracket
         k_fric = jax.random.fold_in(k_sim, 1)
-        grid = np.asarray(prep.grid.poses)
         _, logs = simulate_mjx(obj, sensor, args.friction_episodes, args.steps, k_fric, scene=scene, grid_poses=grid)
         row["friction"] = friction_report(logs[0::2], logs[1::2] or logs, obj)
         timings["friction_s"] = time.perf_counter() - t0
-    if args.closed_loop_episodes > 0:
+        if args.use_fit:
+            priors["_fitted"] = FrictionParams(row["friction"]["fitted"]["ratio"], row["friction"]["fitted"]["mu"])
+    if args.episodes > 0:
         t0 = time.perf_counter()
+        _, logs = simulate_mjx(obj, sensor, args.episodes, args.steps, k_sim, scene=scene, grid_poses=grid)
+        timings["simulate_s"] = time.perf_counter() - t0
+        masks = [log_masks(log) for log in logs]
+        for suffix, prior in priors.items():
+            t0 = time.perf_counter()
+            row["table_i" + suffix], _ = estimation_report(prep, logs, masks=masks, prior=prior)
+            row["table_i" + suffix]["sizes"] = {"episodes": args.episodes, "steps": args.steps}
+            timings[f"estimate{suffix}_s"] = time.perf_counter() - t0
+    if args.closed_loop_episodes > 0:
         options = {
             "batch_size": args.batch_size or None,
             "hypotheses": MultiHypothesis(count=args.hypotheses) if args.hypotheses > 1 else None,
             "keeping": ContactKeeping() if args.keep_contact else None,
         }
-        closed, _, _ = closed_loop_report(
-            scene, prep, args.closed_loop_episodes, args.closed_loop_steps, k_loop, **options
-        )
-        timings["closed_loop_s"] = time.perf_counter() - t0
-        row["table_ii"] = {**closed, **table_ii_extras(closed)}
+        for suffix, prior in priors.items():
+            t0 = time.perf_counter()
+            closed, _, _ = closed_loop_report(
+                scene, prep, args.closed_loop_episodes, args.closed_loop_steps, k_loop, prior=prior, **options
+            )
+            timings[f"closed_loop{suffix}_s"] = time.perf_counter() - t0
+            row["table_ii" + suffix] = {**closed, **table_ii_extras(closed)}
     return row
 
 
@@ -184,6 +197,19 @@ def _overall(rows: list[dict], names) -> dict:
             k: float(np.mean([c["insertion_success"][k] for c in closed])) for k in closed[0]["insertion_success"]
         }
         out["closed_loop_objects"] = [r["object"] for r in rows if r["object"] in names and "table_ii" in r]
+    for part, value in (
+        ("table_i", lambda t: t["normalized_error"]["continuous"]),
+        ("table_ii", lambda t: t["goal_success_rate"]),
+    ):
+        both = [r for r in rows if r["object"] in names and f"{part}_fitted" in r]
+        if both:
+            out.setdefault("fit_use", {})[part] = {
+                "objects": [r["object"] for r in both],
+                **{
+                    k: float(np.mean([value(r[part + s]) for r in both]))
+                    for k, s in (("prior", ""), ("fitted", "_fitted"))
+                },
+            }
     return out
 
 
@@ -218,6 +244,19 @@ def print_tables(rows: list[dict], overall: dict) -> None:
             slipping = f" | {cell(b)}" if b else ""
             cells.append(f"{which} (ratio {f[which]['ratio']:.0f}, mu {f[which]['mu']:.2f}) {cell(a)}{slipping}")
         print(f"{r['object']:20s} " + "   ".join(cells))
+    fitted = [r for r in rows if "table_i_fitted" in r or "table_ii_fitted" in r]
+    if fitted:
+        print("\nFit -> use: the estimator's friction prior, the library's -> the fit's (same logs and episodes)")
+        print(f"{'object':20s} {'Table I continuous':>22s} {'Table II goal':>16s} {'1 mm':>14s}")
+        for r in fitted:
+            cont = [r[k]["normalized_error"]["continuous"] for k in ("table_i", "table_i_fitted") if k in r]
+            goal = [r[k]["goal_success_rate"] for k in ("table_ii", "table_ii_fitted") if k in r]
+            mm = [r[k]["insertion_success"]["1mm"] for k in ("table_ii", "table_ii_fitted") if k in r]
+            cells = [
+                " -> ".join(f"{v:{f}}" for v in vals) if len(vals) == 2 else "-"
+                for vals, f in ((cont, ".3f"), (goal, ".0%"), (mm, ".0%"))
+            ]
+            print(f"{r['object']:20s} {cells[0]:>22s} {cells[1]:>16s} {cells[2]:>14s}")
     closed = [r for r in rows if "table_ii" in r]
     if closed:
         print("\nTable II analogue (MJX closed loop): insertion successes / attempts; paper in brackets")
@@ -261,6 +300,11 @@ def main() -> None:
     parser.add_argument(
         "--batch-size", type=int, default=1, help="closed-loop episodes vmapped together (default 1; 0: all)"
     )
+    parser.add_argument(
+        "--use-fit",
+        action="store_true",
+        help="Table I and II again with the friction fit as the estimator's prior, side by side (needs the fit)",
+    )
     parser.add_argument("--out", type=Path, help="write the record here instead of benchmarks/results/")
     args = parser.parse_args()
     defaults = (3, 30, 4, 2, 30) if args.quick else (8, 60, 32, 10, 60)
@@ -268,6 +312,8 @@ def main() -> None:
     for name, value in zip(fields, defaults, strict=True):
         if getattr(args, name) is None:
             setattr(args, name, value)
+    if args.use_fit and (args.episodes < 1 or args.friction_episodes < 1):
+        parser.error("--use-fit: needs the friction fit, i.e. --episodes and --friction-episodes above 0")
     names = args.objects or (["aux", "user"] if args.quick else [*BUILTIN_OBJECTS, "user"])
     key = jax.random.PRNGKey(args.seed)
     default = RESULTS_DIR / ("mjx_validation_gpu.json" if jax.default_backend() == "gpu" else "mjx_validation.json")
