@@ -6,8 +6,9 @@ evidence, 20 past + 10 future slots, a relative-orientation goal):
 
 - the online update ``control.loop.online_update(frontend, ctrl, hypotheses=...)``, front-end and
   estimator-controller compiled in, with one window (today's single-hypothesis path) and with
-  ``control.hypotheses.MultiHypothesis(count=2)`` (two windows, one vmapped estimator step, planning on
-  both), replays alternating; median time per update once the window is full (the lowest of 3 replays'
+  ``control.hypotheses.MultiHypothesis(count=2)`` (two windows planning on both, their estimator steps one
+  after another on a CPU: ``k2``) and with ``MultiHypothesis(count=2, vmapped=True)`` (one vmapped step:
+  ``k2_vmapped``), replays alternating; median time per update once the window is full (the lowest of 3 replays'
   medians); the same with estimation alone (``plan=False``);
 - GTSAM's incremental smoother on the same estimation graph (every factor a ``gtsam.CustomFactor`` evaluated
   by our JAX residual, ``texterity_jax.estimation.gtsam_bridge``, float64):
@@ -18,7 +19,10 @@ evidence, 20 past + 10 future slots, a relative-orientation goal):
     python benchmarks/multi_hypothesis.py                    # writes benchmarks/results/multi_hypothesis.json
     python benchmarks/multi_hypothesis.py --out /tmp/m.json  # elsewhere (on a GPU: multi_hypothesis_gpu.json)
 
-XLA's intra-op pool is left as it comes (one worker per CPU); the record names the pool's size.
+The script sizes XLA's CPU intra-op pool to one worker before JAX starts, as ``benchmarks/estimator.py`` does
+for the single-hypothesis update it is compared with (the library's online setting,
+``texterity_jax.cpu_threads.limit_intra_op_threads``); ``--default-pool`` leaves XLA's one per CPU. The record
+names the pool's size.
 """
 
 from __future__ import annotations
@@ -29,7 +33,12 @@ import sys
 import time
 from pathlib import Path
 
-import jax
+from texterity_jax.cpu_threads import intra_op_threads, limit_intra_op_threads
+
+if __name__ == "__main__" and "--default-pool" not in sys.argv:
+    limit_intra_op_threads(1)  # before anything below starts JAX
+
+import jax  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 import estimator as bench  # noqa: E402
@@ -37,7 +46,6 @@ from common import machine_info, write_result  # noqa: E402
 
 from texterity_jax.control.hypotheses import MultiHypothesis  # noqa: E402
 from texterity_jax.control.loop import empty_state, online_update  # noqa: E402
-from texterity_jax.cpu_threads import intra_op_threads  # noqa: E402
 from texterity_jax.estimation.estimator import Goal  # noqa: E402
 from texterity_jax.outputs import write_json  # noqa: E402
 
@@ -45,10 +53,12 @@ ROUNDS = 3
 
 
 def time_updates(frontend, ctrl, goal, g, evidence, warm: int, plan: bool, rounds: int = ROUNDS) -> dict:
-    """Per-update times (ms) of the online update with one window and with two hypotheses, replays of the
-    log alternating; ``median_ms``: the lowest round median of each, with the LM iterations of the last."""
+    """Per-update times (ms) of the online update with one window and with two hypotheses (the default
+    tracker and the vmapped one), replays of the log alternating; ``median_ms``: the lowest round median of
+    each, with the LM iterations of the last."""
     runs = {}
-    for name, hyp in (("k1", None), ("k2", MultiHypothesis(count=2))):
+    trackers = (("k1", None), ("k2", MultiHypothesis(count=2)), ("k2_vmapped", MultiHypothesis(count=2, vmapped=True)))
+    for name, hyp in trackers:
         bound = online_update(frontend, ctrl, plan, hyp)
 
         def step(carry, gripper_pose, ev, bound=bound):
@@ -112,6 +122,7 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--steps", type=int, default=60, help="log length (default 60)")
     parser.add_argument("--no-gtsam", action="store_true", help="skip the iSAM2 comparison")
+    parser.add_argument("--default-pool", action="store_true", help="leave XLA's intra-op pool (one per CPU)")
     parser.add_argument("--out", type=Path, help="write the record here instead of benchmarks/results/")
     args = parser.parse_args()
     model = bench.lattice_model()
@@ -129,7 +140,11 @@ def main() -> None:
     for part in ("plan", "estimation_only"):
         r = record[part]
         r["ratio_k2_k1"] = r["k2"]["median_ms"] / r["k1"]["median_ms"]
-        print(f"{part}: K=1 {r['k1']['median_ms']:.2f} ms, K=2 {r['k2']['median_ms']:.2f} ms per update")
+        r["ratio_k2_vmapped_k1"] = r["k2_vmapped"]["median_ms"] / r["k1"]["median_ms"]
+        print(
+            f"{part}: K=1 {r['k1']['median_ms']:.2f} ms, K=2 {r['k2']['median_ms']:.2f} ms "
+            f"(vmapped {r['k2_vmapped']['median_ms']:.2f} ms) per update"
+        )
     if "gtsam_isam2" in record:
         print(f"iSAM2 fixed-lag smoother: {record['gtsam_isam2']['median_ms']:.2f} ms per update (one hypothesis)")
     if args.out is None:

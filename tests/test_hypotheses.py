@@ -77,16 +77,18 @@ def test_twin_modes_are_the_map_and_the_best_cell_of_its_other_half_turn():
 
 
 @pytest.mark.slow
-def test_each_hypothesis_is_an_independent_single_hypothesis_estimator_of_its_mode():
-    """K windows in one vmapped step against K estimators stepped one by one, each given the measurement
-    of the mode nearest its own prediction (brute force over the modes), and the running scores against
-    their definition: the mode's message less the summed window costs per filled slot."""
+@pytest.mark.parametrize("vmapped", [True, False])
+def test_each_hypothesis_is_an_independent_single_hypothesis_estimator_of_its_mode(vmapped):
+    """K windows stepped together (one vmap, or one after another) against K estimators stepped one by one,
+    each given the measurement of the mode nearest its own prediction (brute force over the modes), and the
+    running scores against their definition: the mode's message less the summed window costs per filled
+    slot."""
     model = _lattice()
     steps = 6
     g, evidence, _ = _ambiguous_episode(model, steps)
     fe = TactileFrontend.create(model)
     ctrl = EstimatorController.create(HULL, Floor(), PRIOR, EstimatorConfig(past=4, future=0))
-    hyp, goal = MultiHypothesis(), Goal.create()
+    hyp, goal = MultiHypothesis(vmapped=vmapped), Goal.create()
     multi = jax.jit(lambda fs, hs, g, e: update(fe, ctrl, fs, hs, g, e, goal, plan=False, hypotheses=hyp))
     single = jax.jit(lambda s, g, m: ctrl.step(s, g, m, goal, plan=False))
     measure, predict = jax.jit(fe.measure_cell), jax.jit(ctrl.predict)
@@ -147,3 +149,11 @@ def test_a_single_hypothesis_locks_onto_the_wrong_twin_where_the_tracker_recover
     assert errors["single"][0] > np.pi / 2 and errors["multi"][0] > np.pi / 2
     assert np.all(errors["single"][-5:] > np.pi / 2), "the single hypothesis should stay on the wrong twin"
     assert np.all(errors["multi"][-10:] < np.deg2rad(6.0)), errors["multi"]
+
+
+def test_bad_tracker_settings_are_named():
+    ctrl = EstimatorController.create(HULL, Floor(), PRIOR, EstimatorConfig(past=4, future=0))
+    with pytest.raises(ValueError, match="MultiHypothesis count"):
+        MultiHypothesis(count=1).empty_state(ctrl)
+    with pytest.raises(ValueError, match="MultiHypothesis vmapped"):
+        MultiHypothesis(vmapped="yes").empty_state(ctrl)

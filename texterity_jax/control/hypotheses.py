@@ -5,13 +5,14 @@ seen only the first frames, may favour the wrong twin; a single estimator window
 controller acts on it. :class:`MultiHypothesis` carries ``K`` windows (``EstimatorState`` with a leading
 ``K`` axis), one per distinct mode of the filter's message (:func:`twin_modes`: the MAP, then the best cell
 over ``pi / K`` away in angle from those picked, for ``K = 2`` the MAP's half-turn twin), each absorbing
-the measurement of its own mode (``TactileFrontend.measure_cell``), all stepped by one ``vmap`` of
-``EstimatorController.step``. Each keeps a running score, the online, recursive form of the offline
-half-turn tie rule (``apps.pipeline``'s ``half_turn_check``): its mode's forward message (the best path's
-log-probability ending there, as the decode score offline), less the evidence of the steps where every
-hypothesis's mask registers (there the evidence's difference is the grid's offset, not what the mask
-shows), less the sum of its windows' final costs divided by the slots they hold (the friction model's,
-proprioception's and touch's negative log-likelihood per step). Nothing uses the future.
+the measurement of its own mode (``TactileFrontend.measure_cell``), stepped by one ``vmap`` of
+``EstimatorController.step`` (on a CPU one after another: :attr:`MultiHypothesis.vmapped`). Each keeps a
+running score, the online, recursive form of the offline half-turn tie rule (``apps.pipeline``'s
+``half_turn_check``): its mode's forward message (the best path's log-probability ending there, as the
+decode score offline), less the evidence of the steps where every hypothesis's mask registers (there the
+evidence's difference is the grid's offset, not what the mask shows), less the sum of its windows' final
+costs divided by the slots they hold (the friction model's, proprioception's and touch's negative
+log-likelihood per step). Nothing uses the future.
 
 Each step the hypotheses take the modes in the order of their scores, each the nearest mode left; one
 whose nearest left lies over ``reseed_distance`` from its prediction has lost its mode and is re-seeded
@@ -80,17 +81,24 @@ class MultiHypothesis:
             probability).
         reseed_distance: a hypothesis whose nearest free mode lies farther than this from its prediction
             (normalized error, 1 rad like 1 cm, ``metrics.normalized_error`` at ``TWIN_LENGTH``) is re-seeded.
+        vmapped: the windows' estimator steps run in one ``vmap`` (``True``) or one after another (``False``;
+            the same results up to round-off). ``None``: one after another where JAX's default backend is the
+            CPU, whose small kernels cost by their number, not their size; under ``vmap`` the solver's loop
+            runs until every window has stopped and its branches both run.
     """
 
     count: jdc.Static[int] = 2
     switch_margin: jax.Array | float = 2.0
     reseed_distance: jax.Array | float = 1.0
+    vmapped: jdc.Static[bool | None] = None
 
     def empty_state(self, ctrl: EstimatorController) -> HypothesesState:
         """The state before the first measurement: ``K`` empty windows, level scores, hypothesis 0 leads."""
         K = self.count
         if K < 2:
             raise ValueError(f"MultiHypothesis count: expected >= 2 hypotheses, got {K}")
+        if self.vmapped not in (None, True, False):
+            raise ValueError(f"MultiHypothesis vmapped: expected True, False or None, got {self.vmapped!r}")
         empty = jax.tree.map(lambda a: jnp.broadcast_to(a, (K, *jnp.shape(a))), ctrl.empty_state())
         zeros = jnp.zeros(K)
         return HypothesesState(empty, zeros, zeros, jnp.int32(0), zeros, jnp.zeros(K, jnp.int32))
@@ -141,7 +149,7 @@ class MultiHypothesis:
         cost = jnp.where(reseed, hs.cost[hs.leader], hs.cost)
         anchor = jnp.where((reseed | fresh)[:, None], poses[mode], predicted)
         measurements = jax.vmap(lambda c, X: frontend.measure_cell(fstate, c, mask, X))(cells[mode], anchor)
-        windows, estimates = jax.vmap(lambda s, m: ctrl.step(s, gripper_pose, m, goal, plan))(windows, measurements)
+        windows, estimates = self._each(lambda s, m: ctrl.step(s, gripper_pose, m, goal, plan), windows, measurements)
         both = jnp.all(measurements.registered)
         tie = tie + jnp.where(both, evidence[cells[mode]], 0.0)
         slots = jnp.maximum(jnp.sum(windows.filled, axis=1), 1)
@@ -155,3 +163,11 @@ class MultiHypothesis:
             discrete=front.discrete, hypotheses=front.hypotheses, hypothesis_scores=front.hypothesis_scores
         )
         return fstate, hs, measurement, jax.tree.map(pick, estimates)
+
+    def _each(self, fn, *trees):
+        """``fn`` over the leading ``K`` axis of ``trees``: one ``vmap``, or a loop (:attr:`vmapped`)."""
+        vmapped = jax.default_backend() != "cpu" if self.vmapped is None else self.vmapped
+        if vmapped:
+            return jax.vmap(fn)(*trees)
+        outs = [fn(*jax.tree.map(lambda a, k=k: a[k], trees)) for k in range(self.count)]
+        return jax.tree.map(lambda *a: jnp.stack(a), *outs)
