@@ -31,10 +31,10 @@ Table II rows carry 95 % Wilson intervals of goal success and insertion, the epi
 is a half-turn flip (``wrong_twin``), the steps spent per class (pressing back onto the floor, rolling about
 it, off the floor, hypothesis hand-overs) and the closed loop's wall time including compilation (``seconds``).
 ``--hypotheses K`` tracks K hypotheses (``control.hypotheses``), ``--keep-contact`` keeps the floor contact
-(``control.contact``), ``--batch-size 0`` vmaps every closed-loop episode of an object together (one GPU). ``--use-fit`` runs Table I
-and Table II a second time with the object's friction fit as the estimator's prior (what ``texterity estimate
---friction FILE.json`` does): ``table_i_fitted`` and ``table_ii_fitted`` beside ``table_i`` and ``table_ii``,
-on the same logs, episodes and plants.
+(``control.contact``), ``--batch-size 0`` vmaps every closed-loop episode of an object together (one GPU).
+``--use-fit`` runs Table I and Table II a second time with the object's friction fit as the estimator's prior
+(what ``texterity estimate --friction FILE.json`` does): ``table_i_fitted`` and ``table_ii_fitted`` beside
+``table_i`` and ``table_ii``, on the same logs, episodes and plants.
 """
 
 from __future__ import annotations
