@@ -47,7 +47,7 @@ def _chain(n=5, goal_weight=1.0):
     return Problem(groups), Values.create(euclidean={"x": np.zeros((n, 2))})
 
 
-@pytest.mark.slow  # compile-heavy: about 1.5 min of the default run
+@pytest.mark.slow  # compile-heavy: the default run's slowest test after the MJX one
 def test_handed_back_linearisation_is_that_of_the_solution():
     problem, init = _chain()
     values, status, lin = solve_and_linearize(problem, init, CONFIG)

@@ -93,7 +93,7 @@ def test_randomization_reaches_the_mjx_model():
     assert float(nominal.F_max) == 4.0 and float(nominal.floor_offset) == 0.0
 
 
-@pytest.mark.slow  # MJX compile: about 1.5 min of the default run
+@pytest.mark.slow  # compiles MJX: the default run's slowest test
 def test_simulate_defaults_to_mjx(tmp_path, capsys):
     out = tmp_path / "mjx"
     assert main(["simulate", "--object", "pin", "--episodes", "2", "--steps", "8", "--out", str(out)]) == 0
