@@ -165,9 +165,6 @@ class MultiHypothesis:
         return fstate, hs, measurement, jax.tree.map(pick, estimates)
 
     def _each(self, fn, *trees):
-        """``fn`` over the leading ``K`` axis of ``trees``: one ``vmap``, or a loop (:attr:`vmapped`)."""
+        """``fn`` over the leading ``K`` axis of ``trees``: one ``vmap``, or ``lax.map`` (:attr:`vmapped`)."""
         vmapped = jax.default_backend() != "cpu" if self.vmapped is None else self.vmapped
-        if vmapped:
-            return jax.vmap(fn)(*trees)
-        outs = [fn(*jax.tree.map(lambda a, k=k: a[k], trees)) for k in range(self.count)]
-        return jax.tree.map(lambda *a: jnp.stack(a), *outs)
+        return jax.vmap(fn)(*trees) if vmapped else jax.lax.map(lambda args: fn(*args), trees)
